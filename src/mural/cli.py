@@ -1,0 +1,217 @@
+"""The ``mural`` command. Thin: parses arguments, calls the library, prints.
+
+Every subcommand has its own ``--help``; errors the user can fix are printed as one clear
+message (exit status 2), not as a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from mural.config import ConfigError
+from mural.types import GridError, GridSpec, PointCloudError
+
+SYNTH_RANGE = (-32.0, -32.0, -3.0, 32.0, 32.0, 3.0)
+DEFAULT_VIZ_SIZES = "0.25,0.32,0.5"
+
+
+class UsageError(Exception):
+    """A problem with what the user asked for; printed without a traceback."""
+
+
+# Errors that carry a message meant for the user: printed plainly, exit status 2.
+USER_ERRORS: tuple[type[BaseException], ...] = (
+    UsageError,
+    ConfigError,
+    GridError,
+    PointCloudError,
+    FileNotFoundError,
+    ValueError,
+)
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+
+
+def _range(text: str) -> tuple[float, ...]:
+    vals = _floats(text)
+    if len(vals) != 6:
+        raise argparse.ArgumentTypeError(
+            f"expected 6 numbers xmin,ymin,zmin,xmax,ymax,zmax; got {len(vals)}"
+        )
+    return tuple(vals)
+
+
+# ---------------------------------------------------------------- data
+
+
+def cmd_data_synth(args: argparse.Namespace) -> None:
+    from mural.data.sim import load_recipe, simulate_scene
+
+    recipe = load_recipe(args.recipe)
+    seeds = [args.seed + i for i in range(args.scenes)]
+    t0 = time.perf_counter()
+    scenes = [
+        simulate_scene(recipe, seed, args.frames, progress=not args.quiet) for seed in seeds
+    ]
+    out = Path(args.out)
+    if args.format == "nuscenes":
+        from mural.data.nuscenes_export import export_nuscenes
+
+        version = export_nuscenes(scenes, out, version=args.version)
+        print(f"wrote {len(scenes)} scenes in the nuScenes layout to {out}")
+        print(f"load it with NuScenes(version={version!r}, dataroot={str(out)!r})")
+    else:
+        from mural.data.kitti import write_bin
+
+        for scene in scenes:
+            for frame in scene.keyframes:
+                write_bin(out / f"{frame.token}.bin", frame.cloud.points)
+        print(f"wrote {sum(len(s.keyframes) for s in scenes)} .bin files (N x 5) to {out}")
+    print(f"{time.perf_counter() - t0:.1f} s")
+
+
+def cmd_data_info(args: argparse.Namespace) -> None:
+    from mural.data.sources import open_source, summarize
+
+    source = open_source(args.path, split=args.split)
+    print(summarize(source).format_table())
+
+
+# ---------------------------------------------------------------- viz
+
+
+def cmd_viz_frame(args: argparse.Namespace) -> None:
+    from mural.viz import plot_bev_resolutions
+
+    frame = _pick_frame(args)
+    grids = [GridSpec.pillars(args.range, s) for s in args.pillar_sizes]
+    path = plot_bev_resolutions(frame, grids, args.out)
+    print(f"wrote {path}")
+
+
+def _pick_frame(args: argparse.Namespace):
+    if args.data:
+        from mural.data.sources import open_source
+
+        source = open_source(args.data)
+        for i, frame in enumerate(source):
+            if i == args.index:
+                return frame
+        raise UsageError(f"{args.data} has {i + 1} frames; --index {args.index} is out of range")
+    from mural.data.sim import load_recipe, simulate_scene
+
+    scene = simulate_scene(load_recipe(args.recipe), args.seed, args.index + 1)
+    return scene.keyframes[args.index]
+
+
+# ---------------------------------------------------------------- demo
+
+
+def cmd_demo(args: argparse.Namespace) -> None:
+    from mural.demo import run_demo
+
+    run_demo(Path(args.out))
+
+
+# ---------------------------------------------------------------- parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mural",
+        description="MURAL: anytime multi-resolution LiDAR 3D object detection. "
+        "Simulate LiDAR data, read nuScenes and .bin files, and draw BEV pictures.",
+    )
+    p.add_argument(
+        "--traceback", action="store_true", help="show the full traceback of errors (for bug reports)"
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    data = sub.add_parser("data", help="make and inspect data sets").add_subparsers(
+        dest="data_command", required=True, metavar="SUBCOMMAND"
+    )
+    synth = data.add_parser(
+        "synth",
+        help="simulate LiDAR scenes and write them to disk",
+        description="Simulate scenes with the built-in LiDAR simulator (deterministic per seed) "
+        "and write them in the nuScenes layout (loadable by nuscenes-devkit) or as .bin files.",
+    )
+    synth.add_argument("--recipe", default="train", help="recipe name (train, val, demo) or YAML path")
+    synth.add_argument("--scenes", type=int, default=2, help="number of scenes (default 2)")
+    synth.add_argument("--frames", type=int, default=6, help="keyframes per scene (default 6)")
+    synth.add_argument("--seed", type=int, default=0, help="seed of the first scene; +1 per scene")
+    synth.add_argument("--format", choices=("nuscenes", "bin"), default="nuscenes")
+    synth.add_argument("--version", default="v1.0-synth", help="nuScenes version folder name")
+    synth.add_argument("--out", required=True, help="output folder")
+    synth.add_argument("--quiet", action="store_true", help="no progress bar")
+    synth.set_defaults(func=cmd_data_synth)
+
+    info = data.add_parser(
+        "info",
+        help="summarise a data set: frames, points, boxes per class",
+        description="Summarise a nuScenes-layout folder, a folder of .bin files or one .bin file.",
+    )
+    info.add_argument("path", help="data folder or file")
+    info.add_argument("--split", default=None, help="nuScenes split (train, val, ...); default all")
+    info.set_defaults(func=cmd_data_info)
+
+    viz = sub.add_parser("viz", help="pictures").add_subparsers(
+        dest="viz_command", required=True, metavar="SUBCOMMAND"
+    )
+    frame = viz.add_parser(
+        "frame",
+        help="BEV of one keyframe at several pillar sizes (PNG)",
+        description="Draw one keyframe in bird's-eye view at several pillar sizes side by side "
+        "(darkness = points per pillar) with its ground-truth boxes. Without --data, a frame "
+        "is simulated.",
+    )
+    frame.add_argument("--data", default=None, help="data folder or file (default: simulate)")
+    frame.add_argument("--recipe", default="demo", help="recipe when simulating (default demo)")
+    frame.add_argument("--seed", type=int, default=0)
+    frame.add_argument("--index", type=int, default=0, help="frame index (default 0)")
+    frame.add_argument(
+        "--pillar-sizes", type=_floats, default=_floats(DEFAULT_VIZ_SIZES),
+        help=f"comma-separated pillar sizes in metres (default {DEFAULT_VIZ_SIZES})",
+    )
+    frame.add_argument(
+        "--range", type=_range, default=SYNTH_RANGE,
+        help="point range xmin,ymin,zmin,xmax,ymax,zmax (default the synth range +-32 m)",
+    )
+    frame.add_argument("--out", default="bev.png", help="PNG path (default bev.png)")
+    frame.set_defaults(func=cmd_viz_frame)
+
+    demo = sub.add_parser(
+        "demo",
+        help="the main job on built-in simulated data",
+        description="Simulate a short drive, write BEV pictures and a nuScenes-layout copy, "
+        "and print a summary.",
+    )
+    demo.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    demo.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    func: Callable[[argparse.Namespace], None] = args.func
+    try:
+        func(args)
+    except USER_ERRORS as err:
+        if args.traceback:
+            raise
+        print(f"mural: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
