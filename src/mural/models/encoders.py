@@ -1,0 +1,79 @@
+"""Pillar and voxel feature encoders (the ``pfe`` stage).
+
+Both are dynamic (every point in range is kept, no per-cell cap), so the same weights run at
+any cell size: the grid comes with the :class:`~mural.ops.voxelize.Voxelization` of each call.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from mural.ops.voxelize import Decoration, Voxelization, decorate, scatter_to_cells
+
+#: PointPillars/PillarNet per-point inputs: x, y, z, intensity, time_lag, offsets to the
+#: pillar's point mean (3) and to the pillar centre (3), as OpenPCDet's dynamic pillar VFE.
+PILLAR_DECORATION = Decoration(raw=True, mean_offset=True, centre_offset="xyz")
+
+
+class PillarFeatureNet(nn.Module):
+    """PointNet over the points of each pillar: Linear-BN-ReLU layers, max over the pillar.
+
+    Between layers, each point's features are concatenated with its pillar's max (as the
+    PFN layers of PointPillars/PillarNet do), so the final max sees pillar context.
+    """
+
+    def __init__(self, num_point_columns: int, channels: Sequence[int]) -> None:
+        super().__init__()
+        if not channels:
+            raise ValueError("PillarFeatureNet needs at least one layer width")
+        self.decoration = PILLAR_DECORATION
+        cin = len(self.decoration.columns(num_point_columns))
+        self.linears = nn.ModuleList()
+        self.norms = nn.ModuleList()
+        for i, c in enumerate(channels):
+            last = i == len(channels) - 1
+            out = c if last else c // 2
+            self.linears.append(nn.Linear(cin, out, bias=False))
+            self.norms.append(nn.BatchNorm1d(out, eps=1e-3, momentum=0.01))
+            cin = out * 2
+        self.out_channels = int(channels[-1])
+
+    def forward(self, vox: Voxelization) -> torch.Tensor:
+        """(M, out_channels) features, one row per cell of ``vox``."""
+        feats = decorate(vox, self.decoration)
+        x = feats.features
+        last = len(self.linears) - 1
+        for i, (linear, norm) in enumerate(zip(self.linears, self.norms, strict=True)):
+            x = torch.relu(norm(linear(x)))
+            pooled = scatter_to_cells(x, feats.cell, vox.num_cells, "max")
+            if i == last:
+                return pooled
+            x = torch.cat([x, pooled.index_select(0, feats.cell)], dim=1)
+        raise AssertionError("unreachable")
+
+
+class MeanVFE(nn.Module):
+    """Mean of each voxel's raw point columns (CenterPoint's voxel feature encoder)."""
+
+    def __init__(self, num_point_columns: int) -> None:
+        super().__init__()
+        self.out_channels = num_point_columns
+
+    def forward(self, vox: Voxelization) -> torch.Tensor:
+        kept = vox.kept
+        cell = vox.point_to_cell.index_select(0, kept)
+        return scatter_to_cells(vox.points.index_select(0, kept), cell, vox.num_cells, "mean")
+
+
+def scatter_to_bev(vox: Voxelization, features: torch.Tensor) -> torch.Tensor:
+    """Place per-pillar features into a dense (B, C, ny, nx) BEV map (PointPillars' scatter)."""
+    nx, ny, _ = vox.grid.shape
+    c = features.shape[1]
+    b = vox.coords[:, 0].long()
+    flat = b * (ny * nx) + vox.coords[:, 2].long() * nx + vox.coords[:, 3].long()
+    canvas = features.new_zeros(vox.batch_size * ny * nx, c)
+    canvas = canvas.index_copy(0, flat, features)
+    return canvas.view(vox.batch_size, ny, nx, c).permute(0, 3, 1, 2).contiguous()
