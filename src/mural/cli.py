@@ -66,9 +66,12 @@ def cmd_data_synth(args: argparse.Namespace) -> None:
     if args.format == "nuscenes":
         from mural.data.nuscenes_export import export_nuscenes
 
-        version = export_nuscenes(scenes, out, version=args.version)
-        print(f"wrote {len(scenes)} scenes in the nuScenes layout to {out}")
-        print(f"load it with NuScenes(version={version!r}, dataroot={str(out)!r})")
+        export = export_nuscenes(scenes, out, version=args.version, overwrite=args.overwrite)
+        print(
+            f"wrote {len(scenes)} scenes ({export.samples} keyframes, {export.sweeps} sweeps) "
+            f"in the nuScenes layout to {out}"
+        )
+        print(f"load it with NuScenes(version={export.version!r}, dataroot={str(out)!r})")
     else:
         from mural.data.kitti import write_bin
 
@@ -82,7 +85,7 @@ def cmd_data_synth(args: argparse.Namespace) -> None:
 def cmd_data_info(args: argparse.Namespace) -> None:
     from mural.data.sources import open_source, summarize
 
-    source = open_source(args.path, split=args.split)
+    source = open_source(args.path, split=args.split, sweeps=args.sweeps, version=args.version)
     print(summarize(source).format_table())
 
 
@@ -152,6 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--format", choices=("nuscenes", "bin"), default="nuscenes")
     synth.add_argument("--version", default="v1.0-synth", help="nuScenes version folder name")
     synth.add_argument("--out", required=True, help="output folder")
+    synth.add_argument("--overwrite", action="store_true", help="replace an existing export")
     synth.add_argument("--quiet", action="store_true", help="no progress bar")
     synth.set_defaults(func=cmd_data_synth)
 
@@ -162,6 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     info.add_argument("path", help="data folder or file")
     info.add_argument("--split", default=None, help="nuScenes split (train, val, ...); default all")
+    info.add_argument("--sweeps", type=int, default=10, help="sweeps merged per keyframe (default 10)")
+    info.add_argument("--version", default=None, help="nuScenes version folder when there are several")
     info.set_defaults(func=cmd_data_info)
 
     viz = sub.add_parser("viz", help="pictures").add_subparsers(

@@ -24,7 +24,8 @@ def run_demo(out: Path, num_keyframes: int = 6, seed: int = 0) -> None:
 
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    scene = simulate_scene(load_recipe("demo"), seed, num_keyframes, progress=True)
+    recipe = load_recipe("demo")
+    scene = simulate_scene(recipe, seed, num_keyframes, progress=True)
     t_sim = time.perf_counter() - t0
 
     grids = [GridSpec.pillars(DEMO_RANGE, s, stride=8) for s in DEMO_PILLAR_SIZES]
@@ -33,10 +34,11 @@ def run_demo(out: Path, num_keyframes: int = 6, seed: int = 0) -> None:
         for i, frame in enumerate(scene.keyframes[:: max(1, num_keyframes // 3)])
     ]
 
-    version = export_nuscenes([scene], out / "nuscenes", version="v1.0-synth")
-    summary = summarize(open_source(out / "nuscenes"))
+    export = export_nuscenes([scene], out / "nuscenes", version="v1.0-synth", overwrite=True)
+    sweeps = recipe.keyframes.sweeps_per_keyframe
+    summary = summarize(open_source(out / "nuscenes", sweeps=sweeps))
     print(summary.format_table())
     print(f"\nsimulated {num_keyframes} keyframes ({len(scene.sweeps)} sweeps) in {t_sim:.1f} s")
-    print(f"nuScenes layout: {out / 'nuscenes'} (NuScenes(version={version!r}, dataroot=...))")
+    print(f"nuScenes layout: {out / 'nuscenes'} (NuScenes(version={export.version!r}, dataroot=...))")
     for p in pictures:
         print(f"picture: {p}")
