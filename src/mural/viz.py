@@ -10,8 +10,10 @@ import matplotlib
 matplotlib.use("Agg")  # no display here or in CI; always render to files
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from mural.atomic import atomic_write  # noqa: E402
+from mural.ops.boxes import bev_corners  # noqa: E402
 from mural.types import NUSCENES_CLASSES, Frame, GridSpec  # noqa: E402
 
 _CLASS_COLORS = dict(zip(NUSCENES_CLASSES, plt.get_cmap("tab10").colors, strict=True))
@@ -33,17 +35,8 @@ def bev_counts(points: np.ndarray, grid: GridSpec) -> np.ndarray:
     return flat.reshape(ny, nx)
 
 
-def box_corners_bev(boxes: np.ndarray) -> np.ndarray:
-    """(M, 4, 2) BEV corners of (x, y, z, l, w, h, yaw, ...) boxes, counter-clockwise."""
-    x, y, l, w, yaw = boxes[:, 0], boxes[:, 1], boxes[:, 3], boxes[:, 4], boxes[:, 6]
-    dx = np.array([0.5, -0.5, -0.5, 0.5])[None] * l[:, None]
-    dy = np.array([0.5, 0.5, -0.5, -0.5])[None] * w[:, None]
-    cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    return np.stack([x[:, None] + cos * dx - sin * dy, y[:, None] + sin * dx + cos * dy], -1)
-
-
 def _draw_boxes(ax: plt.Axes, frame: Frame) -> None:
-    corners = box_corners_bev(frame.boxes.data)
+    corners = bev_corners(torch.from_numpy(frame.boxes.data)).numpy()
     for name, quad, box in zip(frame.boxes.names, corners, frame.boxes.data, strict=True):
         color = _CLASS_COLORS.get(name, "red")
         ax.fill(quad[:, 0], quad[:, 1], fill=False, edgecolor=color, linewidth=0.8)

@@ -72,7 +72,8 @@ class BEVBackbone(nn.Module):
         if len(set(out_strides)) != 1:
             raise ValueError(f"neck outputs have different strides {out_strides}")
         self.input_stride = stride  # the input side must be a multiple of this
-        self.output_stride = int(out_strides[0])
+        # Below one when the neck upsamples past its input (PillarNet on a stride-8 sparse map).
+        self.output_stride = float(out_strides[0])
         self.out_channels = int(sum(num_upsample_filters))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

@@ -78,7 +78,10 @@ class Detector(nn.Module):
     @property
     def output_stride(self) -> int:
         """Grid cells per cell of the head's feature map."""
-        return self.sparse_stride * self.bev.output_stride
+        stride = self.sparse_stride * self.bev.output_stride
+        if stride < 1 or stride != int(stride):
+            raise ValueError(f"the head's output stride {stride} is not a whole number of cells")
+        return int(stride)
 
     def set_grid(self, grid: GridSpec) -> None:
         grid.check_stride(self.total_stride)

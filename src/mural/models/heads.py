@@ -101,7 +101,9 @@ class CenterHeadConfig:
             )
         names = [n for task in self.tasks for n in task]
         if not self.tasks or any(len(t) == 0 for t in self.tasks):
-            raise ValueError(f"CenterHeadConfig.tasks: need non-empty class groups, got {self.tasks}")
+            raise ValueError(
+                f"CenterHeadConfig.tasks: need non-empty class groups, got {self.tasks}"
+            )
         if len(set(names)) != len(names):
             raise ValueError(f"CenterHeadConfig.tasks: a class appears twice in {self.tasks}")
         if self.nms not in NMS_KINDS:
@@ -119,7 +121,9 @@ class CenterHeadConfig:
             if getattr(self, key) < 0:
                 raise ValueError(f"CenterHeadConfig.{key} must be >= 0, got {getattr(self, key)}")
         if not 0.0 < self.min_overlap < 1.0:
-            raise ValueError(f"CenterHeadConfig.min_overlap must be in (0, 1), got {self.min_overlap}")
+            raise ValueError(
+                f"CenterHeadConfig.min_overlap must be in (0, 1), got {self.min_overlap}"
+            )
 
     @property
     def attributes(self) -> tuple[tuple[str, int], ...]:
@@ -260,7 +264,7 @@ def regression_loss(
     gathered = gathered.transpose(1, 2)  # (B, max_objects, R)
     tgt = targets.regression
     valid = targets.mask.unsqueeze(-1) & ~torch.isnan(tgt)
-    diff = (gathered - torch.nan_to_num(tgt)).abs() * valid
+    diff = torch.where(valid, (gathered - torch.nan_to_num(tgt)).abs(), 0.0)
     per_channel = diff.sum(dim=(0, 1)) / (targets.mask.sum() + 1e-4)
     return (per_channel * weights).sum()
 
@@ -352,13 +356,17 @@ class CenterHead(nn.Module):
         return [head(shared) for head in self.heatmap_heads]
 
     def forward_attributes(self, shared: torch.Tensor) -> list[torch.Tensor]:
-        return [torch.cat([h(shared) for h in heads.values()], dim=1) for heads in self.attribute_heads]
+        return [
+            torch.cat([h(shared) for h in heads.values()], dim=1) for heads in self.attribute_heads
+        ]
 
     def forward(self, features: torch.Tensor) -> HeadOutput:
         shared = self.forward_shared(features)
         heatmaps = self.forward_heatmaps(shared)
         attributes = self.forward_attributes(shared)
-        return HeadOutput(shared, [TaskOutput(h, a) for h, a in zip(heatmaps, attributes, strict=True)])
+        return HeadOutput(
+            shared, [TaskOutput(h, a) for h, a in zip(heatmaps, attributes, strict=True)]
+        )
 
     def attributes_at(self, shared: torch.Tensor, task: int, peaks: torch.Tensor) -> torch.Tensor:
         """(P, R) attribute outputs of ``task`` at P peak cells ``peaks`` (P, 3) = (b, y, x).
@@ -368,7 +376,9 @@ class CenterHead(nn.Module):
         (in train mode BatchNorm would use the patches' statistics instead of the map's).
         """
         if peaks.ndim != 2 or peaks.shape[1] != 3:
-            raise ValueError(f"attributes_at: peaks must be (P, 3) as (b, y, x), got {tuple(peaks.shape)}")
+            raise ValueError(
+                f"attributes_at: peaks must be (P, 3) as (b, y, x), got {tuple(peaks.shape)}"
+            )
         heads = self.attribute_heads[task]
         if peaks.shape[0] == 0:
             return shared.new_zeros(0, self.config.num_reg_channels)
@@ -396,14 +406,16 @@ class CenterHead(nn.Module):
     ) -> HeadTargets:
         """Training targets for a batch: per sample, boxes (M, 9) and labels (M,) indexing
         :attr:`class_names` (-1 = ignore). Boxes whose centre falls outside the grid, or with a
-        non-positive length or width, are skipped."""
+        non-positive size, are skipped; past ``max_objects`` per task, later boxes are dropped."""
         if len(gt_boxes) != len(gt_labels):
-            raise ValueError(f"targets: {len(gt_boxes)} box arrays but {len(gt_labels)} label arrays")
+            raise ValueError(
+                f"targets: {len(gt_boxes)} box arrays but {len(gt_labels)} label arrays"
+            )
         geo = BevGeometry.from_grid(grid, stride)
         dev = torch.device(device) if device is not None else self._device()
         samples = [
-            self._sample_targets(*self._as_gt(b, lab, i, dev), geo) for i, (b, lab) in
-            enumerate(zip(gt_boxes, gt_labels, strict=True))
+            self._sample_targets(*self._as_gt(b, lab, i, dev), geo)
+            for i, (b, lab) in enumerate(zip(gt_boxes, gt_labels, strict=True))
         ]
         tasks = []
         for t in range(len(self.config.tasks)):
@@ -415,7 +427,10 @@ class CenterHead(nn.Module):
         return next(self.parameters()).device
 
     def _as_gt(
-        self, boxes: np.ndarray | torch.Tensor, labels: np.ndarray | torch.Tensor, i: int,
+        self,
+        boxes: np.ndarray | torch.Tensor,
+        labels: np.ndarray | torch.Tensor,
+        i: int,
         device: torch.device,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         b = torch.as_tensor(boxes, dtype=torch.float32, device=device)
@@ -423,7 +438,9 @@ class CenterHead(nn.Module):
         if b.ndim != 2 or b.shape[1] != 9:
             raise ValueError(f"targets: sample {i} boxes must be (M, 9), got {tuple(b.shape)}")
         if lab.shape != (b.shape[0],):
-            raise ValueError(f"targets: sample {i} has {len(b)} boxes but labels {tuple(lab.shape)}")
+            raise ValueError(
+                f"targets: sample {i} has {len(b)} boxes but labels {tuple(lab.shape)}"
+            )
         if lab.numel() and int(lab.max()) >= len(self.class_names):
             raise ValueError(
                 f"targets: sample {i} has label {int(lab.max())}; the head has "
@@ -438,21 +455,36 @@ class CenterHead(nn.Module):
         cx = (boxes[:, 0] - geo.xmin) / geo.cell_x
         cy = (boxes[:, 1] - geo.ymin) / geo.cell_y
         ok = (
-            (labels >= 0) & (cx >= 0) & (cx < geo.width) & (cy >= 0) & (cy < geo.height)
-            & (boxes[:, 3] > 0) & (boxes[:, 4] > 0) & (boxes[:, 5] > 0)
+            (labels >= 0)
+            & (cx >= 0)
+            & (cx < geo.width)
+            & (cy >= 0)
+            & (cy < geo.height)
+            & (boxes[:, 3] > 0)
+            & (boxes[:, 4] > 0)
+            & (boxes[:, 5] > 0)
         )
         first = 0
         out = []
         for names in c.tasks:
             in_task = ok & (labels >= first) & (labels < first + len(names))
             idx = torch.nonzero(in_task).flatten()[: c.max_objects]
-            out.append(self._task_targets(boxes[idx], labels[idx] - first, cx[idx], cy[idx], len(names), geo))
+            out.append(
+                self._task_targets(
+                    boxes[idx], labels[idx] - first, cx[idx], cy[idx], len(names), geo
+                )
+            )
             first += len(names)
         return out
 
     def _task_targets(
-        self, boxes: torch.Tensor, labels: torch.Tensor, cx: torch.Tensor, cy: torch.Tensor,
-        num_classes: int, geo: BevGeometry,
+        self,
+        boxes: torch.Tensor,
+        labels: torch.Tensor,
+        cx: torch.Tensor,
+        cy: torch.Tensor,
+        num_classes: int,
+        geo: BevGeometry,
     ) -> tuple[torch.Tensor, ...]:
         c, dev, m = self.config, boxes.device, len(boxes)
         heatmap = torch.zeros(num_classes, geo.height, geo.width, device=dev)
@@ -462,8 +494,14 @@ class CenterHead(nn.Module):
         _draw_gaussians(heatmap, labels, iy, ix, radius)
         reg = torch.zeros(c.max_objects, c.num_reg_channels, device=dev)
         cols = [
-            cx - ix, cy - iy, boxes[:, 2], boxes[:, 3].log(), boxes[:, 4].log(), boxes[:, 5].log(),
-            torch.sin(boxes[:, 6]), torch.cos(boxes[:, 6]),
+            cx - ix,
+            cy - iy,
+            boxes[:, 2],
+            boxes[:, 3].log(),
+            boxes[:, 4].log(),
+            boxes[:, 5].log(),
+            torch.sin(boxes[:, 6]),
+            torch.cos(boxes[:, 6]),
         ]
         if c.with_velocity:
             cols += [boxes[:, 7], boxes[:, 8]]
@@ -479,7 +517,9 @@ class CenterHead(nn.Module):
     def loss(self, output: HeadOutput, targets: HeadTargets) -> HeadLosses:
         c = self.config
         if len(output.tasks) != len(targets.tasks):
-            raise ValueError(f"loss: {len(output.tasks)} task outputs but {len(targets.tasks)} targets")
+            raise ValueError(
+                f"loss: {len(output.tasks)} task outputs but {len(targets.tasks)} targets"
+            )
         weights = output.shared.new_tensor(c.weights)
         hm_total = output.shared.new_zeros(())
         reg_total = output.shared.new_zeros(())
@@ -535,7 +575,13 @@ class CenterHead(nn.Module):
         first = 0
         for t, heatmap in enumerate(heatmaps):
             scores, classes, peaks = _top_peaks(heatmap, self.config.topk)
-            attrs = attributes(t, peaks.reshape(-1, 3)).reshape(batch, scores.shape[1], -1)
+            # Attributes only for peaks above the score threshold: the rest are dropped anyway,
+            # and on the patch path this is where most of the saving comes from.
+            passing = scores.reshape(-1) >= self.config.score_threshold
+            attrs = scores.new_zeros(passing.numel(), self.config.num_reg_channels)
+            if passing.any():
+                attrs[passing] = attributes(t, peaks.reshape(-1, 3)[passing]).to(attrs.dtype)
+            attrs = attrs.reshape(batch, scores.shape[1], -1)
             for b in range(batch):
                 boxes = self._boxes_from_attributes(attrs[b], peaks[b, :, 1], peaks[b, :, 2], geo)
                 kept = self._filter_task(boxes, scores[b], classes[b] + first, geo)
@@ -560,9 +606,12 @@ class CenterHead(nn.Module):
         zlo, zhi = c.z_range
         keep = (
             (scores >= c.score_threshold)
-            & (boxes[:, 0] >= geo.xmin) & (boxes[:, 0] <= geo.xmax)
-            & (boxes[:, 1] >= geo.ymin) & (boxes[:, 1] <= geo.ymax)
-            & (boxes[:, 2] >= zlo) & (boxes[:, 2] <= zhi)
+            & (boxes[:, 0] >= geo.xmin)
+            & (boxes[:, 0] <= geo.xmax)
+            & (boxes[:, 1] >= geo.ymin)
+            & (boxes[:, 1] <= geo.ymax)
+            & (boxes[:, 2] >= zlo)
+            & (boxes[:, 2] <= zhi)
         )
         boxes, scores, labels = boxes[keep], scores[keep], labels[keep]
         if c.nms == "circle":
@@ -604,8 +653,12 @@ def _top_peaks(heatmap_logits: torch.Tensor, k: int) -> tuple[torch.Tensor, ...]
 
 
 def _draw_gaussians(
-    heatmap: torch.Tensor, labels: torch.Tensor, iy: torch.Tensor, ix: torch.Tensor,
-    radius: torch.Tensor, chunk_cells: int = 1 << 22,
+    heatmap: torch.Tensor,
+    labels: torch.Tensor,
+    iy: torch.Tensor,
+    ix: torch.Tensor,
+    radius: torch.Tensor,
+    chunk_cells: int = 1 << 22,
 ) -> None:
     """Draw a (2r+1)^2 gaussian (sigma = (2r+1)/6) per object into (C, H, W), keeping the max
     where they overlap, as CenterNet's draw_umich_gaussian; vectorised over objects."""
