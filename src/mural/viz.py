@@ -64,6 +64,8 @@ def plot_bev_resolutions(
             interpolation="nearest",
         )
         _draw_boxes(ax, frame)
+        ax.set_xlim(r[0], r[3])
+        ax.set_ylim(r[1], r[4])
         ax.plot(0, 0, marker=">", color="tab:red", markersize=7)
         nx, ny, _ = grid.shape
         ax.set_title(

@@ -1,0 +1,26 @@
+# CenterPoint (voxel) sized to train on a 2-core CPU on the built-in simulated benchmark.
+# Voxels 0.25 / 0.32 / 0.5 m in x, y and 0.2 m in z; sparse 3D ResNet (stride 8), height
+# compression, and a one-level dense neck upsampling to stride 4.
+model:
+  name: centerpoint_synth
+  arch: centerpoint
+  point_range: [-32.0, -32.0, -3.0, 32.0, 32.0, 3.0]
+  pillar_sizes: [0.25, 0.32, 0.5]
+  voxel_height: 0.2                      # 30 voxels along z
+  sparse: {channels: [16, 32, 64, 64], blocks_per_stage: 1}
+  bev:
+    layer_nums: [3]
+    layer_strides: [1]
+    num_filters: [128]
+    upsample_factors: [2.0]
+    num_upsample_filters: [96]
+  head: {shared_channels: 32, head_channels: 32}
+train:
+  epochs: 12
+  batch_size: 2
+  lr: 0.003
+  checkpoint_every: 100
+data:
+  recipe: train
+  seeds: [0, 40]
+  keyframes_per_scene: 10

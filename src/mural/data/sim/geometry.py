@@ -1,0 +1,126 @@
+"""Small rigid-body helpers: poses, transforms and points-in-rotated-boxes.
+
+Poses are 4x4 world-from-ego (or world-from-object) float64 matrices. Boxes are rows
+``(x, y, z, l, w, h, yaw, ...)`` with the centre at the box centre and yaw about +z.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def pose_from_xyz_yaw(x: float, y: float, z: float, yaw: float) -> np.ndarray:
+    """A 4x4 pose that rotates by ``yaw`` about z and then translates to (x, y, z)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    pose = np.eye(4)
+    pose[:2, :2] = [[c, -s], [s, c]]
+    pose[:3, 3] = (x, y, z)
+    return pose
+
+
+def invert_pose(pose: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform (rotation transposed, no general inverse)."""
+    inv = np.eye(4)
+    rot = pose[:3, :3]
+    inv[:3, :3] = rot.T
+    inv[:3, 3] = -rot.T @ pose[:3, 3]
+    return inv
+
+
+def transform_points(pose: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to (N, 3) points."""
+    return xyz @ pose[:3, :3].T + pose[:3, 3]
+
+
+def yaw_of(pose: np.ndarray) -> float:
+    """Heading of a pose's x axis in the xy plane."""
+    return float(np.arctan2(pose[1, 0], pose[0, 0]))
+
+
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
+    """Angles wrapped to [-pi, pi)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def _check(points: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    points = np.asarray(points)
+    boxes = np.asarray(boxes)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise ValueError(f"points: expected shape (N, 3+), got {points.shape}")
+    if boxes.ndim != 2 or boxes.shape[1] < 7:
+        raise ValueError(f"boxes: expected shape (M, 7+) (x, y, z, l, w, h, yaw), got {boxes.shape}")
+    return points[:, :3].astype(np.float64), boxes[:, :7].astype(np.float64)
+
+
+def _inside_one(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
+    d = xyz - box[:3]
+    c, s = np.cos(box[6]), np.sin(box[6])
+    # rotate into the box frame: inverse yaw
+    lx = c * d[:, 0] + s * d[:, 1]
+    ly = -s * d[:, 0] + c * d[:, 1]
+    return (np.abs(lx) <= box[3] / 2) & (np.abs(ly) <= box[4] / 2) & (np.abs(d[:, 2]) <= box[5] / 2)
+
+
+_CELL = 1.0  # metres: points are bucketed in a 1 m BEV grid, sorted by (column, row)
+_OFF = 16384  # cell offset, so that keys of +-16 km fit an int32
+
+
+def _cell_keys(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    ix = np.clip(np.floor(x / _CELL), -_OFF + 1, _OFF - 1).astype(np.int32) + _OFF
+    iy = np.clip(np.floor(y / _CELL), -_OFF + 1, _OFF - 1).astype(np.int32) + _OFF
+    return ix * np.int32(2 * _OFF) + iy
+
+
+def _sort_points(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Point order by BEV cell, and the sorted cell keys."""
+    keys = _cell_keys(xyz[:, 0], xyz[:, 1])
+    order = np.argsort(keys)
+    return order, keys[order]
+
+
+def _candidate_ranges(keys_sorted: np.ndarray, boxes: np.ndarray) -> list[np.ndarray]:
+    """Per box, the positions (into the sorted points) of points in cells its footprint meets."""
+    r = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4])
+    cols = [np.arange(np.floor((cx - rr) / _CELL), np.floor((cx + rr) / _CELL) + 1)
+            for cx, rr in zip(boxes[:, 0], r, strict=True)]  # fmt: skip
+    n_cols = np.array([len(c) for c in cols])
+    col = np.concatenate(cols) if cols else np.zeros(0)
+    owner = np.repeat(np.arange(len(boxes)), n_cols)
+    # one search for every (box, column) pair: the rows from y - r to y + r of that column
+    lo_keys = _cell_keys(col * _CELL, boxes[owner, 1] - r[owner])
+    hi_keys = _cell_keys(col * _CELL, boxes[owner, 1] + r[owner])
+    lo = np.searchsorted(keys_sorted, lo_keys, side="left")
+    hi = np.searchsorted(keys_sorted, hi_keys, side="right")
+    out, start = [], 0
+    for n in n_cols:
+        spans = [np.arange(a, b) for a, b in zip(lo[start:start + n], hi[start:start + n],
+                                                  strict=True) if b > a]  # fmt: skip
+        out.append(np.concatenate(spans) if spans else np.zeros(0, np.int64))
+        start += n
+    return out
+
+
+def points_in_boxes_mask(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(M, N) bool: point n lies inside box m (rotated box, in 3D, faces inclusive)."""
+    xyz, bx = _check(points, boxes)
+    mask = np.zeros((len(bx), len(xyz)), dtype=bool)
+    if len(xyz) == 0 or len(bx) == 0:
+        return mask
+    order, keys = _sort_points(xyz)
+    for m, (box, pos) in enumerate(zip(bx, _candidate_ranges(keys, bx), strict=True)):
+        idx = order[pos]
+        mask[m, idx] = _inside_one(xyz[idx], box)
+    return mask
+
+
+def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(M,) int64: how many of the points lie inside each box (see :func:`points_in_boxes_mask`)."""
+    xyz, bx = _check(points, boxes)
+    counts = np.zeros(len(bx), dtype=np.int64)
+    if len(xyz) == 0 or len(bx) == 0:
+        return counts
+    order, keys = _sort_points(xyz)
+    sorted_xyz = xyz[order]
+    for m, (box, pos) in enumerate(zip(bx, _candidate_ranges(keys, bx), strict=True)):
+        counts[m] = int(_inside_one(sorted_xyz[pos], box).sum())
+    return counts

@@ -1,0 +1,211 @@
+"""A spinning multi-beam LiDAR that ray-casts one revolution against a :class:`CastScene`.
+
+The sensor knows nothing about roads or object classes: it sees triangles (each tagged with
+the index of the object it belongs to), an infinite ground plane, and reflectivities. That
+keeps the seam clean for a closed-loop simulation that moves its own objects.
+
+Model: every ray of a revolution is cast at the same instant (no motion during the sweep).
+The first hit along each ray, against the ground plane and every triangle (trimesh with the
+embree backend), gives the range; gaussian noise of ``range_noise_sigma`` is added along the
+ray; each return is dropped with probability ``dropout``; returns outside
+[min_range, max_range] are lost. Intensity is ``255 * reflectivity * (0.2 + 0.8 cos i)``, with
+``i`` the angle between the ray and the surface normal, times 5 % multiplicative noise,
+clipped to 0..255.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import trimesh
+from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+from mural.data.sim.recipe import SensorConfig
+
+GROUND = -1  #: ray_object / point_object value of a ground return
+NOTHING = -2  #: ray_object value of a ray that hit nothing within range
+
+
+@dataclass
+class MeshLayer:
+    """Triangles in the world frame, each tagged with the index of the object it belongs to.
+
+    The embree structure is built on first use and kept: a layer that does not change (the
+    static world) is built once and cast against many times.
+    """
+
+    vertices: np.ndarray  # (V, 3) float64
+    faces: np.ndarray  # (F, 3) int64
+    face_object: np.ndarray  # (F,) int64
+    # optional (K, 3) circles (x, y, radius) covering the layer in the xy plane: when given,
+    # only rays whose azimuth can reach a circle are cast against this layer
+    spans: np.ndarray | None = None
+
+    @cached_property
+    def normals(self) -> np.ndarray:
+        """(F, 3) unit face normals."""
+        c = self.vertices[self.faces]
+        nrm = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+        return nrm / (np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12)
+
+    @cached_property
+    def offsets(self) -> np.ndarray:
+        """(F,) plane offsets: a point p on face f has normals[f] . p == offsets[f]."""
+        return np.einsum("ij,ij->i", self.normals, self.vertices[self.faces[:, 0]])
+
+    @cached_property
+    def intersector(self) -> RayMeshIntersector:
+        mesh = trimesh.Trimesh(self.vertices, self.faces, process=False, validate=False)
+        return RayMeshIntersector(mesh)
+
+
+@dataclass
+class CastScene:
+    """Everything a sweep can hit, in the world frame: mesh layers and the ground plane.
+
+    Layers let a caller keep a static layer across sweeps and rebuild only what moves (the
+    embree build costs about as much per triangle as casting a sweep); the first hit over all
+    layers wins.
+    """
+
+    layers: list[MeshLayer]
+    object_reflectivity: np.ndarray  # (O,) float, 0..1, indexed like face_object
+    ground_reflectivity: Callable[[np.ndarray], np.ndarray]  # (N, 2) world xy -> (N,)
+    ground_z: float = 0.0
+
+
+@dataclass
+class Scan:
+    """One revolution: the points, and what every ray hit (before noise and dropout)."""
+
+    points: np.ndarray  # (N, 5) float32, ego frame: x, y, z, intensity, ring
+    point_object: np.ndarray  # (N,) int64: object index, or GROUND
+    ray_range: np.ndarray  # (R,) float64, true range of the first hit; inf if none
+    ray_object: np.ndarray  # (R,) int64: object index, GROUND or NOTHING
+
+
+class Lidar:
+    """Ray directions are fixed in the sensor frame; :meth:`cast` places them with a pose."""
+
+    def __init__(self, sensor: SensorConfig) -> None:
+        self.sensor = sensor
+        el = np.deg2rad(np.linspace(sensor.elevation_min_deg, sensor.elevation_max_deg,
+                                    sensor.beams))  # fmt: skip
+        az = 2 * np.pi * np.arange(sensor.azimuth_steps) / sensor.azimuth_steps
+        # azimuth-major order, as a spinning sensor fires: all beams at one azimuth, then the next
+        el_g, az_g = np.meshgrid(el, az)
+        self.elevation = el_g.ravel()
+        self.azimuth = az_g.ravel()
+        self.ring = np.tile(np.arange(sensor.beams), sensor.azimuth_steps)
+        ce = np.cos(self.elevation)
+        self.directions = np.stack(
+            [ce * np.cos(self.azimuth), ce * np.sin(self.azimuth), np.sin(self.elevation)], axis=1
+        )
+
+    @property
+    def num_rays(self) -> int:
+        return len(self.directions)
+
+    def _layer_hits(self, layer: MeshLayer, origin: np.ndarray, dirs: np.ndarray,
+                    yaw: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Per ray: range to the first triangle of the layer (inf if none) and its index (-1)."""
+        n = len(dirs)
+        dist_all, first = np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+        if len(layer.faces) == 0:
+            return dist_all, first
+        rays = self._rays_toward(layer.spans, origin, yaw)
+        if rays is None:
+            first = layer.intersector.intersects_first(np.broadcast_to(origin, dirs.shape), dirs)
+        elif len(rays):
+            first[rays] = layer.intersector.intersects_first(
+                np.broadcast_to(origin, (len(rays), 3)), dirs[rays]
+            )
+        hit = np.nonzero(first >= 0)[0]
+        tri = first[hit]
+        nrm = layer.normals[tri]
+        denom = np.einsum("ij,ij->i", dirs[hit], nrm)
+        ok = np.abs(denom) > 1e-9
+        dist_all[hit[ok]] = (layer.offsets[tri[ok]] - nrm[ok] @ origin) / denom[ok]
+        first[hit[~ok]] = -1
+        return dist_all, first
+
+    def _rays_toward(self, spans: np.ndarray | None, origin: np.ndarray,
+                     yaw: float) -> np.ndarray | None:  # fmt: skip
+        """Indices of rays whose azimuth passes within a span circle (None: all rays).
+
+        Rays are azimuth-major and the sensor spins about its z axis, which stays vertical
+        here (flat road), so each circle maps to a block of azimuth steps.
+        """
+        if spans is None:
+            return None
+        n_az, beams = self.sensor.azimuth_steps, self.sensor.beams
+        step = 2 * np.pi / n_az
+        rel = spans[:, :2] - origin[:2]
+        dist = np.hypot(rel[:, 0], rel[:, 1])
+        if len(spans) == 0:
+            return np.zeros(0, dtype=np.int64)
+        if np.any(dist <= spans[:, 2]):
+            return None
+        # azimuth steps count from the sensor's x axis, which points along ``yaw``
+        centre = np.round((np.arctan2(rel[:, 1], rel[:, 0]) - yaw) / step).astype(np.int64)
+        half = np.ceil(np.arcsin(np.minimum(spans[:, 2] / dist, 1.0)) / step).astype(np.int64) + 1
+        take = np.zeros(n_az, dtype=bool)
+        for c, h in zip(centre, half, strict=True):
+            take[np.arange(c - h, c + h + 1) % n_az] = True
+        ks = np.nonzero(take)[0]
+        return (ks[:, None] * beams + np.arange(beams)).ravel()
+
+    def _mesh_hits(self, scene: CastScene, origin: np.ndarray, dirs: np.ndarray,
+                   yaw: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """Per ray over all layers: range (inf if none), object index (NOTHING), unit normal."""
+        n = len(dirs)
+        best = np.full(n, np.inf)
+        layer_of = np.full(n, -1, dtype=np.int64)
+        tri_of = np.full(n, -1, dtype=np.int64)
+        for k, layer in enumerate(scene.layers):
+            dist, tri = self._layer_hits(layer, origin, dirs, yaw)
+            closer = dist < best
+            best[closer], layer_of[closer], tri_of[closer] = dist[closer], k, tri[closer]
+        obj = np.full(n, NOTHING, dtype=np.int64)
+        normal = np.zeros((n, 3))
+        for k, layer in enumerate(scene.layers):
+            won = np.nonzero(layer_of == k)[0]
+            obj[won] = layer.face_object[tri_of[won]]
+            normal[won] = layer.normals[tri_of[won]]
+        return best, obj, normal
+
+    def cast(self, scene: CastScene, pose: np.ndarray, rng: np.random.Generator) -> Scan:
+        """Cast one revolution from the sensor at ``pose`` (4x4 world-from-sensor)."""
+        s = self.sensor
+        rot, origin = pose[:3, :3], pose[:3, 3]
+        dirs = self.directions @ rot.T
+        yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
+        mesh_r, obj, normal = self._mesh_hits(scene, origin, dirs, yaw)
+        # the ground plane: rays pointing down meet it at (ground_z - z0) / dz
+        down = dirs[:, 2] < -1e-9
+        ground_r = np.full(len(dirs), np.inf)
+        ground_r[down] = (scene.ground_z - origin[2]) / dirs[down, 2]
+        on_ground = ground_r < mesh_r
+        rng_true = np.where(on_ground, ground_r, mesh_r)
+        obj = np.where(on_ground, GROUND, obj)
+        lost = ~(rng_true <= s.max_range) | (rng_true < s.min_range)
+        obj[lost] = NOTHING
+        rng_true[lost] = np.inf
+
+        keep = np.nonzero(~lost & (rng.random(len(dirs)) >= s.dropout))[0]
+        r = rng_true[keep] + rng.normal(0.0, s.range_noise_sigma, len(keep))
+        dk, g = dirs[keep], on_ground[keep]
+        cos_i = np.abs(np.einsum("ij,ij->i", dk, normal[keep]))
+        cos_i[g] = np.abs(dk[g, 2])  # the ground's normal is +z
+        refl = scene.object_reflectivity[np.maximum(obj[keep], 0)]
+        hit_xy = origin[:2] + dk[g, :2] * rng_true[keep][g, None]
+        refl[g] = scene.ground_reflectivity(hit_xy)
+        inten = 255.0 * refl * (0.2 + 0.8 * cos_i) * (1.0 + 0.05 * rng.standard_normal(len(keep)))
+        points = np.empty((len(keep), 5), dtype=np.float32)
+        points[:, :3] = self.directions[keep] * r[:, None]
+        points[:, 3] = np.clip(inten, 0.0, 255.0)
+        points[:, 4] = self.ring[keep]
+        return Scan(points, obj[keep], rng_true, obj)
