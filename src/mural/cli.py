@@ -89,6 +89,51 @@ def cmd_data_info(args: argparse.Namespace) -> None:
     print(summarize(source).format_table())
 
 
+def _eval_frames(args: argparse.Namespace) -> list:
+    """Frames to evaluate on: a data folder/file, or freshly simulated scenes of a recipe."""
+    if args.data:
+        from mural.data.sources import open_source
+
+        return list(open_source(args.data, split=args.split, sweeps=args.sweeps))
+    from mural.data.sim import iter_frames, load_recipe, recipe_seeds
+
+    recipe = load_recipe(args.recipe)
+    return list(iter_frames(recipe, recipe_seeds(recipe, args.scenes), args.frames))
+
+
+# ---------------------------------------------------------------- train / eval
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from mural.train.trainer import run_training
+
+    result = run_training(
+        args.config, args.out, resume=args.resume, resolutions_override=args.resolutions,
+        shared_bn=args.shared_bn, progress=not args.no_progress,
+    )
+    print(f"trained {result.steps} steps in {result.seconds / 60:.1f} min; model: {result.checkpoint}")
+
+
+def cmd_eval(args: argparse.Namespace) -> None:
+    from mural.atomic import atomic_write_json
+    from mural.eval.evaluate import evaluate_model
+    from mural.models.checkpoint import build_from_checkpoint
+
+    model = build_from_checkpoint(args.checkpoint)
+    sizes = args.pillar_sizes or list(model.config.pillar_sizes)
+    frames = _eval_frames(args)
+    results = {}
+    for size in sizes:
+        run = evaluate_model(model, frames, size, progress=not args.no_progress)
+        print(f"\n== pillar size {size:.3f} m ({run.seconds_per_frame * 1e3:.0f} ms/frame) ==")
+        print(run.metrics.format_table())
+        results[f"{size:.3f}"] = run.metrics.to_dict() | {"ms_per_frame": 1e3 * run.seconds_per_frame}
+    if args.out:
+        atomic_write_json(args.out, {"checkpoint": str(args.checkpoint), "frames": len(frames),
+                                     "resolutions": results})
+        print(f"wrote {args.out}")
+
+
 # ---------------------------------------------------------------- viz
 
 
@@ -170,6 +215,46 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("--version", default=None, help="nuScenes version folder when there are several")
     info.set_defaults(func=cmd_data_info)
 
+    train = sub.add_parser(
+        "train",
+        help="train a detector (one or several resolutions)",
+        description="Train from a run config (configs/*.yaml). With several pillar sizes, each "
+        "batch runs one forward per size and one optimizer step on the summed loss (MURAL's "
+        "multi-resolution training). Multi-process: torchrun --nproc_per_node N -m "
+        "mural.train.trainer CONFIG OUT.",
+    )
+    train.add_argument("config", help="run config YAML (model, train, data)")
+    train.add_argument("--out", required=True, help="run folder (checkpoints, log.jsonl, model)")
+    train.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+    train.add_argument(
+        "--resolutions", type=_floats, default=None,
+        help="comma-separated pillar sizes to train together (default: the config's)",
+    )
+    train.add_argument("--shared-bn", action="store_true",
+                       help="ablation: one BatchNorm shared by all resolutions")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(func=cmd_train)
+
+    ev = sub.add_parser(
+        "eval",
+        help="mAP / NDS of a checkpoint through the nuScenes devkit",
+        description="Evaluate a checkpoint at each of its pillar sizes (or --pillar-sizes) with "
+        "the devkit's detection metrics (mAP, TP errors, NDS). Without --data, simulated scenes "
+        "of --recipe (default val) are generated.",
+    )
+    ev.add_argument("checkpoint", help="model .safetensors (its .json beside it)")
+    ev.add_argument("--data", default=None, help="data folder or file (default: simulate)")
+    ev.add_argument("--split", default=None, help="nuScenes split (e.g. val)")
+    ev.add_argument("--sweeps", type=int, default=10, help="sweeps merged per keyframe")
+    ev.add_argument("--recipe", default="val", help="recipe when simulating (default val)")
+    ev.add_argument("--scenes", type=int, default=4, help="scenes when simulating (default 4)")
+    ev.add_argument("--frames", type=int, default=10, help="keyframes per simulated scene")
+    ev.add_argument("--pillar-sizes", type=_floats, default=None,
+                    help="comma-separated pillar sizes (default: all the checkpoint holds)")
+    ev.add_argument("--out", default=None, help="write the metrics JSON here")
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ev.set_defaults(func=cmd_eval)
+
     viz = sub.add_parser("viz", help="pictures").add_subparsers(
         dest="viz_command", required=True, metavar="SUBCOMMAND"
     )
@@ -207,11 +292,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from mural.train.trainer import TrainingDiverged
+
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], None] = args.func
     try:
         func(args)
-    except USER_ERRORS as err:
+    except (*USER_ERRORS, TrainingDiverged) as err:
         if args.traceback:
             raise
         print(f"mural: error: {err}", file=sys.stderr)

@@ -96,6 +96,13 @@ class Detector(nn.Module):
     def run_sparse(self, pfe: PFEOutput) -> torch.Tensor:
         if self.sparse_backbone is None:
             return scatter_to_bev(pfe.vox, pfe.features)
+        if pfe.vox.num_cells == 0:
+            # An empty cloud (or all points out of range): spconv refuses zero sites, and the
+            # answer is known anyway, an all-zero BEV map.
+            nx, ny, _ = self.grid.shape
+            s = self.sparse_stride
+            shape = (pfe.vox.batch_size, self.sparse_backbone.out_channels, ny // s, nx // s)
+            return pfe.features.new_zeros(shape)
         return self.sparse_backbone(pfe.vox, pfe.features)
 
     def run_dense(self, bev: torch.Tensor) -> HeadOutput:
