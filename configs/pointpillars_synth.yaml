@@ -22,12 +22,12 @@ model:
     max_detections: 500
     nms: circle
 train:
-  epochs: 20
-  batch_size: 4
+  epochs: 8
+  batch_size: 2
   lr: 0.003
   weight_decay: 0.01
   grad_clip: 10.0
-  checkpoint_every: 200
+  checkpoint_every: 100
   keep_checkpoints: 2
   seed: 0
   num_workers: 0
@@ -41,5 +41,5 @@ train:
 data:
   recipe: train
   seeds: [0, 40]            # half-open: scenes 0..39
-  keyframes_per_scene: 20
+  keyframes_per_scene: 10
   cache_dir: cache/sim_train

@@ -2,7 +2,8 @@
 
 ``NAME.safetensors`` holds the state dict; ``NAME.json`` holds the schema version, the full
 model config, the architecture, class names, resolutions (pillar size, grid, trained or
-synthesized), the training step, versions, the creation time and the sha256 of the weights
+synthesized, in BatchNorm slot order), whether BatchNorm is resolution-aware (one slot per
+resolution; see :mod:`mural.models.norm`), the training step, versions, the creation time and the sha256 of the weights
 file. Nothing is ever unpickled: weights load with ``safetensors.torch.load_file`` and any
 other state (optimizer, RNG) is stored as a *tree* (:func:`save_tree`): its tensors in a
 safetensors file and everything else in JSON.
@@ -29,6 +30,9 @@ import mural
 from mural.atomic import atomic_write, atomic_write_json
 from mural.config import ConfigError, parse_config
 from mural.models.config import ModelConfig
+from mural.models.multires import ResolutionError, make_multires, resolutions_of
+from mural.models.norm import is_resolution_aware, num_slots
+from mural.types import GridError, Resolution
 
 SCHEMA_VERSION = 1
 WEIGHTS_SUFFIX = ".safetensors"
@@ -58,6 +62,8 @@ class CheckpointMeta:
     torch_version: str
     created: str
     weights_sha256: str
+    # absent in files written before resolution-aware BN existed: those are plain BN
+    resolution_aware_bn: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -142,6 +148,42 @@ def default_resolutions(config: ModelConfig) -> list[ResolutionMeta]:
     ]
 
 
+def resolution_meta(res: Resolution) -> ResolutionMeta:
+    return ResolutionMeta(res.pillar_size, list(res.grid.shape), res.synthesized)
+
+
+def resolutions_from_meta(
+    config: ModelConfig, metas: Sequence[ResolutionMeta], source: str
+) -> list[Resolution]:
+    """The slot table recorded in a checkpoint, each grid checked against the config."""
+    table = []
+    for r in metas:
+        try:
+            grid = config.grid_for(r.pillar_size)
+        except GridError as err:
+            raise CheckpointError(f"{source}: resolution {r.pillar_size:g} m: {err}") from None
+        if list(grid.shape) != list(r.grid):
+            raise CheckpointError(
+                f"{source}: resolution {r.pillar_size:g} m records grid {r.grid}, but the "
+                f"model's range gives {list(grid.shape)}"
+            )
+        table.append(Resolution(grid, bool(r.synthesized)))
+    return table
+
+
+def _slot_metas(model: nn.Module, given: Sequence[ResolutionMeta] | None) -> list[ResolutionMeta]:
+    """The resolutions to record: ``given``, or the model's slot table, checked against its
+    BatchNorm slots."""
+    metas = list(given) if given is not None else [resolution_meta(r) for r in resolutions_of(model)]
+    slots = num_slots(model)
+    if slots and slots != len(metas):
+        raise CheckpointError(
+            f"save_checkpoint: the model's BatchNorms hold {slots} resolution slots, but "
+            f"{len(metas)} resolutions are recorded ({[r.pillar_size for r in metas]})"
+        )
+    return metas
+
+
 def save_checkpoint(
     path: str | Path,
     model: nn.Module,
@@ -152,9 +194,11 @@ def save_checkpoint(
 ) -> CheckpointMeta:
     """Write ``model``'s weights and metadata; ``path`` is ``NAME`` or ``NAME.safetensors``.
 
-    ``resolutions`` default to the model config's pillar sizes, all trained.
+    ``resolutions`` default to the model's slot table (``model.resolutions``, see
+    :mod:`mural.models.multires`), else the config's pillar sizes, all trained.
     """
     config = _model_config(model)
+    metas = _slot_metas(model, resolutions)
     weights, meta_path = checkpoint_paths(path)
     digest = _save_tensors(weights, model.state_dict())
     meta = CheckpointMeta(
@@ -162,12 +206,13 @@ def save_checkpoint(
         arch=config.arch,
         class_names=list(config.class_names),
         model_config=config.model_dump(mode="json"),
-        resolutions=list(resolutions) if resolutions is not None else default_resolutions(config),
+        resolutions=metas,
         step=int(step),
         mural_version=mural.__version__,
         torch_version=torch.__version__,
         created=time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         weights_sha256=digest,
+        resolution_aware_bn=is_resolution_aware(model),
         extra=dict(extra_meta or {}),
     )
     atomic_write_json(meta_path, meta.to_json())
@@ -181,13 +226,17 @@ def _parse_meta(data: dict[str, Any], source: Path) -> CheckpointMeta:
             f"{source}: checkpoint schema version {version!r}; this mural reads {SCHEMA_VERSION}"
         )
     try:
-        fields = {k: data[k] for k in CheckpointMeta.__dataclass_fields__ if k != "extra"}
+        optional = ("extra", "resolution_aware_bn")
+        fields = {k: data[k] for k in CheckpointMeta.__dataclass_fields__ if k not in optional}
         fields["resolutions"] = [ResolutionMeta(**r) for r in data["resolutions"]]
     except KeyError as err:
         raise CheckpointError(f"{source}: checkpoint metadata lacks the field {err}") from None
     except TypeError as err:
         raise CheckpointError(f"{source}: bad resolutions entry ({err})") from None
-    return CheckpointMeta(**fields, extra=dict(data.get("extra", {})))
+    aware = data.get("resolution_aware_bn", False)
+    if not isinstance(aware, bool):
+        raise CheckpointError(f"{source}: resolution_aware_bn must be true or false, got {aware!r}")
+    return CheckpointMeta(**fields, resolution_aware_bn=aware, extra=dict(data.get("extra", {})))
 
 
 def load_meta(path: str | Path) -> CheckpointMeta:
@@ -233,13 +282,45 @@ def load_state_strict(model: nn.Module, state: Mapping[str, torch.Tensor], sourc
 
 
 def build_from_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> nn.Module:
-    """A Detector with the checkpoint's config and weights, in eval mode on ``device``."""
+    """A Detector with the checkpoint's config, resolution slots and weights, in eval mode on
+    ``device``, set to its first (finest trained) resolution.
+
+    A checkpoint with resolution-aware BatchNorm gets its norms converted before loading (the
+    state dict keys hold the slot index) and ``model.resolutions`` lists its slots, trained and
+    synthesized.
+    """
     from mural.models.detector import Detector  # the detector imports the heavy model code
 
-    config, state, _ = load_checkpoint(path)
+    config, state, meta = load_checkpoint(path)
+    source = str(checkpoint_paths(path)[1])
     model = Detector(config)
+    table = resolutions_from_meta(config, meta.resolutions, source)
+    try:
+        make_multires(model, table, resolution_aware_bn=meta.resolution_aware_bn)
+    except (ResolutionError, GridError) as err:
+        raise CheckpointError(f"{source}: {err}") from None
     load_state_strict(model, state, str(checkpoint_paths(path)[0]))
     return model.to(device).eval()
+
+
+def check_slots(meta: CheckpointMeta, model: nn.Module, source: str = "checkpoint") -> None:
+    """Refuse a checkpoint whose resolution slots (pillar size, trained or synthesized, order)
+    or BatchNorm kind differ from ``model``'s."""
+    def names(rs: Sequence[ResolutionMeta]) -> list[str]:
+        return [f"{r.pillar_size:.6g}" + ("*" if r.synthesized else "") for r in rs]
+
+    own = [resolution_meta(r) for r in resolutions_of(model)]
+    if names(own) != names(meta.resolutions):
+        raise CheckpointError(
+            f"{source} holds resolution slots {names(meta.resolutions)}, the model "
+            f"{names(own)} (* = synthesized)"
+        )
+    aware = is_resolution_aware(model)
+    if aware != meta.resolution_aware_bn:
+        kind = {True: "resolution-aware", False: "shared (plain)"}
+        raise CheckpointError(
+            f"{source} has {kind[meta.resolution_aware_bn]} BatchNorm, the model {kind[aware]}"
+        )
 
 
 def check_compatible(meta: CheckpointMeta, model_config: ModelConfig, source: str = "checkpoint") -> None:

@@ -7,6 +7,11 @@ A single-resolution run is the same loop with one size. ``on_resolution(model, i
 is called before each resolution's forward: the seam where resolution-aware batch norm
 switches its slot.
 
+With several resolutions and no ``shared_bn``, every BatchNorm is made resolution-aware
+(:func:`mural.models.multires.make_multires`, before the optimizer is built) and slot
+``index`` is switched on before resolution ``index``'s forward, so each slot sees only its
+own resolution. ``shared_bn=True`` keeps plain BatchNorm (the paper's ablation).
+
 Output folder::
 
     OUT/run_config.json                 the effective run config
@@ -52,6 +57,7 @@ from mural.data.dataset import Batch, FrameDataset, cache_frames, cache_key, col
 from mural.models.checkpoint import (
     CheckpointError,
     check_compatible,
+    check_slots,
     load_checkpoint,
     load_state_strict,
     load_tree,
@@ -59,6 +65,9 @@ from mural.models.checkpoint import (
     save_tree,
 )
 from mural.models.detector import Detector
+from mural.models.multires import make_multires
+from mural.models.norm import is_resolution_aware
+from mural.models.norm import set_resolution as set_norm_slot
 from mural.train.config import RunConfig, load_run_config
 from mural.train.schedule import OneCycle
 from mural.types import Frame, GridSpec
@@ -323,7 +332,7 @@ class _Setup:
 
 
 def _build(run: RunConfig, frames: Sequence[Frame], out_dir: Path, resume: bool,
-           info: DistInfo) -> _Setup:  # fmt: skip
+           info: DistInfo, shared_bn: bool = False) -> _Setup:  # fmt: skip
     t = run.train
     folder = RunFolder(out_dir)
     latest = folder.latest()
@@ -338,6 +347,9 @@ def _build(run: RunConfig, frames: Sequence[Frame], out_dir: Path, resume: bool,
     np.random.seed(t.seed)
     random.seed(t.seed)
     detector = Detector(run.model).to(info.device)
+    if len(run.resolutions) > 1 and not shared_bn:
+        # before the optimizer is built: it must hold the per-slot BatchNorm parameters
+        make_multires(detector)
     optimizer = torch.optim.AdamW(
         detector.parameters(), lr=t.lr / t.div_factor, betas=(t.moms[0], t.beta2),
         weight_decay=t.weight_decay,
@@ -355,6 +367,7 @@ def _restore(folder: Path, run: RunConfig, detector: Detector, optimizer: torch.
              total_steps: int) -> int:  # fmt: skip
     config, weights, meta = load_checkpoint(folder / "model")
     check_compatible(meta, run.model, f"checkpoint {folder}")
+    check_slots(meta, detector, f"checkpoint {folder}")
     load_state_strict(detector, weights, str(folder / "model.safetensors"))
     state = load_tree(folder / "state")
     if state["total_steps"] != total_steps:
@@ -388,6 +401,8 @@ class _Trainer:
         self.s = s
         self.shared_bn = shared_bn
         self.sizes = s.run.resolutions
+        if is_resolution_aware(s.detector):
+            on_resolution = _switching_slots(on_resolution)
         self.loss_module: nn.Module = MultiResolutionLoss(s.detector, self.sizes, on_resolution)
         if s.info.distributed:
             self.loss_module = DistributedDataParallel(
@@ -467,6 +482,17 @@ class _Trainer:
         }
 
 
+def _switching_slots(hook: OnResolution | None) -> OnResolution:
+    """``hook`` preceded by switching every resolution-aware norm to slot ``index``."""
+
+    def switch(model: nn.Module, index: int, size: float) -> None:
+        set_norm_slot(model, index)
+        if hook is not None:
+            hook(model, index, size)
+
+    return switch
+
+
 def _loader(s: _Setup, epoch: int, skip: int) -> DataLoader:
     s.dataset.set_epoch(epoch)
     t = s.run.train
@@ -505,7 +531,7 @@ def train(
     run = run_config.effective()
     try:
         frames = frames_train if frames_train is not None else frames_from_config(run, out, info)
-        s = _build(run, frames, out, resume, info)
+        s = _build(run, frames, out, resume, info, shared_bn)
         if info.is_main:
             atomic_write_json(s.folder.config, run.model_dump(mode="json"))
         trainer = _Trainer(s, on_resolution, shared_bn)
@@ -592,7 +618,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
     p.add_argument("--resolutions", type=_floats, default=None,
                    help="pillar sizes to train, e.g. 0.25,0.5 (default: the config's)")  # fmt: skip
-    p.add_argument("--shared-bn", action="store_true", help="record shared batch norm in metadata")
+    p.add_argument("--shared-bn", action="store_true",
+                   help="one BatchNorm shared by all resolutions (the ablation)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
     result = run_training(

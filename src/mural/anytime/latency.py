@@ -1,0 +1,450 @@
+"""The latency model of one detector on one device: what calibration measured and fitted.
+
+Per resolution (MURAL, "Dynamic Resolution Scheduling"): the PFE time as a quadratic in the
+number of input points; each sparse conv's time as a quadratic in its input active count;
+dense and post-processing as their 99th percentiles (the dense one also per cropped BEV width);
+the end-to-end p99 (the static scheduler's WCET) and minimum. Voxel models add a lookup table
+of measured stage times, rows = calibration samples, columns = resolutions (the same samples
+at every resolution).
+
+On disk: JSON with a schema version, times in milliseconds (keys end in ``_ms``). In the
+library: seconds. :func:`load_latency` refuses a file for another model, another resolution
+list or another schema, and a stale one (weights changed since calibration) unless forced.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import platform
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from mural.anytime.emulate import LayerCounts
+from mural.atomic import atomic_write_json
+from mural.types import STAGES, GridSpec, Resolution, StageTimes
+
+SCHEMA_VERSION = 1
+#: A quadratic has three coefficients: fewer samples cannot fit one.
+MIN_FIT_SAMPLES = 3
+
+
+class LatencyFileError(ValueError):
+    """A latency file that cannot be used for the model or resolutions asked for."""
+
+
+class StaleLatencyError(LatencyFileError):
+    """A latency file measured on other weights of the same model (pass force=True to use)."""
+
+
+class FitError(ValueError):
+    """Too few or unusable samples for a fit."""
+
+
+# --------------------------------------------------------------------------- fits
+
+
+@dataclass(frozen=True)
+class Quadratic:
+    """``seconds = c2 x^2 + c1 x + c0`` fitted on ``num_samples`` points with x in [x_min, x_max]."""
+
+    coeffs: tuple[float, float, float]
+    residual_rms: float
+    residual_max: float  # largest |measured - fitted|
+    num_samples: int
+    x_min: float
+    x_max: float
+
+    def __call__(self, x: float) -> float:
+        c2, c1, c0 = self.coeffs
+        return max(0.0, (c2 * x + c1) * x + c0)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "coeffs_ms": [1e3 * c for c in self.coeffs],
+            "residual_rms_ms": 1e3 * self.residual_rms,
+            "residual_max_ms": 1e3 * self.residual_max,
+            "num_samples": self.num_samples,
+            "x_min": self.x_min,
+            "x_max": self.x_max,
+        }
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> Quadratic:
+        c = [float(v) * 1e-3 for v in d["coeffs_ms"]]
+        if len(c) != 3:
+            raise ValueError(f"coeffs_ms needs 3 numbers, got {len(c)}")
+        return Quadratic(
+            (c[0], c[1], c[2]),
+            float(d["residual_rms_ms"]) * 1e-3,
+            float(d["residual_max_ms"]) * 1e-3,
+            int(d["num_samples"]),
+            float(d["x_min"]),
+            float(d["x_max"]),
+        )
+
+
+def fit_quadratic(x: Sequence[float], seconds: Sequence[float], what: str) -> Quadratic:
+    """Least-squares quadratic (``np.polyfit`` degree 2) of ``seconds`` against ``x``.
+
+    With fewer than three distinct x values (a layer whose count never varied) the degree drops
+    to what the data can determine, so the fit is a constant or a line rather than singular.
+    """
+    xa = np.asarray(x, dtype=np.float64)
+    ya = np.asarray(seconds, dtype=np.float64)
+    if xa.shape != ya.shape or xa.ndim != 1:
+        raise FitError(f"{what}: x and times differ in shape: {xa.shape} vs {ya.shape}")
+    if len(xa) < MIN_FIT_SAMPLES:
+        raise FitError(
+            f"{what}: a quadratic fit needs at least {MIN_FIT_SAMPLES} samples, got {len(xa)}; "
+            f"calibrate with num_samples >= {MIN_FIT_SAMPLES}"
+        )
+    if not (np.isfinite(xa).all() and np.isfinite(ya).all()):
+        raise FitError(f"{what}: samples contain NaN or inf")
+    deg = min(2, len(np.unique(xa)) - 1)
+    c = np.polyfit(xa, ya, deg) if deg > 0 else np.array([ya.mean()])
+    coeffs = np.concatenate([np.zeros(2 - deg), c])
+    res = ya - np.polyval(coeffs, xa)
+    return Quadratic(
+        (float(coeffs[0]), float(coeffs[1]), float(coeffs[2])),
+        float(np.sqrt(np.mean(res**2))),
+        float(np.abs(res).max()),
+        int(len(xa)),
+        float(xa.min()),
+        float(xa.max()),
+    )
+
+
+# --------------------------------------------------------------------------- per resolution
+
+
+@dataclass(frozen=True)
+class LayerFit:
+    name: str
+    fit: Quadratic
+
+
+@dataclass
+class ResolutionLatency:
+    """Everything measured and fitted at one resolution."""
+
+    resolution: Resolution
+    pfe: Quadratic  # x = input points
+    layers: tuple[LayerFit, ...]  # x = the layer's input active count; in execution order
+    stage_p99: StageTimes
+    e2e_p99: float  # the WCET the static scheduler uses
+    e2e_min: float
+    num_samples: int
+    dense_p99_by_width: dict[int, float] = field(default_factory=dict)  # BEV columns -> s
+
+    @property
+    def dense_p99(self) -> float:
+        return self.stage_p99.dense
+
+    @property
+    def post_p99(self) -> float:
+        return self.stage_p99.post
+
+    def sparse_time(self, counts: Sequence[LayerCounts]) -> float:
+        """Sum of the per-layer quadratics at ``counts`` (one per layer, matched by name)."""
+        by_name = {c.name: c for c in counts}
+        missing = [lf.name for lf in self.layers if lf.name not in by_name]
+        if missing:
+            raise ValueError(
+                f"resolution {self.resolution.name}: no counts for sparse layers {missing}"
+            )
+        return sum(lf.fit(by_name[lf.name].num_in) for lf in self.layers)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "resolution": resolution_to_json(self.resolution),
+            "num_samples": self.num_samples,
+            "pfe": self.pfe.to_json(),
+            "sparse_layers": [{"name": lf.name, **lf.fit.to_json()} for lf in self.layers],
+            **{f"{s}_p99_ms": 1e3 * getattr(self.stage_p99, s) for s in STAGES},
+            "dense_p99_by_width_ms": {str(w): 1e3 * t for w, t in self.dense_p99_by_width.items()},
+            "e2e_p99_ms": 1e3 * self.e2e_p99,
+            "e2e_min_ms": 1e3 * self.e2e_min,
+        }
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> ResolutionLatency:
+        return ResolutionLatency(
+            resolution=resolution_from_json(d["resolution"]),
+            pfe=Quadratic.from_json(d["pfe"]),
+            layers=tuple(
+                LayerFit(str(x["name"]), Quadratic.from_json(x)) for x in d["sparse_layers"]
+            ),
+            stage_p99=StageTimes(**{s: float(d[f"{s}_p99_ms"]) * 1e-3 for s in STAGES}),
+            e2e_p99=float(d["e2e_p99_ms"]) * 1e-3,
+            e2e_min=float(d["e2e_min_ms"]) * 1e-3,
+            num_samples=int(d["num_samples"]),
+            dense_p99_by_width={
+                int(w): float(t) * 1e-3 for w, t in d.get("dense_p99_by_width_ms", {}).items()
+            },
+        )
+
+
+def resolution_to_json(r: Resolution) -> dict[str, Any]:
+    return {
+        "pillar_size": r.pillar_size,
+        "grid": {
+            "point_range": list(r.grid.point_range),
+            "cell_size": list(r.grid.cell_size),
+            "shape": list(r.grid.shape),
+        },
+        "synthesized": r.synthesized,
+    }
+
+
+def resolution_from_json(d: dict[str, Any]) -> Resolution:
+    g = d["grid"]
+    grid = GridSpec(tuple(g["point_range"]), tuple(g["cell_size"]))  # type: ignore[arg-type]
+    return Resolution(grid, bool(d["synthesized"]))
+
+
+def resolution_key(r: Resolution) -> tuple[Any, ...]:
+    """What identifies a resolution across files: its grid and its BN slot kind."""
+    g = r.grid
+    return (
+        g.shape,
+        tuple(round(v, 6) for v in g.point_range),
+        tuple(round(v, 9) for v in g.cell_size),
+        r.synthesized,
+    )
+
+
+def _describe(rs: Sequence[Resolution]) -> str:
+    return ", ".join(
+        f"{r.name} m ({r.grid.shape[0]}x{r.grid.shape[1]}{', synthesized' if r.synthesized else ''})"
+        for r in rs
+    )
+
+
+# --------------------------------------------------------------------------- lookup table
+
+
+@dataclass
+class LookupTable:
+    """Measured stage times: ``rows[i][j]`` is sample i at resolution ``columns[j]``."""
+
+    columns: tuple[str, ...]  # resolution names, in the latency model's order
+    rows: list[list[StageTimes]]
+
+    def __post_init__(self) -> None:
+        for i, row in enumerate(self.rows):
+            if len(row) != len(self.columns):
+                raise ValueError(
+                    f"lookup table row {i} has {len(row)} entries for {len(self.columns)} columns"
+                )
+
+    def column(self, name: str) -> int:
+        try:
+            return self.columns.index(name)
+        except ValueError:
+            raise KeyError(f"lookup table has no resolution {name}; it has {self.columns}") from None
+
+    def totals(self, col: int) -> np.ndarray:
+        return np.array([row[col].total for row in self.rows])
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "columns": list(self.columns),
+            **{
+                f"{s}_ms": [[1e3 * getattr(t, s) for t in row] for row in self.rows]
+                for s in STAGES
+            },
+        }
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> LookupTable:
+        cols = tuple(str(c) for c in d["columns"])
+        tables = [d[f"{s}_ms"] for s in STAGES]
+        rows = [
+            [
+                StageTimes(*(float(tables[k][i][j]) * 1e-3 for k in range(len(STAGES))))
+                for j in range(len(cols))
+            ]
+            for i in range(len(tables[0]))
+        ]
+        return LookupTable(cols, rows)
+
+
+# --------------------------------------------------------------------------- the model
+
+
+@dataclass
+class LatencyModel:
+    model_name: str
+    arch: str
+    model_hash: str
+    device: str
+    torch_threads: int
+    entries: list[ResolutionLatency]
+    lookup: LookupTable | None = None
+    created: str = ""
+    schema_version: int = SCHEMA_VERSION
+
+    @property
+    def resolutions(self) -> list[Resolution]:
+        return [e.resolution for e in self.entries]
+
+    def entry(self, resolution: Resolution) -> ResolutionLatency:
+        key = resolution_key(resolution)
+        for e in self.entries:
+            if resolution_key(e.resolution) == key:
+                return e
+        raise KeyError(
+            f"no latency entry for resolution {resolution.name} m; the file has "
+            f"{_describe(self.resolutions)}"
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "schema_version": self.schema_version,
+            "model": {"name": self.model_name, "arch": self.arch, "hash": self.model_hash},
+            "device": self.device,
+            "torch_threads": self.torch_threads,
+            "created": self.created,
+            "resolutions": [e.to_json() for e in self.entries],
+            "lookup_table": self.lookup.to_json() if self.lookup is not None else None,
+        }
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> LatencyModel:
+        lut = d.get("lookup_table")
+        return LatencyModel(
+            model_name=str(d["model"]["name"]),
+            arch=str(d["model"]["arch"]),
+            model_hash=str(d["model"]["hash"]),
+            device=str(d["device"]),
+            torch_threads=int(d["torch_threads"]),
+            entries=[ResolutionLatency.from_json(e) for e in d["resolutions"]],
+            lookup=LookupTable.from_json(lut) if lut is not None else None,
+            created=str(d.get("created", "")),
+            schema_version=int(d["schema_version"]),
+        )
+
+
+# --------------------------------------------------------------------------- identity
+
+
+def model_hash(model: nn.Module) -> str:
+    """sha256 over the state dict's tensors (key, dtype, shape, bytes), in key order."""
+    h = hashlib.sha256()
+    state = model.state_dict()
+    for key in sorted(state):
+        t = state[key].detach().cpu().contiguous()
+        h.update(f"{key}:{t.dtype}:{tuple(t.shape)};".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def device_description(device: torch.device) -> str:
+    if device.type == "cuda":
+        return f"cuda: {torch.cuda.get_device_name(device)}"
+    return f"cpu: {platform.processor() or platform.machine()} ({os.cpu_count()} cores)"
+
+
+def model_resolutions(model: nn.Module) -> list[Resolution]:
+    """The model's resolutions: its ``resolutions`` attribute where it has one (models with
+    synthesized BN slots), else the config's trained pillar sizes."""
+    listed = getattr(model, "resolutions", None)
+    if listed is not None and all(isinstance(r, Resolution) for r in listed):
+        return list(listed)
+    config = model.config  # type: ignore[attr-defined]
+    return [Resolution(config.grid_for(s)) for s in config.pillar_sizes]
+
+
+def now_iso() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+# --------------------------------------------------------------------------- files
+
+
+def save_latency(path: str | Path, latency: LatencyModel) -> Path:
+    return atomic_write_json(path, latency.to_json())
+
+
+def load_latency(
+    path: str | Path,
+    model: nn.Module | None = None,
+    resolutions: Sequence[Resolution] | None = None,
+    *,
+    force: bool = False,
+) -> LatencyModel:
+    """Read a latency file and check it fits ``model`` (name, arch, weights) and
+    ``resolutions`` (default: :func:`model_resolutions` of the model), in that order.
+
+    A file for another model or resolution list raises :class:`LatencyFileError`; one for the
+    same model with other weights raises :class:`StaleLatencyError` unless ``force``.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise LatencyFileError(f"{path}: no such latency file; run `mural calibrate`") from None
+    except (OSError, json.JSONDecodeError) as err:
+        raise LatencyFileError(f"{path}: not a readable JSON latency file ({err})") from err
+    version = data.get("schema_version") if isinstance(data, dict) else None
+    if version != SCHEMA_VERSION:
+        raise LatencyFileError(
+            f"{path}: schema_version {version!r}, this mural reads {SCHEMA_VERSION}; "
+            "recalibrate with `mural calibrate`"
+        )
+    try:
+        latency = LatencyModel.from_json(data)
+    except (KeyError, TypeError, ValueError) as err:
+        raise LatencyFileError(f"{path}: malformed latency file: {type(err).__name__}: {err}") from err
+    if model is not None:
+        _check_model(path, latency, model, force)
+        if resolutions is None:
+            resolutions = model_resolutions(model)
+    if resolutions is not None:
+        _check_resolutions(path, latency, resolutions)
+    return latency
+
+
+def _check_model(path: Path, latency: LatencyModel, model: nn.Module, force: bool) -> None:
+    config = model.config  # type: ignore[attr-defined]
+    if (latency.model_name, latency.arch) != (config.name, config.arch):
+        raise LatencyFileError(
+            f"{path}: measured for model {latency.model_name!r} ({latency.arch}), not for "
+            f"{config.name!r} ({config.arch})"
+        )
+    digest = model_hash(model)
+    if latency.model_hash != digest and not force:
+        raise StaleLatencyError(
+            f"{path}: stale: measured on other weights of {config.name!r} (hash "
+            f"{latency.model_hash[:12]}, model {digest[:12]}); recalibrate, or pass force=True "
+            "to use it anyway"
+        )
+
+
+def _check_resolutions(
+    path: Path, latency: LatencyModel, resolutions: Sequence[Resolution]
+) -> None:
+    have = [resolution_key(r) for r in latency.resolutions]
+    want = [resolution_key(r) for r in resolutions]
+    if sorted(have) != sorted(want):
+        raise LatencyFileError(
+            f"{path}: measured for resolutions [{_describe(latency.resolutions)}], the model "
+            f"runs [{_describe(resolutions)}]; recalibrate"
+        )
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    a = np.asarray(values, dtype=np.float64)
+    if not len(a):
+        return math.nan
+    return float(np.percentile(a, q))

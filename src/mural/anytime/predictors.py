@@ -1,0 +1,239 @@
+"""Latency predictors: ``predict(cloud, resolution) -> StageTimes`` before a frame runs, and
+``observe(measured, counts, resolution)`` after it (history-based predictors learn from it).
+
+- :class:`MuralPredictor` (MURAL's, pillar models): each sparse layer's input count from the
+  max-pool emulator on this very cloud, mapped through the per-layer quadratics; PFE from its
+  quadratic in the number of points; dense and post from their p99s.
+- :class:`HistoryPredictor` (VALO's): the same quadratics, fed with the counts the previous
+  frame produced at that resolution.
+- :class:`LookupTablePredictor` (MURAL's, voxel models): the calibration sample whose time at
+  the last-used resolution is nearest the last measured time stands in for this frame.
+- :class:`StaticWCETPredictor` (the SS baseline): the end-to-end p99 of each resolution.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from mural.anytime.emulate import LayerCounts, MaxPoolEmulator, occupancy_grids
+from mural.anytime.latency import LatencyModel, ResolutionLatency, resolution_key
+from mural.types import PointCloud, Resolution, StageTimes
+
+
+class Predictor(Protocol):
+    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes: ...
+
+    def observe(
+        self,
+        measured: StageTimes,
+        counts: Sequence[LayerCounts] | None,
+        resolution: Resolution,
+        cloud: PointCloud | None = None,
+    ) -> None: ...
+
+
+def _stages(entry: ResolutionLatency, cloud: PointCloud, sparse: float) -> StageTimes:
+    return StageTimes(
+        pfe=entry.pfe(cloud.num_points), sparse=sparse, dense=entry.dense_p99, post=entry.post_p99
+    )
+
+
+class MuralPredictor:
+    """Max-pool emulated counts + per-layer quadratics (+ PFE quadratic, dense/post p99).
+
+    The occupancy of every resolution in the latency model is binned in one pass the first
+    time a cloud is seen; the max-pools run only for the resolutions actually asked about, so
+    Algorithm 1 stopping at the first fit pays for the candidates it tried and no more.
+    Without an emulator (PointPillars: no sparse CNN) the sparse stage is its p99.
+    """
+
+    def __init__(
+        self,
+        latency: LatencyModel,
+        emulator: MaxPoolEmulator | None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        self.latency = latency
+        self.emulator = emulator
+        self.device = torch.device(device)
+        self._cloud: PointCloud | None = None
+        self._occupancy: dict[tuple[object, ...], torch.Tensor] = {}
+        self.last_counts: dict[str, list[LayerCounts]] = {}  # by resolution name, this cloud
+
+    def counts(self, cloud: PointCloud, resolution: Resolution) -> list[LayerCounts]:
+        """Emulated per-layer counts of ``cloud`` at ``resolution``."""
+        if self.emulator is None:
+            return []
+        if cloud is not self._cloud:
+            res = self.latency.resolutions
+            pts = torch.from_numpy(cloud.points).to(self.device)
+            grids = occupancy_grids(pts, [r.grid for r in res], self.emulator.ndim)
+            self._occupancy = {resolution_key(r): o for r, o in zip(res, grids, strict=True)}
+            self._cloud = cloud
+            self.last_counts = {}
+        occ = self._occupancy.get(resolution_key(resolution))
+        if occ is None:
+            raise KeyError(f"resolution {resolution.name} m is not in the latency model")
+        counts = self.emulator.counts(occ)
+        self.last_counts[resolution.name] = counts
+        return counts
+
+    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        entry = self.latency.entry(resolution)
+        if self.emulator is None:
+            return _stages(entry, cloud, entry.stage_p99.sparse)
+        return _stages(entry, cloud, entry.sparse_time(self.counts(cloud, resolution)))
+
+    def observe(
+        self,
+        measured: StageTimes,
+        counts: Sequence[LayerCounts] | None,
+        resolution: Resolution,
+        cloud: PointCloud | None = None,
+    ) -> None:
+        """Nothing to learn: every prediction comes from the frame in hand."""
+
+
+@dataclass
+class _Seen:
+    counts: list[LayerCounts]
+    num_points: int
+    frame: int
+
+
+class HistoryPredictor:
+    """VALO's history-based prediction: per-layer counts from the last frame at that resolution.
+
+    When the previous frame ran this resolution its counts are used as they are (VALO). When it
+    ran another one, the last counts seen at this resolution are scaled by the ratio of the
+    current cloud's points to that frame's points (where both are known), since active counts
+    grow with the points that fill the grid; a resolution never seen yet uses each layer's
+    largest calibration count, a conservative stand-in until it has history.
+    """
+
+    def __init__(self, latency: LatencyModel) -> None:
+        self.latency = latency
+        self._seen: dict[str, _Seen] = {}
+        self._frame = 0
+
+    def layer_inputs(self, cloud: PointCloud, resolution: Resolution) -> list[float]:
+        entry = self.latency.entry(resolution)
+        seen = self._seen.get(resolution.name)
+        if seen is None:
+            return [lf.fit.x_max for lf in entry.layers]
+        by_name = {c.name: c.num_in for c in seen.counts}
+        scale = 1.0
+        if seen.frame != self._frame and seen.num_points > 0 and cloud.num_points > 0:
+            scale = cloud.num_points / seen.num_points
+        return [scale * by_name.get(lf.name, lf.fit.x_max) for lf in entry.layers]
+
+    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        entry = self.latency.entry(resolution)
+        xs = self.layer_inputs(cloud, resolution)
+        sparse = sum(lf.fit(x) for lf, x in zip(entry.layers, xs, strict=True))
+        return _stages(entry, cloud, sparse)
+
+    def observe(
+        self,
+        measured: StageTimes,
+        counts: Sequence[LayerCounts] | None,
+        resolution: Resolution,
+        cloud: PointCloud | None = None,
+    ) -> None:
+        self._frame += 1
+        if counts:
+            n = cloud.num_points if cloud is not None else 0
+            self._seen[resolution.name] = _Seen(list(counts), n, self._frame)
+
+
+class LookupTablePredictor:
+    """MURAL's voxel-model predictor: the nearest calibration sample at the last resolution.
+
+    Finds the row whose total time in the column of the last-used resolution is nearest the
+    last measured total, and predicts that row's stage times at every resolution. Before any
+    observation it predicts each column's slowest sample (a conservative start).
+    """
+
+    def __init__(self, latency: LatencyModel) -> None:
+        if latency.lookup is None or not latency.lookup.rows:
+            raise ValueError(
+                f"latency model of {latency.model_name!r} has no lookup table; calibrate "
+                "a voxel model to get one"
+            )
+        self.table = latency.lookup
+        self._last: tuple[str, float] | None = None
+
+    def row(self) -> int | None:
+        """The row standing in for the next frame (None before any observation)."""
+        if self._last is None:
+            return None
+        name, total = self._last
+        totals = self.table.totals(self.table.column(name))
+        return int(np.argmin(np.abs(totals - total)))
+
+    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        col = self.table.column(resolution.name)
+        row = self.row()
+        if row is None:
+            row = int(np.argmax(self.table.totals(col)))
+        return self.table.rows[row][col]
+
+    def observe(
+        self,
+        measured: StageTimes,
+        counts: Sequence[LayerCounts] | None,
+        resolution: Resolution,
+        cloud: PointCloud | None = None,
+    ) -> None:
+        self.table.column(resolution.name)  # refuse a resolution the table lacks, now
+        self._last = (resolution.name, measured.total)
+
+
+class StaticWCETPredictor:
+    """The end-to-end p99 of each resolution, whatever the cloud.
+
+    Split across the stages in proportion to the per-stage p99s so ``total`` is the WCET.
+    """
+
+    def __init__(self, latency: LatencyModel) -> None:
+        self.latency = latency
+
+    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        entry = self.latency.entry(resolution)
+        p = entry.stage_p99
+        if p.total <= 0:
+            return StageTimes(pfe=entry.e2e_p99)
+        k = entry.e2e_p99 / p.total
+        return StageTimes(p.pfe * k, p.sparse * k, p.dense * k, p.post * k)
+
+    def observe(
+        self,
+        measured: StageTimes,
+        counts: Sequence[LayerCounts] | None,
+        resolution: Resolution,
+        cloud: PointCloud | None = None,
+    ) -> None:
+        """Static: nothing to learn."""
+
+
+PREDICTORS = ("mural", "history", "lookup", "wcet")
+
+
+def build_predictor(
+    kind: str, latency: LatencyModel, emulator: MaxPoolEmulator | None = None
+) -> Predictor:
+    """One of :data:`PREDICTORS` by name."""
+    if kind == "mural":
+        return MuralPredictor(latency, emulator)
+    if kind == "history":
+        return HistoryPredictor(latency)
+    if kind == "lookup":
+        return LookupTablePredictor(latency)
+    if kind == "wcet":
+        return StaticWCETPredictor(latency)
+    raise ValueError(f"unknown predictor {kind!r}; choose one of {PREDICTORS}")

@@ -1,0 +1,144 @@
+"""Deadline-aware resolution scheduling: MURAL's Algorithm 1 and the static WCET baseline.
+
+:class:`DynamicScheduler` (DS): resolutions finest first; for each, predict the frame's time
+and re-read the clock; the first whose predicted total fits the time *remaining*
+(``deadline - (now - frame_start)``, so the scheduler's own overhead counts against it) wins;
+when none fits, the coarsest. :class:`StaticScheduler` (SS): the finest resolution whose WCET
+(end-to-end p99) fits the remaining time, or the coarsest.
+
+Times in seconds. The clock is injectable (any callable returning seconds) for tests and
+simulated time; the default is ``time.perf_counter``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from mural.anytime.latency import LatencyModel
+from mural.anytime.predictors import Predictor, StaticWCETPredictor
+from mural.types import PointCloud, Resolution, StageTimes
+
+Clock = Callable[[], float]
+
+
+class DeadlineError(ValueError):
+    """A deadline that is not a positive finite number of seconds."""
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One resolution the scheduler tried."""
+
+    resolution: Resolution
+    predicted: StageTimes
+    remaining: float  # seconds left when its prediction was compared
+    fits: bool
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The chosen resolution and why."""
+
+    resolution: Resolution
+    predicted: StageTimes
+    remaining: float  # seconds left when it was chosen
+    candidates: tuple[Candidate, ...]  # every resolution tried, finest first
+    fallback: bool  # nothing fit: the coarsest was taken
+    reason: str
+
+
+def check_deadline(deadline: float) -> float:
+    try:
+        d = float(deadline)
+    except (TypeError, ValueError):
+        raise DeadlineError(f"deadline must be a number of seconds, got {deadline!r}") from None
+    if not math.isfinite(d) or d <= 0:
+        raise DeadlineError(f"deadline must be a positive finite number of seconds, got {d}")
+    return d
+
+
+def sort_finest_first(resolutions: Sequence[Resolution]) -> tuple[Resolution, ...]:
+    if not resolutions:
+        raise ValueError("a scheduler needs at least one resolution")
+    return tuple(sorted(resolutions, key=lambda r: r.pillar_size))
+
+
+def _ms(seconds: float) -> str:
+    return f"{1e3 * seconds:.1f} ms"
+
+
+def _reason(chosen: Candidate, tried: Sequence[Candidate], fallback: bool) -> str:
+    misses = [f"{c.resolution.name} m predicted {_ms(c.predicted.total)} did not fit"
+              for c in tried if not c.fits]
+    r = chosen.resolution.name
+    if fallback:
+        head = (f"{r} m (coarsest, nothing fit): predicted {_ms(chosen.predicted.total)} > "
+                f"{_ms(chosen.remaining)} left")
+        misses = misses[:-1]  # the coarsest is the head
+    else:
+        head = f"{r} m: predicted {_ms(chosen.predicted.total)} <= {_ms(chosen.remaining)} left"
+    return "; ".join([head, *misses])
+
+
+class DynamicScheduler:
+    """Algorithm 1: the finest resolution whose predicted time fits the remaining time."""
+
+    def __init__(
+        self,
+        resolutions: Sequence[Resolution],
+        predictor: Predictor,
+        clock: Clock = time.perf_counter,
+    ) -> None:
+        self.resolutions = sort_finest_first(resolutions)
+        self.predictor = predictor
+        self.clock = clock
+
+    def choose(
+        self, cloud: PointCloud, deadline: float, frame_start: float | None = None
+    ) -> Decision:
+        """Pick a resolution for ``cloud``, due ``deadline`` seconds after ``frame_start``
+        (a reading of this scheduler's clock; default: now)."""
+        d = check_deadline(deadline)
+        start = self.clock() if frame_start is None else float(frame_start)
+        tried: list[Candidate] = []
+        for res in self.resolutions:
+            predicted = self.predictor.predict(cloud, res)
+            remaining = d - (self.clock() - start)
+            c = Candidate(res, predicted, remaining, predicted.total <= remaining)
+            tried.append(c)
+            if c.fits:
+                return Decision(res, predicted, remaining, tuple(tried), False,
+                                _reason(c, tried, False))
+        last = tried[-1]
+        return Decision(last.resolution, last.predicted, last.remaining, tuple(tried), True,
+                        _reason(last, tried, True))
+
+
+class StaticScheduler:
+    """SS: the finest resolution whose WCET (end-to-end p99) fits; WCETs read once."""
+
+    def __init__(self, latency: LatencyModel, clock: Clock = time.perf_counter) -> None:
+        self.resolutions = sort_finest_first(latency.resolutions)
+        self.predictor = StaticWCETPredictor(latency)
+        self.clock = clock
+
+    def choose(
+        self, cloud: PointCloud, deadline: float, frame_start: float | None = None
+    ) -> Decision:
+        d = check_deadline(deadline)
+        start = self.clock() if frame_start is None else float(frame_start)
+        remaining = d - (self.clock() - start)
+        tried: list[Candidate] = []
+        for res in self.resolutions:
+            predicted = self.predictor.predict(cloud, res)
+            c = Candidate(res, predicted, remaining, predicted.total <= remaining)
+            tried.append(c)
+            if c.fits:
+                return Decision(res, predicted, remaining, tuple(tried), False,
+                                _reason(c, tried, False))
+        last = tried[-1]
+        return Decision(last.resolution, last.predicted, remaining, tuple(tried), True,
+                        _reason(last, tried, True))

@@ -1,0 +1,63 @@
+"""The ``mural`` command: help texts, data synth -> devkit, data info, viz, and clear errors."""
+
+from __future__ import annotations
+
+import pytest
+
+from mural.cli import build_parser, main
+
+COMMANDS = [
+    [],
+    ["data"],
+    ["data", "synth"],
+    ["data", "info"],
+    ["viz"],
+    ["viz", "frame"],
+    ["train"],
+    ["eval"],
+    ["demo"],
+]
+
+
+@pytest.mark.parametrize("words", COMMANDS, ids=lambda w: " ".join(w) or "mural")
+def test_every_command_has_help(words: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args([*words, "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage: mural" in out and len(out.splitlines()) > 3
+
+
+def test_synth_nuscenes_loads_in_the_devkit_and_summarises(tmp_path, capsys) -> None:
+    from nuscenes.nuscenes import NuScenes
+
+    out = tmp_path / "D"
+    argv = ["data", "synth", "--recipe", "demo", "--scenes", "1", "--frames", "2"]
+    assert main([*argv, "--format", "nuscenes", "--out", str(out), "--quiet"]) == 0
+    nusc = NuScenes(version="v1.0-synth", dataroot=str(out), verbose=False)
+    assert len(nusc.sample) == 2
+    for sample in nusc.sample:
+        path = nusc.get_sample_data_path(sample["data"]["LIDAR_TOP"])
+        assert path.endswith(".pcd.bin")
+    capsys.readouterr()
+    assert main(["data", "info", str(out), "--sweeps", "5"]) == 0
+    table = capsys.readouterr().out
+    assert "frames" in table and "2" in table.split("frames")[1].splitlines()[0]
+
+
+def test_viz_frame_writes_png(tmp_path) -> None:
+    png = tmp_path / "bev.png"
+    assert main(["viz", "frame", "--recipe", "demo", "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bad_path_is_a_clear_error_not_a_traceback(tmp_path, capsys) -> None:
+    assert main(["data", "info", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err
+    assert "mural: error:" in err and "nowhere" in err and "Traceback" not in err
+
+
+def test_bad_pillar_size_names_the_problem(capsys) -> None:
+    assert main(["viz", "frame", "--pillar-sizes", "0.3", "--recipe", "demo"]) == 2
+    err = capsys.readouterr().err
+    assert "0.3" in err and "whole cells" in err
