@@ -15,6 +15,7 @@ COMMANDS = [
     ["viz", "frame"],
     ["train"],
     ["eval"],
+    ["synthesize"],
     ["demo"],
 ]
 

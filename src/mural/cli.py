@@ -134,6 +134,12 @@ def cmd_eval(args: argparse.Namespace) -> None:
         print(f"wrote {args.out}")
 
 
+def cmd_synthesize(args: argparse.Namespace) -> None:
+    from mural.anytime.synthesis import synthesize_command
+
+    synthesize_command(args.checkpoint, args.grids, args.out, args.force)
+
+
 # ---------------------------------------------------------------- viz
 
 
@@ -254,6 +260,21 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--out", default=None, help="write the metrics JSON here")
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)
+
+    syn = sub.add_parser(
+        "synthesize",
+        help="add resolutions never trained (batch-norm synthesis)",
+        description="Fit, per BatchNorm layer, channel and parameter, a quadratic in grid area "
+        "over the trained resolutions, and write a checkpoint with new slots at --grids "
+        "(marked synthesized). Needs three or more trained resolutions with resolution-aware "
+        "BN; refused for voxel models (CenterPoint) unless --force.",
+    )
+    syn.add_argument("checkpoint", help="multi-resolution model .safetensors")
+    syn.add_argument("--grids", required=True,
+                     help="comma-separated BEV grid sides, e.g. 240,224,96 (multiples of the stride)")
+    syn.add_argument("--out", required=True, help="output .safetensors (its .json beside it)")
+    syn.add_argument("--force", action="store_true", help="synthesize for voxel models too")
+    syn.set_defaults(func=cmd_synthesize)
 
     viz = sub.add_parser("viz", help="pictures").add_subparsers(
         dest="viz_command", required=True, metavar="SUBCOMMAND"

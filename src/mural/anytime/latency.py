@@ -145,6 +145,9 @@ class ResolutionLatency:
     e2e_min: float
     num_samples: int
     dense_p99_by_width: dict[int, float] = field(default_factory=dict)  # BEV columns -> s
+    # The sparse stage beyond its convs (tensor setup, BN, ReLU, to_dense: ~15% here), in the
+    # first layer's input count; None without a sparse CNN.
+    sparse_other: Quadratic | None = None
 
     @property
     def dense_p99(self) -> float:
@@ -162,7 +165,16 @@ class ResolutionLatency:
             raise ValueError(
                 f"resolution {self.resolution.name}: no counts for sparse layers {missing}"
             )
-        return sum(lf.fit(by_name[lf.name].num_in) for lf in self.layers)
+        return self.sparse_time_from_inputs([by_name[lf.name].num_in for lf in self.layers])
+
+    def sparse_time_from_inputs(self, inputs: Sequence[float]) -> float:
+        """Sparse-stage seconds from each layer's input count, in :attr:`layers` order."""
+        if len(inputs) != len(self.layers):
+            raise ValueError(f"{len(inputs)} counts for {len(self.layers)} sparse layers")
+        if not self.layers:
+            return self.stage_p99.sparse
+        t = sum(lf.fit(x) for lf, x in zip(self.layers, inputs, strict=True))
+        return t + (self.sparse_other(inputs[0]) if self.sparse_other is not None else 0.0)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -170,6 +182,7 @@ class ResolutionLatency:
             "num_samples": self.num_samples,
             "pfe": self.pfe.to_json(),
             "sparse_layers": [{"name": lf.name, **lf.fit.to_json()} for lf in self.layers],
+            "sparse_other": self.sparse_other.to_json() if self.sparse_other else None,
             **{f"{s}_p99_ms": 1e3 * getattr(self.stage_p99, s) for s in STAGES},
             "dense_p99_by_width_ms": {str(w): 1e3 * t for w, t in self.dense_p99_by_width.items()},
             "e2e_p99_ms": 1e3 * self.e2e_p99,
@@ -191,6 +204,7 @@ class ResolutionLatency:
             dense_p99_by_width={
                 int(w): float(t) * 1e-3 for w, t in d.get("dense_p99_by_width_ms", {}).items()
             },
+            sparse_other=Quadratic.from_json(d["sparse_other"]) if d.get("sparse_other") else None,
         )
 
 
@@ -345,7 +359,7 @@ def model_hash(model: nn.Module) -> str:
     for key in sorted(state):
         t = state[key].detach().cpu().contiguous()
         h.update(f"{key}:{t.dtype}:{tuple(t.shape)};".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
     return h.hexdigest()
 
 

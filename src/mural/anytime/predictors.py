@@ -134,8 +134,7 @@ class HistoryPredictor:
 
     def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
         entry = self.latency.entry(resolution)
-        xs = self.layer_inputs(cloud, resolution)
-        sparse = sum(lf.fit(x) for lf, x in zip(entry.layers, xs, strict=True))
+        sparse = entry.sparse_time_from_inputs(self.layer_inputs(cloud, resolution))
         return _stages(entry, cloud, sparse)
 
     def observe(

@@ -71,11 +71,11 @@ class SynthesisReport:
             f"  new slot: pillar size {r.pillar_size:.6g} m, grid {r.grid[0]} x {r.grid[1]}"
             for r in self.added
         ]
-        lines.append(
-            f"  clamped variances: {self.clamped} of {self.num_variances}"
-            + (f" (worst layer {max(self.clamped_by_layer, key=self.clamped_by_layer.get)})"
-               if self.clamped else "")  # fmt: skip
-        )
+        clamped = f"  clamped variances: {self.clamped} of {self.num_variances}"
+        if self.clamped_by_layer:
+            worst = max(self.clamped_by_layer, key=lambda k: self.clamped_by_layer[k])
+            clamped += f" in {len(self.clamped_by_layer)} layer(s), most in {worst}"
+        lines.append(clamped)
         lines.append(f"  wrote {self.out}")
         return "\n".join(lines)
 

@@ -42,6 +42,7 @@ class TimedRun:
     times: StageTimes
     layers: tuple[LayerTiming, ...] = ()  # empty unless per-layer timing was asked for
     bev_shape: tuple[int, ...] = ()  # (B, C, H, W) of the dense stage's input
+    bev: torch.Tensor | None = None  # that input itself, when asked for (keep_bev=True)
 
 
 def model_device(model: nn.Module) -> torch.device:
@@ -73,7 +74,9 @@ def cloud_tensor(cloud: PointCloud, device: torch.device) -> torch.Tensor:
 
 
 @torch.no_grad()
-def run_timed(model: nn.Module, cloud: PointCloud, *, per_layer: bool = False) -> TimedRun:
+def run_timed(
+    model: nn.Module, cloud: PointCloud, *, per_layer: bool = False, keep_bev: bool = False
+) -> TimedRun:
     """Run ``model`` (a :class:`mural.models.detector.Detector`) on ``cloud``, timing stages.
 
     The model runs at whatever grid it is set to. ``per_layer=True`` also times each sparse
@@ -99,7 +102,7 @@ def run_timed(model: nn.Module, cloud: PointCloud, *, per_layer: bool = False) -
         sync()
         t4 = clock()
     times = StageTimes(pfe=t1 - t0, sparse=t2 - t1, dense=t3 - t2, post=t4 - t3)
-    return TimedRun(dets[0], times, tuple(layers), tuple(bev.shape))
+    return TimedRun(dets[0], times, tuple(layers), tuple(bev.shape), bev if keep_bev else None)
 
 
 def time_stages(model: nn.Module, cloud: PointCloud) -> tuple[Detections, StageTimes]:

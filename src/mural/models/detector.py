@@ -27,8 +27,9 @@ from mural.models.bev_backbone import BEVBackbone
 from mural.models.config import ModelConfig
 from mural.models.encoders import MeanVFE, PillarFeatureNet, scatter_to_bev
 from mural.models.heads import CenterHead, CenterHeadConfig, HeadLosses, HeadOutput
+from mural.models.multires import set_resolution, trained_resolutions
 from mural.ops.voxelize import Voxelization, voxelize
-from mural.types import Detections, GridSpec
+from mural.types import Detections, GridSpec, Resolution
 
 NUM_POINT_COLUMNS = 5  # x, y, z, intensity, time_lag
 
@@ -68,6 +69,8 @@ class Detector(nn.Module):
             )
         )
         self.grid: GridSpec = config.grid_for(config.pillar_sizes[0])
+        # The slot table: trained resolutions first, then synthesized ones (see multires).
+        self.resolutions: list[Resolution] = trained_resolutions(config)
 
     # ----- resolution -----------------------------------------------------------------------
 
@@ -84,8 +87,13 @@ class Detector(nn.Module):
         return int(stride)
 
     def set_grid(self, grid: GridSpec) -> None:
+        """Run at ``grid`` without touching BatchNorm slots (any grid on the stride)."""
         grid.check_stride(self.total_stride)
         self.grid = grid
+
+    def set_resolution(self, resolution: float | Resolution) -> Resolution:
+        """Switch to one of :attr:`resolutions`: grid, BatchNorm slot and head decoding."""
+        return set_resolution(self, resolution)
 
     # ----- the four stages ------------------------------------------------------------------
 

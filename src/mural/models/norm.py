@@ -100,7 +100,9 @@ def num_slots(module: nn.Module) -> int:
     """The slot count shared by every resolution-aware norm of ``module`` (0 if none)."""
     counts = {m.num_slots for _, m in resolution_norms(module)}
     if len(counts) > 1:
-        raise ValueError(f"resolution-aware norms disagree on the number of slots: {sorted(counts)}")
+        raise ValueError(
+            f"resolution-aware norms disagree on the number of slots: {sorted(counts)}"
+        )
     return counts.pop() if counts else 0
 
 

@@ -16,17 +16,57 @@ clipped to 0..255.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-import trimesh
-from trimesh.ray.ray_pyembree import RayMeshIntersector
+from embreex import rtcore, rtcore_scene
+from embreex.mesh_construction import TriangleMesh
+from trimesh import util as trimesh_util
 
 from mural.data.sim.recipe import SensorConfig
 
 GROUND = -1  #: ray_object / point_object value of a ground return
 NOTHING = -2  #: ray_object value of a ray that hit nothing within range
+
+_DEVICE: rtcore.EmbreeDevice | None = None
+# metres: slack of the conservative ray pre-selection, far above embree's float32 error
+_REACH_MARGIN = 0.1
+
+
+def _device() -> rtcore.EmbreeDevice:
+    # one device for every scene: a new device per scene costs more than a small scene's build
+    global _DEVICE
+    if _DEVICE is None:
+        _DEVICE = rtcore.EmbreeDevice()
+    return _DEVICE
+
+
+class EmbreeMesh:
+    """An embree scene of one triangle soup, queried for the first triangle along rays.
+
+    It reproduces trimesh's ``RayMeshIntersector`` bit for bit (the same scaling of the
+    vertices into a box of diagonal 100 and the same float32 rounding), without building a
+    ``trimesh.Trimesh`` and its caches every sweep.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        verts = np.array(vertices, dtype=np.float64)
+        referenced = np.zeros(len(verts), dtype=bool)
+        referenced[faces] = True
+        used = verts[referenced]
+        diag = float((np.ptp(used, axis=0) ** 2).sum() ** 0.5) if len(used) else 1.0
+        self.scale = 100.0 / (diag if diag >= 1e-12 else 1.0)  # trimesh's tol.zero
+        self.origin = verts.min(axis=0)
+        self.scene = rtcore_scene.EmbreeScene(_device())
+        scaled = ((verts - self.origin) * self.scale).astype(np.float32)
+        TriangleMesh(scene=self.scene, vertices=scaled, indices=faces.astype(np.int32))
+
+    def first(self, origin32: np.ndarray, unit32: np.ndarray) -> np.ndarray:
+        """(R,) int32 first triangle along each ray (-1: none) from one float32 origin along
+        float32 unit directions (R, 3)."""
+        start = ((origin32.astype(np.float64) - self.origin) * self.scale).astype(np.float32)
+        return self.scene.run(np.repeat(start[None], len(unit32), axis=0), unit32)
 
 
 @dataclass
@@ -43,6 +83,9 @@ class MeshLayer:
     # optional (K, 3) circles (x, y, radius) covering the layer in the xy plane: when given,
     # only rays whose azimuth can reach a circle are cast against this layer
     spans: np.ndarray | None = None
+    # optional (K,) top (highest z) of what each span covers: with it, rays that pass above
+    # every circle of their azimuth, or meet the ground before reaching one, are not cast
+    tops: np.ndarray | None = field(default=None)
 
     @cached_property
     def normals(self) -> np.ndarray:
@@ -57,9 +100,8 @@ class MeshLayer:
         return np.einsum("ij,ij->i", self.normals, self.vertices[self.faces[:, 0]])
 
     @cached_property
-    def intersector(self) -> RayMeshIntersector:
-        mesh = trimesh.Trimesh(self.vertices, self.faces, process=False, validate=False)
-        return RayMeshIntersector(mesh)
+    def embree(self) -> EmbreeMesh:
+        return EmbreeMesh(self.vertices, self.faces)
 
 
 @dataclass

@@ -1,0 +1,473 @@
+"""Calibration: measure a detector at every resolution and fit its :class:`LatencyModel`.
+
+For each of ``num_samples`` samples a calibration cloud is derived from a data frame with the
+load varied (1 to 3 jittered copies of the cloud concatenated, the xy range cropped to a random
+fraction of the model's), and that same cloud is run at every resolution, recording stage
+times and each sparse conv's active counts and time. From those: the PFE quadratic in points,
+a quadratic per sparse layer in its input count, the stage p99s, the end-to-end p99 and
+minimum, the dense p99 per cropped BEV width (on the first few samples), and for voxel models
+the lookup table (rows = samples, columns = resolutions).
+
+Outputs, all in ``out_path``'s folder: the JSON; ``STEM.samples.jsonl`` with the raw samples,
+appended one line per (sample, resolution) as they are measured, so a restart with
+``resume=True`` skips what is done; and ``STEM_fits/`` with one PNG per fit.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from mural.anytime.latency import (
+    MIN_FIT_SAMPLES,
+    FitError,
+    LatencyModel,
+    LayerFit,
+    LookupTable,
+    Quadratic,
+    ResolutionLatency,
+    device_description,
+    fit_quadratic,
+    model_hash,
+    model_resolutions,
+    now_iso,
+    percentile,
+    save_latency,
+)
+from mural.anytime.timing import (
+    LayerTiming,
+    apply_resolution,
+    model_device,
+    run_timed,
+    synchronizer,
+)
+from mural.atomic import atomic_write
+from mural.types import STAGES, Frame, PointCloud, Resolution, StageTimes
+
+#: Voxel models get a lookup table (their max-pool emulation is 3-D and too costly at run time).
+VOXEL_ARCHS = ("centerpoint",)
+
+
+class CalibrationError(ValueError):
+    """Calibration inputs or a resume file that cannot be used."""
+
+
+@dataclass(frozen=True)
+class LoadVariation:
+    """How calibration clouds vary the load (deterministic per seed and sample index)."""
+
+    max_copies: int = 3  # concatenate 1..max_copies copies of the cloud
+    jitter: float = 0.02  # metres, std of the xyz noise on the extra copies
+    min_crop: float = 0.3  # keep |x|, |y| within a fraction in [min_crop, 1] of the range
+
+    def to_json(self) -> dict[str, Any]:
+        return {"max_copies": self.max_copies, "jitter": self.jitter, "min_crop": self.min_crop}
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One calibration cloud run at one resolution (a line of the JSONL)."""
+
+    sample: int
+    resolution: str
+    num_points: int
+    times: StageTimes
+    layers: tuple[LayerTiming, ...]
+    dense_by_width: dict[int, float] = field(default_factory=dict)  # BEV columns -> s
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "sample": self.sample,
+            "resolution": self.resolution,
+            "num_points": self.num_points,
+            **self.times.as_ms(),
+            "layers": [[t.name, t.num_in, t.num_out, 1e3 * t.seconds] for t in self.layers],
+            "dense_by_width_ms": {str(w): 1e3 * s for w, s in self.dense_by_width.items()},
+        }
+
+    @staticmethod
+    def from_json(d: dict[str, Any]) -> Sample:
+        return Sample(
+            int(d["sample"]),
+            str(d["resolution"]),
+            int(d["num_points"]),
+            StageTimes(**{s: float(d[f"{s}_ms"]) * 1e-3 for s in STAGES}),
+            tuple(LayerTiming(str(n), int(a), int(b), float(t) * 1e-3) for n, a, b, t in d["layers"]),
+            {int(w): float(t) * 1e-3 for w, t in d.get("dense_by_width_ms", {}).items()},
+        )
+
+
+# --------------------------------------------------------------------------- load variation
+
+
+def _cloud_of(item: Frame | PointCloud) -> PointCloud:
+    if isinstance(item, PointCloud):
+        return item
+    if isinstance(item, Frame):
+        return item.cloud
+    raise CalibrationError(f"frames must hold Frame or PointCloud items, got {type(item).__name__}")
+
+
+def sample_cloud(
+    frames: Sequence[Frame | PointCloud],
+    index: int,
+    num_samples: int,
+    point_range: Sequence[float],
+    seed: int = 0,
+    variation: LoadVariation = LoadVariation(),
+) -> PointCloud:
+    """The calibration cloud of sample ``index``: same inputs, same cloud."""
+    n = len(frames)
+    frame = index * n // num_samples if n >= num_samples else index % n  # spread over the data
+    base = _cloud_of(frames[frame]).points
+    rng = np.random.default_rng([seed, index])
+    copies = [base]
+    for _ in range(int(rng.integers(1, variation.max_copies + 1)) - 1):
+        c = base.copy()
+        c[:, :3] += rng.normal(0.0, variation.jitter, (len(c), 3)).astype(np.float32)
+        copies.append(c)
+    pts = np.concatenate(copies)
+    frac = rng.uniform(variation.min_crop, 1.0)
+    cx, cy = (point_range[0] + point_range[3]) / 2, (point_range[1] + point_range[4]) / 2
+    hx, hy = frac * (point_range[3] - point_range[0]) / 2, frac * (point_range[4] - point_range[1]) / 2
+    keep = (np.abs(pts[:, 0] - cx) < hx) & (np.abs(pts[:, 1] - cy) < hy)
+    return PointCloud(np.ascontiguousarray(pts[keep]))
+
+
+# --------------------------------------------------------------------------- measuring
+
+
+def _dense_widths(model: nn.Module, bev_width: int, count: int) -> list[int]:
+    """BEV widths to time the dense stage at: whole slices (the dense CNN's input stride)."""
+    step = max(1, int(getattr(getattr(model, "bev", None), "input_stride", 1)))
+    slices = bev_width // step
+    picks = np.linspace(slices, max(1, slices // 4), num=max(1, count))
+    return sorted({int(round(k)) * step for k in picks if int(round(k)) >= 1}, reverse=True)
+
+
+@torch.no_grad()
+def _time_dense_widths(model: nn.Module, bev: torch.Tensor, widths: Sequence[int]) -> dict[int, float]:
+    """Dense-stage seconds on ``bev`` cropped to each width, centred (as region dropping
+    crops equally from the left and right)."""
+    sync = synchronizer(bev.device)
+    out: dict[int, float] = {}
+    for w in widths:
+        lo = (bev.shape[-1] - w) // 2
+        crop = bev[..., lo : lo + w].contiguous()
+        sync()
+        t0 = time.perf_counter()
+        model.run_dense(crop)
+        sync()
+        out[w] = time.perf_counter() - t0
+    return out
+
+
+def _measure(
+    model: nn.Module, cloud: PointCloud, res: Resolution, index: int, dense_widths: int
+) -> Sample:
+    run = run_timed(model, cloud, per_layer=True, keep_bev=dense_widths > 0)
+    widths: dict[int, float] = {}
+    if run.bev is not None:
+        picks = _dense_widths(model, run.bev.shape[-1], dense_widths)
+        widths = _time_dense_widths(model, run.bev, picks)
+    return Sample(index, res.name, cloud.num_points, run.times, run.layers, widths)
+
+
+# --------------------------------------------------------------------------- resume file
+
+
+def samples_path(out_path: Path) -> Path:
+    return out_path.with_name(out_path.stem + ".samples.jsonl")
+
+
+def fits_folder(out_path: Path) -> Path:
+    return out_path.parent / f"{out_path.stem}_fits"
+
+
+def _header(model: nn.Module, resolutions: Sequence[Resolution], seed: int,
+            variation: LoadVariation) -> dict[str, Any]:
+    return {
+        "header": {
+            "model_hash": model_hash(model),
+            "resolutions": [r.name for r in resolutions],
+            "seed": seed,
+            "variation": variation.to_json(),
+            "device": device_description(model_device(model)),
+        }
+    }
+
+
+def _read_resume(path: Path, header: dict[str, Any]) -> list[Sample]:
+    """Samples already measured in ``path``; a torn last line (a crash mid-write) is cut."""
+    text = path.read_text()
+    if not text.endswith("\n"):
+        text = text[: text.rfind("\n") + 1]
+        path.write_text(text)
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    if not lines:
+        return []
+    try:
+        first = json.loads(lines[0])
+        samples = [Sample.from_json(json.loads(ln)) for ln in lines[1:]]
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise CalibrationError(f"{path}: unreadable resume file ({err}); use resume=False") from err
+    if first != header:
+        diff = [k for k in header["header"] if first.get("header", {}).get(k) != header["header"][k]]
+        raise CalibrationError(
+            f"{path}: samples were measured with another {', '.join(diff) or 'header'}; "
+            "calibrate with resume=False (--no-resume) to start over"
+        )
+    return samples
+
+
+# --------------------------------------------------------------------------- calibrate
+
+
+def calibrate(
+    model: nn.Module,
+    resolutions: Sequence[Resolution] | None,
+    frames: Sequence[Frame | PointCloud],
+    num_samples: int = 200,
+    out_path: str | Path = "latency.json",
+    *,
+    progress: bool = True,
+    resume: bool = True,
+    seed: int = 0,
+    warmup: int = 2,
+    dense_widths: int = 4,
+    dense_width_samples: int = 10,
+    plots: bool = True,
+    variation: LoadVariation = LoadVariation(),
+) -> LatencyModel:
+    """Measure ``model`` at every resolution and write the latency model to ``out_path``.
+
+    ``resolutions`` default to :func:`model_resolutions`. ``dense_widths`` crop widths are
+    timed on the first ``dense_width_samples`` samples. The model is left in eval mode at
+    its first resolution.
+    """
+    from tqdm import tqdm
+
+    if num_samples < MIN_FIT_SAMPLES:
+        raise CalibrationError(
+            f"num_samples={num_samples}: the quadratic fits need at least {MIN_FIT_SAMPLES} "
+            "samples per resolution"
+        )
+    if len(frames) == 0:
+        raise CalibrationError("no frames to calibrate on")
+    res = list(resolutions) if resolutions is not None else model_resolutions(model)
+    if not res:
+        raise CalibrationError("no resolutions to calibrate")
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    model.eval()
+    header = _header(model, res, seed, variation)
+    jsonl = samples_path(out_path)
+    samples = _read_resume(jsonl, header) if resume and jsonl.exists() else []
+    if not samples:
+        jsonl.write_text(json.dumps(header) + "\n")
+    done = {(s.sample, s.resolution) for s in samples}
+    config = model.config  # type: ignore[attr-defined]
+    todo = [(i, r) for i in range(num_samples) for r in res if (i, r.name) not in done]
+    if todo and warmup > 0:
+        _warm_up(model, res, sample_cloud(frames, 0, num_samples, config.point_range, seed,
+                                          variation), warmup)
+    bar = tqdm(total=num_samples * len(res), initial=num_samples * len(res) - len(todo),
+               disable=not progress, desc="calibrate", unit="run")
+    with bar, jsonl.open("a") as f:
+        cloud_index, cloud = -1, None
+        for i, r in todo:
+            if i != cloud_index:
+                cloud_index = i
+                cloud = sample_cloud(frames, i, num_samples, config.point_range, seed, variation)
+            assert cloud is not None
+            apply_resolution(model, r)
+            s = _measure(model, cloud, r, i, dense_widths if i < dense_width_samples else 0)
+            f.write(json.dumps(s.to_json()) + "\n")
+            f.flush()
+            samples.append(s)
+            bar.update(1)
+    apply_resolution(model, res[0])
+    wanted = [s for s in samples if s.sample < num_samples]
+    latency = fit_latency(model, res, wanted)
+    save_latency(out_path, latency)
+    if plots:
+        write_fit_plots(latency, wanted, fits_folder(out_path))
+    return latency
+
+
+def _warm_up(model: nn.Module, res: Sequence[Resolution], cloud: PointCloud, n: int) -> None:
+    for r in res:
+        apply_resolution(model, r)
+        for _ in range(n):
+            run_timed(model, cloud, per_layer=True)
+
+
+# --------------------------------------------------------------------------- fitting
+
+
+def fit_latency(
+    model: nn.Module, resolutions: Sequence[Resolution], samples: Sequence[Sample]
+) -> LatencyModel:
+    """Fit the latency model from raw samples (see the module docstring)."""
+    config = model.config  # type: ignore[attr-defined]
+    entries = [_fit_resolution(r, [s for s in samples if s.resolution == r.name])
+               for r in resolutions]
+    lookup = _lookup_table(resolutions, samples) if config.arch in VOXEL_ARCHS else None
+    return LatencyModel(
+        model_name=config.name,
+        arch=config.arch,
+        model_hash=model_hash(model),
+        device=device_description(model_device(model)),
+        torch_threads=torch.get_num_threads(),
+        entries=entries,
+        lookup=lookup,
+        created=now_iso(),
+    )
+
+
+def _fit_resolution(res: Resolution, samples: Sequence[Sample]) -> ResolutionLatency:
+    if len(samples) < MIN_FIT_SAMPLES:
+        raise FitError(
+            f"resolution {res.name} m: {len(samples)} samples; the fits need at least "
+            f"{MIN_FIT_SAMPLES}"
+        )
+    pfe = fit_quadratic([s.num_points for s in samples], [s.times.pfe for s in samples],
+                        f"{res.name} m PFE")
+    layers = tuple(LayerFit(name, fit) for name, fit in _layer_fits(res, samples))
+    ran = [s for s in samples if s.layers]
+    other = None
+    if layers and len(ran) >= MIN_FIT_SAMPLES:
+        other = fit_quadratic(
+            [s.layers[0].num_in for s in ran],
+            [max(0.0, s.times.sparse - sum(t.seconds for t in s.layers)) for s in ran],
+            f"{res.name} m sparse stage outside its convs",
+        )
+    totals = [s.times.total for s in samples]
+    p99 = StageTimes(**{st: percentile([getattr(s.times, st) for s in samples], 99) for st in STAGES})
+    widths: dict[int, list[float]] = {}
+    for s in samples:
+        for w, t in s.dense_by_width.items():
+            widths.setdefault(w, []).append(t)
+    return ResolutionLatency(
+        resolution=res,
+        pfe=pfe,
+        layers=layers,
+        stage_p99=p99,
+        e2e_p99=percentile(totals, 99),
+        e2e_min=float(min(totals)),
+        num_samples=len(samples),
+        dense_p99_by_width={w: percentile(ts, 99) for w, ts in sorted(widths.items(), reverse=True)},
+        sparse_other=other,
+    )
+
+
+def _layer_fits(res: Resolution, samples: Sequence[Sample]) -> list[tuple[str, Quadratic]]:
+    """One fit per sparse layer, in execution order (samples whose sparse stage was skipped,
+    an empty cloud, contribute nothing)."""
+    names: list[str] = []
+    xs: dict[str, list[float]] = {}
+    ts: dict[str, list[float]] = {}
+    for s in samples:
+        for t in s.layers:
+            if t.name not in xs:
+                names.append(t.name)
+                xs[t.name], ts[t.name] = [], []
+            xs[t.name].append(t.num_in)
+            ts[t.name].append(t.seconds)
+    return [(n, fit_quadratic(xs[n], ts[n], f"{res.name} m sparse layer {n}")) for n in names]
+
+
+def _lookup_table(resolutions: Sequence[Resolution], samples: Sequence[Sample]) -> LookupTable:
+    by_key = {(s.sample, s.resolution): s.times for s in samples}
+    names = [r.name for r in resolutions]
+    ids = sorted({s.sample for s in samples})
+    rows = [[by_key[(i, n)] for n in names] for i in ids if all((i, n) in by_key for n in names)]
+    return LookupTable(tuple(names), rows)
+
+
+# --------------------------------------------------------------------------- plots
+
+
+def write_fit_plots(latency: LatencyModel, samples: Sequence[Sample], folder: Path) -> list[Path]:
+    """One PNG per fit: PFE, each sparse layer, and an end-to-end histogram per resolution."""
+    from matplotlib.figure import Figure  # no pyplot: no global backend state
+
+    folder.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        path = folder / name
+        atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=80))
+        written.append(path)
+
+    for e in latency.entries:
+        mine = [s for s in samples if s.resolution == e.resolution.name]
+        r = e.resolution.name
+        save(_fit_figure(Figure(figsize=(4, 3)), [s.num_points for s in mine],
+                         [s.times.pfe for s in mine], e.pfe, f"{r} m PFE", "input points"),
+             f"{r}_pfe.png")
+        for lf in e.layers:
+            pts = [(t.num_in, t.seconds) for s in mine for t in s.layers if t.name == lf.name]
+            save(_fit_figure(Figure(figsize=(4, 3)), [p[0] for p in pts], [p[1] for p in pts],
+                             lf.fit, f"{r} m {lf.name}", "input active sites"),
+                 f"{r}_sparse_{lf.name}.png")
+        if e.sparse_other is not None and e.layers:
+            ran = [s for s in mine if s.layers]
+            save(_fit_figure(Figure(figsize=(4, 3)), [s.layers[0].num_in for s in ran],
+                             [s.times.sparse - sum(t.seconds for t in s.layers) for s in ran],
+                             e.sparse_other, f"{r} m sparse outside convs", "input active sites"),
+                 f"{r}_sparse_other.png")
+        fig = Figure(figsize=(4, 3))
+        ax = fig.add_subplot()
+        ax.hist([1e3 * s.times.total for s in mine], bins=20)
+        ax.axvline(1e3 * e.e2e_p99, color="r", label="p99")
+        ax.set(title=f"{r} m end to end", xlabel="ms", ylabel="samples")
+        ax.legend()
+        fig.tight_layout()
+        save(fig, f"{r}_e2e_hist.png")
+    return written
+
+
+def _fit_figure(fig: Any, x: Sequence[float], y: Sequence[float], fit: Quadratic,
+                title: str, xlabel: str) -> Any:
+    ax = fig.add_subplot()
+    ax.scatter(x, [1e3 * v for v in y], s=6)
+    if len(x):
+        grid = np.linspace(min(x), max(x), 50)
+        ax.plot(grid, [1e3 * fit(g) for g in grid], color="r",
+                label=f"quadratic, rms {1e3 * fit.residual_rms:.2f} ms")
+        ax.legend(fontsize=7)
+    ax.set(title=title, xlabel=xlabel, ylabel="ms")
+    fig.tight_layout()
+    return fig
+
+
+# --------------------------------------------------------------------------- CLI entry
+
+
+def calibrate_checkpoint(
+    checkpoint: str | Path,
+    data: str | Path,
+    out: str | Path,
+    samples: int = 200,
+    *,
+    split: str | None = None,
+    device: str = "cpu",
+    progress: bool = True,
+    resume: bool = True,
+) -> LatencyModel:
+    """``mural calibrate CKPT --data D --out latency.json [--samples N]``."""
+    from mural.data.sources import open_source
+    from mural.models.checkpoint import build_from_checkpoint
+
+    model = build_from_checkpoint(checkpoint, device)
+    frames = open_source(data, split)
+    return calibrate(model, None, frames, samples, out, progress=progress, resume=resume)

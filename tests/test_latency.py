@@ -1,0 +1,263 @@
+"""Latency model: fits, the JSON file and its refusals, and calibration end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mural.anytime import calibrate as calib
+from mural.anytime.calibrate import CalibrationError, calibrate, sample_cloud
+from mural.anytime.latency import (
+    SCHEMA_VERSION,
+    FitError,
+    LatencyFileError,
+    StaleLatencyError,
+    fit_quadratic,
+    load_latency,
+    model_hash,
+    model_resolutions,
+    save_latency,
+)
+from mural.models.config import ModelConfig
+from mural.models.detector import Detector
+from mural.ops.sparse import sparse_convs
+from mural.types import PointCloud, Resolution
+
+SIZES = [0.25, 0.4, 0.5]
+
+
+def tiny_config(arch: str = "pillarnet", name: str | None = None) -> ModelConfig:
+    extra = {"voxel_height": 0.2} if arch == "centerpoint" else {}
+    return ModelConfig(
+        name=name or f"tiny_{arch}",
+        arch=arch,
+        point_range=(-16.0, -16.0, -3.0, 16.0, 16.0, 3.0),
+        pillar_sizes=SIZES,
+        pfe={"channels": [8]},
+        sparse={"channels": [8, 16, 16, 16]},
+        bev={"layer_nums": [1], "layer_strides": [1], "num_filters": [16],
+             "upsample_factors": [2.0], "num_upsample_filters": [16]},
+        head={"shared_channels": 8, "head_channels": 8},
+        **extra,
+    )
+
+
+def frames(n: int = 3) -> list[PointCloud]:
+    rng = np.random.default_rng(0)
+    out = []
+    for i in range(n):
+        pts = rng.uniform([-16, -16, -2, 0, 0], [16, 16, 2, 255, 0], (1500 + 1500 * i, 5))
+        out.append(PointCloud.from_array(pts.astype(np.float32)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Detector, Path]:
+    torch.manual_seed(0)
+    model = Detector(tiny_config()).eval()
+    out = tmp_path_factory.mktemp("cal") / "lat.json"
+    calibrate(model, None, frames(), num_samples=8, out_path=out, progress=False, warmup=1,
+              dense_width_samples=2)
+    return model, out
+
+
+# ----------------------------------------------------------------------------- fits
+
+
+def test_quadratic_fit_recovers_coefficients_and_residuals() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.uniform(1000, 20000, 50)
+    noise = rng.normal(0, 1e-5, 50)
+    y = 2e-11 * x**2 + 3e-7 * x + 1e-3 + noise
+    fit = fit_quadratic(x, y, "test")
+    np.testing.assert_allclose(fit.coeffs, (2e-11, 3e-7, 1e-3), rtol=0.15)
+    assert 0.5e-5 < fit.residual_rms < 2e-5
+    assert fit.residual_max >= fit.residual_rms
+    assert fit(10000) == pytest.approx(2e-11 * 1e8 + 3e-3 + 1e-3, rel=0.02)
+    assert (fit.x_min, fit.x_max) == (x.min(), x.max())
+
+
+def test_too_few_samples_is_a_clear_error() -> None:
+    with pytest.raises(FitError, match="at least 3 samples, got 2"):
+        fit_quadratic([1, 2], [0.1, 0.2], "layer x")
+
+
+def test_constant_x_fits_a_constant() -> None:
+    fit = fit_quadratic([5, 5, 5, 5], [1.0, 2.0, 3.0, 2.0], "c")
+    assert fit.coeffs[:2] == (0.0, 0.0) and fit(123) == pytest.approx(2.0)
+
+
+# ----------------------------------------------------------------------------- calibrate
+
+
+def test_calibration_writes_json_fits_and_samples_only_in_its_folder(
+    calibrated: tuple[Detector, Path],
+) -> None:
+    model, out = calibrated
+    assert sorted(p.name for p in out.parent.iterdir()) == sorted(
+        [out.name, "lat.samples.jsonl", "lat_fits"]
+    )
+    lines = (out.parent / "lat.samples.jsonl").read_text().splitlines()
+    assert len(lines) == 1 + 8 * len(SIZES)
+    pngs = {p.name for p in (out.parent / "lat_fits").iterdir()}
+    layers = [n for n, _ in sparse_convs(model.sparse_backbone)]
+    for r in ("0.250", "0.400", "0.500"):
+        assert {f"{r}_pfe.png", f"{r}_e2e_hist.png"} <= pngs
+        assert {f"{r}_sparse_{n}.png" for n in layers} <= pngs
+    data = json.loads(out.read_text())
+    assert data["schema_version"] == SCHEMA_VERSION
+    entry = data["resolutions"][0]
+    assert entry["resolution"]["grid"]["shape"] == [128, 128, 1]
+    assert [layer["name"] for layer in entry["sparse_layers"]] == layers
+    assert entry["e2e_min_ms"] <= entry["e2e_p99_ms"]
+    assert entry["dense_p99_by_width_ms"] and all(k.isdigit() for k in entry["dense_p99_by_width_ms"])
+    assert all(k.endswith("_ms") for k in entry if "p99" in k or "min" in k)
+    assert data["lookup_table"] is None  # pillar model
+
+
+def test_round_trip_predicts_the_same(calibrated: tuple[Detector, Path], tmp_path: Path) -> None:
+    model, out = calibrated
+    lat = load_latency(out, model)
+    copy = tmp_path / "copy.json"
+    save_latency(copy, lat)
+    again = load_latency(copy, model)
+    for a, b in zip(lat.entries, again.entries, strict=True):
+        assert a.resolution == b.resolution
+        assert a.pfe(40000) == pytest.approx(b.pfe(40000))
+        assert a.e2e_p99 == pytest.approx(b.e2e_p99)
+        xs = [1000.0] * len(a.layers)
+        assert a.sparse_time_from_inputs(xs) == pytest.approx(b.sparse_time_from_inputs(xs))
+
+
+def test_resume_measures_only_what_is_missing(
+    calibrated: tuple[Detector, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model, out = calibrated
+    jsonl = tmp_path / "lat.samples.jsonl"
+    lines = (out.parent / "lat.samples.jsonl").read_text().splitlines()
+    # Two whole runs lost and a torn line, as a crash mid-write leaves them.
+    jsonl.write_text("\n".join(lines[:-2]) + "\n" + lines[-2][:20])
+    measured: list[tuple[int, str]] = []
+    real = calib._measure
+
+    def counting(model, cloud, res, index, widths):  # type: ignore[no-untyped-def]
+        measured.append((index, res.name))
+        return real(model, cloud, res, index, widths)
+
+    monkeypatch.setattr(calib, "_measure", counting)
+    lat = calibrate(model, None, frames(), num_samples=8, out_path=tmp_path / "lat.json",
+                    progress=False, plots=False, dense_width_samples=2)
+    assert measured == [(7, "0.400"), (7, "0.500")]
+    assert all(e.num_samples == 8 for e in lat.entries)
+    assert len(jsonl.read_text().splitlines()) == 1 + 8 * len(SIZES)
+
+
+def test_resume_from_another_model_is_refused(
+    calibrated: tuple[Detector, Path], tmp_path: Path
+) -> None:
+    _, out = calibrated
+    (tmp_path / "lat.samples.jsonl").write_text((out.parent / "lat.samples.jsonl").read_text())
+    other = Detector(tiny_config()).eval()  # other random weights
+    with pytest.raises(CalibrationError, match="model_hash"):
+        calibrate(other, None, frames(), 8, tmp_path / "lat.json", progress=False)
+
+
+def test_too_few_samples_and_no_frames_are_refused(tmp_path: Path) -> None:
+    model = Detector(tiny_config()).eval()
+    with pytest.raises(CalibrationError, match="at least 3"):
+        calibrate(model, None, frames(), 2, tmp_path / "l.json", progress=False)
+    with pytest.raises(CalibrationError, match="no frames"):
+        calibrate(model, None, [], 8, tmp_path / "l.json", progress=False)
+
+
+def test_voxel_model_gets_a_lookup_table_of_the_same_samples(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = Detector(tiny_config("centerpoint")).eval()
+    res = model_resolutions(model)[1:]
+    lat = calibrate(model, res, frames(), 4, tmp_path / "v.json", progress=False, warmup=0,
+                    dense_widths=0, plots=False)
+    assert lat.lookup is not None
+    assert lat.lookup.columns == ("0.400", "0.500")
+    assert len(lat.lookup.rows) == 4
+    raw = [json.loads(x) for x in (tmp_path / "v.samples.jsonl").read_text().splitlines()[1:]]
+    for r in raw:
+        t = lat.lookup.rows[r["sample"]][lat.lookup.column(r["resolution"])]
+        assert 1e3 * t.total == pytest.approx(r["total_ms"])
+
+
+def test_load_variation_is_deterministic_and_varies() -> None:
+    fr = frames()
+    r = tiny_config().point_range
+    a = [sample_cloud(fr, i, 12, r, seed=1).num_points for i in range(12)]
+    b = [sample_cloud(fr, i, 12, r, seed=1).num_points for i in range(12)]
+    assert a == b and len(set(a)) > 6
+    assert max(a) > max(f.num_points for f in fr)  # copies add load
+
+
+# ----------------------------------------------------------------------------- refusals
+
+
+def _rewrite(src: Path, dst: Path, edit) -> Path:  # type: ignore[no-untyped-def]
+    data = json.loads(src.read_text())
+    edit(data)
+    dst.write_text(json.dumps(data))
+    return dst
+
+
+def test_file_for_another_model_is_refused(calibrated: tuple[Detector, Path]) -> None:
+    model, out = calibrated
+    other = Detector(tiny_config(name="another")).eval()
+    with pytest.raises(LatencyFileError, match="'tiny_pillarnet'.*not for 'another'"):
+        load_latency(out, other)
+
+
+def test_file_for_another_arch_is_refused(calibrated: tuple[Detector, Path], tmp_path: Path) -> None:
+    model, out = calibrated
+    path = _rewrite(out, tmp_path / "a.json", lambda d: d["model"].update(arch="centerpoint"))
+    with pytest.raises(LatencyFileError, match=r"\(centerpoint\), not for 'tiny_pillarnet' \(pillarnet\)"):
+        load_latency(path, model)
+
+
+def test_file_for_other_resolutions_is_refused(calibrated: tuple[Detector, Path]) -> None:
+    model, out = calibrated
+    fewer = model_resolutions(model)[:2]
+    with pytest.raises(LatencyFileError, match="0.500 m.*the model runs"):
+        load_latency(out, model, fewer)
+    synth = [*fewer, Resolution(model_resolutions(model)[2].grid, synthesized=True)]
+    with pytest.raises(LatencyFileError, match="synthesized"):
+        load_latency(out, model, synth)
+
+
+def test_stale_file_is_refused_unless_forced(calibrated: tuple[Detector, Path]) -> None:
+    model, out = calibrated
+    changed = Detector(tiny_config()).eval()
+    changed.load_state_dict(model.state_dict())
+    assert model_hash(changed) == model_hash(model)
+    with torch.no_grad():
+        next(changed.parameters())[0] += 1.0
+    assert model_hash(changed) != model_hash(model)
+    with pytest.raises(StaleLatencyError, match="stale.*force=True"):
+        load_latency(out, changed)
+    assert load_latency(out, changed, force=True).model_name == "tiny_pillarnet"
+
+
+def test_wrong_schema_version_and_garbage_are_refused(
+    calibrated: tuple[Detector, Path], tmp_path: Path
+) -> None:
+    model, out = calibrated
+    path = _rewrite(out, tmp_path / "s.json", lambda d: d.update(schema_version=99))
+    with pytest.raises(LatencyFileError, match="schema_version 99"):
+        load_latency(path, model)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(LatencyFileError, match="not a readable JSON"):
+        load_latency(bad)
+    with pytest.raises(LatencyFileError, match="no such latency file"):
+        load_latency(tmp_path / "missing.json")
+    broken = _rewrite(out, tmp_path / "b.json", lambda d: d["resolutions"][0].pop("pfe"))
+    with pytest.raises(LatencyFileError, match="malformed.*pfe"):
+        load_latency(broken)
