@@ -19,7 +19,12 @@ Reported, all from the same run and the same recipe:
   (so each keyframe costs that many sweep casts plus merging and annotation), world
   generation excluded and timed on its own (``world_s``).
 
-    .venv/bin/python benchmarks/sim_speed.py [--recipe train] [--keyframes 6]
+- ``baseline`` (with ``--baseline SRC``, a directory holding another version of the
+  ``mural`` package, e.g. an older checkout's ``src``): keyframe timing of both versions in
+  alternating child processes (ours, baseline, ours, ...), each pinned to the same core, and
+  the median of the per-round ratios ours / baseline.
+
+    .venv/bin/python benchmarks/sim_speed.py [--recipe train] [--keyframes 6] [--baseline SRC]
 writes benchmarks/results/sim_speed.json (atomically).
 """
 
@@ -162,6 +167,25 @@ def time_keyframes(recipe_name: str, seed: int, keyframes: int) -> dict[str, flo
     }
 
 
+def time_against_baseline(args: argparse.Namespace) -> dict[str, object]:
+    """Keyframe CPU time of this version and of ``args.baseline``, alternating child runs."""
+    times: dict[str, list[float]] = {"ours": [], "baseline": []}
+    for _ in range(args.rounds):
+        for label, src in (("ours", ROOT / "src"), ("baseline", args.baseline)):
+            env = {**os.environ, "PYTHONPATH": str(Path(src).resolve())}
+            cmd = [sys.executable, __file__, "--keyframes-json", "--recipe", args.recipe,
+                   "--seed", str(args.seed), "--keyframes", str(args.keyframes)]  # fmt: skip
+            out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+            times[label].append(json.loads(out.stdout.strip().splitlines()[-1])["keyframe_cpu_s"])
+    ratios = [o / b for o, b in zip(times["ours"], times["baseline"], strict=True)]
+    return {
+        "baseline_src": str(args.baseline),
+        "rounds": args.rounds,
+        "keyframe_cpu_s": times,
+        "ratio_ours_over_baseline_median": statistics.median(ratios),
+    }
+
+
 def write_atomic(path: Path, payload: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
@@ -177,8 +201,19 @@ def main() -> None:
     ap.add_argument("--sweeps", type=int, default=20, help="sweeps timed one by one")
     ap.add_argument("--keyframes", type=int, default=6)
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="directory holding another version of the mural package to time too")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds with --baseline")
+    ap.add_argument("--keyframes-json", action="store_true",
+                    help="only time keyframes and print them as one JSON line (child runs)")
     args = ap.parse_args()
+    if args.baseline is not None and not (args.baseline / "mural" / "__init__.py").is_file():
+        ap.error(f"--baseline {args.baseline}: no mural package there (expected mural/__init__.py)")
     pinned = pin_one_core()
+    if args.keyframes_json:
+        with threadpool_limits(1):
+            print(json.dumps(time_keyframes(args.recipe, args.seed, args.keyframes)))
+        return
     with threadpool_limits(1):
         sweeps = time_sweeps(args.recipe, args.seed, args.sweeps)
         frames = time_keyframes(args.recipe, args.seed, args.keyframes)
@@ -195,6 +230,7 @@ def main() -> None:
         "keyframe": frames,
         "reference": ref,
         "target_keyframe_s": 0.3,
+        "baseline": time_against_baseline(args) if args.baseline is not None else None,
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor(),

@@ -16,6 +16,7 @@ COMMANDS = [
     ["train"],
     ["eval"],
     ["synthesize"],
+    ["calibrate"],
     ["demo"],
 ]
 

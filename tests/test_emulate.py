@@ -161,3 +161,12 @@ def test_empty_cloud_gives_zero_counts() -> None:
     grids = [cfg.grid_for(0.5)]
     counts = emulate_counts(emulator, torch.from_numpy(cloud.points), grids)[0]
     assert all(c.num_in == c.num_out == 0 for c in counts)
+
+
+def test_registration_order_is_execution_order(model: Detector) -> None:
+    """The emulator walks convs in registration order; the backbones run them in that order."""
+    from mural.anytime.timing import run_timed
+
+    model.set_grid(model.config.grid_for(0.5))
+    run = run_timed(model, PointCloud(_random_cloud(2, 3000).numpy()), per_layer=True)
+    assert [t.name for t in run.layers] == MaxPoolEmulator.from_detector(model).layer_names

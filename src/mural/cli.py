@@ -140,6 +140,16 @@ def cmd_synthesize(args: argparse.Namespace) -> None:
     synthesize_command(args.checkpoint, args.grids, args.out, args.force)
 
 
+def cmd_calibrate(args: argparse.Namespace) -> None:
+    from mural.anytime.calibrate import calibrate_checkpoint
+
+    model = calibrate_checkpoint(
+        args.checkpoint, args.data, args.out, args.samples, split=args.split,
+        device=args.device, progress=not args.no_progress, resume=not args.no_resume,
+    )
+    print(f"wrote {args.out} ({len(model.resolutions)} resolutions)")
+
+
 # ---------------------------------------------------------------- viz
 
 
@@ -275,6 +285,25 @@ def build_parser() -> argparse.ArgumentParser:
     syn.add_argument("--out", required=True, help="output .safetensors (its .json beside it)")
     syn.add_argument("--force", action="store_true", help="synthesize for voxel models too")
     syn.set_defaults(func=cmd_synthesize)
+
+    cal = sub.add_parser(
+        "calibrate",
+        help="measure and fit the latency model of a checkpoint",
+        description="For every resolution of the checkpoint (trained and synthesized), run "
+        "--samples frames with varied load (repeated clouds, cropped range) and fit: PFE time "
+        "as a quadratic in points, each sparse layer's time as a quadratic in its input active "
+        "cells, dense and post p99 (dense per crop width), end-to-end p99 and minimum; voxel "
+        "models also get the lookup table. Resumable; writes only beside --out.",
+    )
+    cal.add_argument("checkpoint", help="model .safetensors")
+    cal.add_argument("--data", required=True, help="data folder or file (e.g. a mural data synth output)")
+    cal.add_argument("--split", default=None, help="nuScenes split")
+    cal.add_argument("--out", required=True, help="latency JSON to write")
+    cal.add_argument("--samples", type=int, default=200, help="samples per resolution (default 200)")
+    cal.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
+    cal.add_argument("--no-resume", action="store_true", help="start over instead of resuming")
+    cal.add_argument("--no-progress", action="store_true", help="no progress bar")
+    cal.set_defaults(func=cmd_calibrate)
 
     viz = sub.add_parser("viz", help="pictures").add_subparsers(
         dest="viz_command", required=True, metavar="SUBCOMMAND"

@@ -22,6 +22,7 @@ the same cell as it does in the detector and the counts are exact, not estimates
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -175,38 +176,49 @@ def occupancy_grids(
     dev = points.device
     ctype = points.dtype if points.dtype in (torch.float32, torch.float64) else torch.float32
     rows = points[:, :3].t().to(ctype).contiguous()  # (3, N): contiguous passes are faster
-    r = len(grids)
-    lo = torch.tensor([g.point_range[:3] for g in grids], dtype=ctype, device=dev)  # (R, 3)
-    hi = torch.tensor([g.point_range[3:] for g in grids], dtype=ctype, device=dev)
-    size = torch.tensor([g.cell_size for g in grids], dtype=ctype, device=dev)
     shapes = [g.shape for g in grids]  # (nx, ny, nz)
-    axes = (0, 1, 2) if ndim == 3 else (0, 1)
-    sides = torch.tensor(
-        [[s[a] if a in axes else 1 for a in range(3)] for s in shapes], dtype=torch.int64,
-        device=dev,
-    )
-    inside = torch.ones((r, rows.shape[1]), dtype=torch.bool, device=dev)
-    key = torch.zeros((r, rows.shape[1]), dtype=torch.int64, device=dev)
-    for a in (2, 1, 0):  # z, y, x: key = (z * ny + y) * nx + x
-        col = rows[a].unsqueeze(0)
-        inside &= (col >= lo[:, a : a + 1]) & (col < hi[:, a : a + 1])
-        if a not in axes:
-            continue
-        q = (col - lo[:, a : a + 1]).div(size[:, a : a + 1]).floor()
-        q = torch.minimum(q.clamp(min=0), (sides[:, a : a + 1] - 1).to(ctype)).to(torch.int64)
-        key = key * sides[:, a : a + 1] + q
-    cells = sides.prod(dim=1)
-    offsets = torch.cumsum(cells, 0) - cells
-    total = int(cells.sum())
-    flat = torch.zeros(total + 1, dtype=torch.bool, device=dev)
-    key = torch.where(inside, key + offsets[:, None], total)  # total: the trash cell
-    flat[key.reshape(-1)] = True
+    cells = [nx * ny * (nz if ndim == 3 else 1) for nx, ny, nz in shapes]
+    offsets = [sum(cells[:i]) for i in range(len(cells))]
+    total = sum(cells)
+    ktype = torch.int32 if total < 2**31 else torch.int64
+    flat = torch.zeros(total, dtype=torch.bool, device=dev)
+    # Grids sharing a point range (the usual case: one range, several cell sizes) share the
+    # in-range test, and are binned together as (R, K) tensors of the K points in range.
+    groups: dict[tuple[float, ...], list[int]] = {}
+    for i, g in enumerate(grids):
+        groups.setdefault(tuple(g.point_range), []).append(i)
+    for point_range, members in groups.items():
+        inside = _in_range(rows, point_range, ctype)
+        sel = rows[:, inside]
+        key = torch.tensor([offsets[i] for i in members], dtype=ktype, device=dev)[:, None]
+        for a in ((0, 1, 2) if ndim == 3 else (0, 1)):
+            side = [shapes[i][a] for i in members]
+            size = torch.tensor([grids[i].cell_size[a] for i in members], dtype=ctype, device=dev)
+            lo = torch.tensor(point_range[a], dtype=ctype, device=dev)
+            q = (sel[a] - lo).unsqueeze(0).div(size[:, None]).floor_()
+            top = torch.tensor(side, dtype=ctype, device=dev)[:, None] - 1
+            q = torch.minimum(q.clamp_(min=0), top).to(ktype)
+            # key = offset + (z * ny + y) * nx + x: x's multiplier is 1, y's nx, z's nx * ny.
+            mult = [math.prod(shapes[i][:a]) for i in members]
+            key = key + q * torch.tensor(mult, dtype=ktype, device=dev)[:, None]
+        flat[key.reshape(-1).long()] = True
     out = []
     for i, (nx, ny, nz) in enumerate(shapes):
-        start = int(offsets[i])
-        view = flat[start : start + int(cells[i])]
+        view = flat[offsets[i] : offsets[i] + cells[i]]
         out.append(view.view(nz, ny, nx) if ndim == 3 else view.view(ny, nx))
     return out
+
+
+def _in_range(
+    rows: torch.Tensor, point_range: Sequence[float], ctype: torch.dtype
+) -> torch.Tensor:
+    """(N,) points in ``[min, max)`` on every axis, in the points' dtype (as the voxelizer)."""
+    inside = torch.ones(rows.shape[1], dtype=torch.bool, device=rows.device)
+    for a in range(3):
+        lo = torch.tensor(point_range[a], dtype=ctype, device=rows.device)
+        hi = torch.tensor(point_range[a + 3], dtype=ctype, device=rows.device)
+        inside &= (rows[a] >= lo) & (rows[a] < hi)
+    return inside
 
 
 def emulate_counts(

@@ -113,11 +113,44 @@ def points_in_boxes_mask(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return mask
 
 
+def _near_any_box(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Indices of the points in a BEV cell that some box's bounding square meets.
+
+    A superset of the points inside any box (squares grow by a margin far above the
+    rounding of the points' dtype), computed in that dtype: most of a merged cloud is road
+    and walls far from every box, and only the rest needs the float64 test.
+    """
+    r = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + 0.01
+    lo = np.array([(boxes[:, 0] - r).min(), (boxes[:, 1] - r).min()]) - _CELL
+    side = np.ceil((np.array([(boxes[:, 0] + r).max(), (boxes[:, 1] + r).max()]) - lo)
+                   / _CELL).astype(np.int64) + 2  # fmt: skip
+    # rectangles of covered cells, marked with a 2D difference array and two cumulative sums
+    a = np.floor((boxes[:, :2] - r[:, None] - lo) / _CELL).astype(np.int64)
+    b = np.floor((boxes[:, :2] + r[:, None] - lo) / _CELL).astype(np.int64) + 1
+    diff = np.zeros((side[0] + 1, side[1] + 1), dtype=np.int32)
+    np.add.at(diff, (a[:, 0], a[:, 1]), 1)
+    np.add.at(diff, (b[:, 0], a[:, 1]), -1)
+    np.add.at(diff, (a[:, 0], b[:, 1]), -1)
+    np.add.at(diff, (b[:, 0], b[:, 1]), 1)
+    covered = (diff.cumsum(0).cumsum(1) > 0).ravel()
+    dt = points.dtype if points.dtype in (np.float32, np.float64) else np.float64
+    gx = np.floor((points[:, 0] - dt.type(lo[0])) / dt.type(_CELL))
+    gy = np.floor((points[:, 1] - dt.type(lo[1])) / dt.type(_CELL))
+    ok = (gx >= 0) & (gx < side[0]) & (gy >= 0) & (gy < side[1])
+    cell = np.where(ok, gx, 0).astype(np.int64) * (side[1] + 1) + np.where(ok, gy, 0).astype(np.int64)
+    return np.nonzero(ok & covered[cell])[0]
+
+
 def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """(M,) int64: how many of the points lie inside each box (see :func:`points_in_boxes_mask`)."""
-    xyz, bx = _check(points, boxes)
+    pts, bx = np.asarray(points), np.asarray(boxes)
+    _check(pts[:0], bx)
+    bx = bx[:, :7].astype(np.float64)
     counts = np.zeros(len(bx), dtype=np.int64)
-    if len(xyz) == 0 or len(bx) == 0:
+    if len(pts) == 0 or len(bx) == 0:
+        return counts
+    xyz = pts[_near_any_box(pts, bx), :3].astype(np.float64)
+    if len(xyz) == 0:
         return counts
     order, keys = _sort_points(xyz)
     sorted_xyz = xyz[order]

@@ -56,7 +56,7 @@ class EmbreeMesh:
         referenced[faces] = True
         used = verts[referenced]
         diag = float((np.ptp(used, axis=0) ** 2).sum() ** 0.5) if len(used) else 1.0
-        self.scale = 100.0 / (diag if diag >= 1e-12 else 1.0)  # trimesh's tol.zero
+        self.scale = 100.0 / (diag if diag >= 1e-13 else 1.0)  # trimesh's tol.zero
         self.origin = verts.min(axis=0)
         self.scene = rtcore_scene.EmbreeScene(_device())
         scaled = ((verts - self.origin) * self.scale).astype(np.float32)
@@ -129,6 +129,15 @@ class Scan:
     ray_object: np.ndarray  # (R,) int64: object index, GROUND or NOTHING
 
 
+@dataclass(frozen=True)
+class _Placed:
+    """The rays of a revolution turned by one sensor rotation."""
+
+    dirs: np.ndarray  # (R, 3) float64 world-frame directions
+    unit32: np.ndarray  # (R, 3) float32, as embree gets them (trimesh's rounding and unitize)
+    vertical: bool  # the sensor's z axis is the world's: azimuth and elevation stay separate
+
+
 class Lidar:
     """Ray directions are fixed in the sensor frame; :meth:`cast` places them with a pose."""
 
@@ -146,86 +155,117 @@ class Lidar:
         self.directions = np.stack(
             [ce * np.cos(self.azimuth), ce * np.sin(self.azimuth), np.sin(self.elevation)], axis=1
         )
+        self._beam_tan = np.tan(el)
+        self._placed: tuple[bytes, _Placed] | None = None
 
     @property
     def num_rays(self) -> int:
         return len(self.directions)
 
-    def _layer_hits(self, layer: MeshLayer, origin: np.ndarray, dirs: np.ndarray,
-                    yaw: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """Per ray: range to the first triangle of the layer (inf if none) and its index (-1)."""
-        n = len(dirs)
-        dist_all, first = np.full(n, np.inf), np.full(n, -1, dtype=np.int64)
+    def _place(self, rot: np.ndarray) -> _Placed:
+        # a car driving straight keeps its rotation for a whole scene: place the rays once
+        key = rot.tobytes()
+        if self._placed is None or self._placed[0] != key:
+            dirs = self.directions @ rot.T
+            unit32 = trimesh_util.unitize(np.array(dirs, dtype=np.float32)).astype(np.float32)
+            vertical = bool(np.array_equal(rot[2], [0.0, 0.0, 1.0]))
+            self._placed = (key, _Placed(dirs, unit32, vertical))
+        return self._placed[1]
+
+    def _layer_hits(self, layer: MeshLayer, origin: np.ndarray, rays: _Placed, yaw: float,
+                    ground_z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+        """Rays that hit a triangle of the layer: ray indices, ranges, triangle indices."""
+        none = np.zeros(0, np.int64)
         if len(layer.faces) == 0:
-            return dist_all, first
-        rays = self._rays_toward(layer.spans, origin, yaw)
-        if rays is None:
-            first = layer.intersector.intersects_first(np.broadcast_to(origin, dirs.shape), dirs)
-        elif len(rays):
-            first[rays] = layer.intersector.intersects_first(
-                np.broadcast_to(origin, (len(rays), 3)), dirs[rays]
-            )
+            return none, np.zeros(0), none
+        idx = self._reachable(layer, origin, yaw, ground_z, rays.vertical)
+        if idx is None:
+            idx = np.arange(len(rays.dirs))
+        if len(idx) == 0:
+            return none, np.zeros(0), none
+        first = layer.embree.first(origin.astype(np.float32), rays.unit32[idx])
         hit = np.nonzero(first >= 0)[0]
-        tri = first[hit]
+        idx, tri = idx[hit], first[hit].astype(np.int64)
         nrm = layer.normals[tri]
-        denom = np.einsum("ij,ij->i", dirs[hit], nrm)
+        denom = np.einsum("ij,ij->i", rays.dirs[idx], nrm)
         ok = np.abs(denom) > 1e-9
-        dist_all[hit[ok]] = (layer.offsets[tri[ok]] - nrm[ok] @ origin) / denom[ok]
-        first[hit[~ok]] = -1
-        return dist_all, first
+        dist = (layer.offsets[tri[ok]] - nrm[ok] @ origin) / denom[ok]
+        return idx[ok], dist, tri[ok]
 
-    def _rays_toward(self, spans: np.ndarray | None, origin: np.ndarray,
-                     yaw: float) -> np.ndarray | None:  # fmt: skip
-        """Indices of rays whose azimuth passes within a span circle (None: all rays).
+    def _reachable(self, layer: MeshLayer, origin: np.ndarray, yaw: float, ground_z: float,
+                   vertical: bool) -> np.ndarray | None:  # fmt: skip
+        """Indices of the rays that may hit the layer first (None: all rays).
 
-        Rays are azimuth-major and the sensor spins about its z axis, which stays vertical
-        here (flat road), so each circle maps to a block of azimuth steps.
+        Conservative: a ray is left out only where no triangle can be its first hit before
+        the ground. Rays are azimuth-major and (with ``vertical``) the sensor spins about the
+        world's z axis, so each span circle covers a block of azimuth steps; per step, the
+        nearest circle and the highest top decide which beams can reach: a beam pointing up
+        that is above the top at the nearest circle, or one pointing down that meets the
+        ground before it, cannot hit anything there.
         """
+        spans = layer.spans
         if spans is None:
             return None
+        if len(spans) == 0:
+            return np.zeros(0, dtype=np.int64)
         n_az, beams = self.sensor.azimuth_steps, self.sensor.beams
         step = 2 * np.pi / n_az
         rel = spans[:, :2] - origin[:2]
         dist = np.hypot(rel[:, 0], rel[:, 1])
-        if len(spans) == 0:
-            return np.zeros(0, dtype=np.int64)
-        if np.any(dist <= spans[:, 2]):
-            return None
+        inside = dist <= spans[:, 2]
         # azimuth steps count from the sensor's x axis, which points along ``yaw``
         centre = np.round((np.arctan2(rel[:, 1], rel[:, 0]) - yaw) / step).astype(np.int64)
-        half = np.ceil(np.arcsin(np.minimum(spans[:, 2] / dist, 1.0)) / step).astype(np.int64) + 1
-        take = np.zeros(n_az, dtype=bool)
-        for c, h in zip(centre, half, strict=True):
-            take[np.arange(c - h, c + h + 1) % n_az] = True
-        ks = np.nonzero(take)[0]
-        return (ks[:, None] * beams + np.arange(beams)).ravel()
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.minimum(spans[:, 2] / np.where(inside, 1.0, dist), 1.0)
+        half = np.ceil(np.arcsin(ratio) / step).astype(np.int64) + 1
+        count = np.where(inside, n_az, np.minimum(2 * half + 1, n_az))
+        start = np.where(count == n_az, 0, centre - half)
+        owner = np.repeat(np.arange(len(spans)), count)
+        pos = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)
+        bins = (start[owner] + pos) % n_az
+        near = np.full(n_az, np.inf)
+        np.minimum.at(near, bins, np.maximum(dist - spans[:, 2], 0.0)[owner])
+        ok = np.broadcast_to((near <= self.sensor.max_range + _REACH_MARGIN)[:, None],
+                             (n_az, beams))  # fmt: skip
+        if layer.tops is not None and vertical:
+            top = np.full(n_az, -np.inf)
+            np.maximum.at(top, bins, layer.tops[owner])
+            tan, z0 = self._beam_tan, float(origin[2])
+            with np.errstate(invalid="ignore"):
+                above = (tan > 0) & (z0 + near[:, None] * tan > top[:, None] + _REACH_MARGIN)
+            ok = ok & ~above
+            if z0 > ground_z:
+                with np.errstate(divide="ignore"):
+                    ground_at = np.where(tan < 0, (z0 - ground_z) / -tan, np.inf)
+                ok = ok & ~(ground_at < near[:, None] - _REACH_MARGIN)
+        return np.nonzero(ok.ravel())[0]
 
-    def _mesh_hits(self, scene: CastScene, origin: np.ndarray, dirs: np.ndarray,
+    def _mesh_hits(self, scene: CastScene, origin: np.ndarray, rays: _Placed,
                    yaw: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-        """Per ray over all layers: range (inf if none), object index (NOTHING), unit normal."""
-        n = len(dirs)
+        """Per ray over all layers: range (inf if none), layer and triangle of the hit (-1)."""
+        n = len(rays.dirs)
         best = np.full(n, np.inf)
         layer_of = np.full(n, -1, dtype=np.int64)
         tri_of = np.full(n, -1, dtype=np.int64)
         for k, layer in enumerate(scene.layers):
-            dist, tri = self._layer_hits(layer, origin, dirs, yaw)
-            closer = dist < best
-            best[closer], layer_of[closer], tri_of[closer] = dist[closer], k, tri[closer]
-        obj = np.full(n, NOTHING, dtype=np.int64)
-        normal = np.zeros((n, 3))
-        for k, layer in enumerate(scene.layers):
-            won = np.nonzero(layer_of == k)[0]
-            obj[won] = layer.face_object[tri_of[won]]
-            normal[won] = layer.normals[tri_of[won]]
-        return best, obj, normal
+            idx, dist, tri = self._layer_hits(layer, origin, rays, yaw, scene.ground_z)
+            closer = dist < best[idx]
+            won = idx[closer]
+            best[won], layer_of[won], tri_of[won] = dist[closer], k, tri[closer]
+        return best, layer_of, tri_of
 
     def cast(self, scene: CastScene, pose: np.ndarray, rng: np.random.Generator) -> Scan:
         """Cast one revolution from the sensor at ``pose`` (4x4 world-from-sensor)."""
         s = self.sensor
         rot, origin = pose[:3, :3], pose[:3, 3]
-        dirs = self.directions @ rot.T
+        rays = self._place(rot)
+        dirs = rays.dirs
         yaw = float(np.arctan2(rot[1, 0], rot[0, 0]))
-        mesh_r, obj, normal = self._mesh_hits(scene, origin, dirs, yaw)
+        mesh_r, layer_of, tri_of = self._mesh_hits(scene, origin, rays, yaw)
+        obj = np.full(len(dirs), NOTHING, dtype=np.int64)
+        for k, layer in enumerate(scene.layers):
+            won = np.nonzero(layer_of == k)[0]
+            obj[won] = layer.face_object[tri_of[won]]
         # the ground plane: rays pointing down meet it at (ground_z - z0) / dz
         down = dirs[:, 2] < -1e-9
         ground_r = np.full(len(dirs), np.inf)
@@ -239,11 +279,19 @@ class Lidar:
 
         keep = np.nonzero(~lost & (rng.random(len(dirs)) >= s.dropout))[0]
         r = rng_true[keep] + rng.normal(0.0, s.range_noise_sigma, len(keep))
-        dk, g = dirs[keep], on_ground[keep]
-        cos_i = np.abs(np.einsum("ij,ij->i", dk, normal[keep]))
-        cos_i[g] = np.abs(dk[g, 2])  # the ground's normal is +z
+        g = on_ground[keep]
+        cos_i = np.empty(len(keep))
+        # a kept return is the ground or a triangle (a ray that hit nothing is lost)
+        on_mesh = keep[~g]
+        nrm = np.empty((len(on_mesh), 3))
+        for k, layer in enumerate(scene.layers):
+            mine = layer_of[on_mesh] == k
+            nrm[mine] = layer.normals[tri_of[on_mesh[mine]]]
+        cos_i[~g] = np.abs(np.einsum("ij,ij->i", dirs[on_mesh], nrm))
+        on_gnd = keep[g]
+        cos_i[g] = np.abs(dirs[on_gnd, 2])  # the ground's normal is +z
         refl = scene.object_reflectivity[np.maximum(obj[keep], 0)]
-        hit_xy = origin[:2] + dk[g, :2] * rng_true[keep][g, None]
+        hit_xy = origin[:2] + dirs[on_gnd, :2] * rng_true[on_gnd][:, None]
         refl[g] = scene.ground_reflectivity(hit_xy)
         inten = 255.0 * refl * (0.2 + 0.8 * cos_i) * (1.0 + 0.05 * rng.standard_normal(len(keep)))
         points = np.empty((len(keep), 5), dtype=np.float32)

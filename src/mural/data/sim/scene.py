@@ -440,19 +440,19 @@ def generate_world(recipe: Recipe, seed: int, duration: float) -> tuple[World, E
 def _merge(sweeps: list[Sweep], key_pose: np.ndarray, key_time: float) -> np.ndarray:
     """Sweeps moved into the keyframe's ego frame: x, y, z, intensity, time_lag."""
     inv = invert_pose(key_pose)
-    parts = []
+    out = np.empty((sum(len(sw.points) for sw in sweeps), 5), dtype=np.float32)
+    start = 0
     for sw in sweeps:
-        pts = np.empty((len(sw.points), 5), dtype=np.float32)
+        part = out[start:start + len(sw.points)]
         rel = inv @ sw.ego_pose
-        pts[:, :3] = transform_points(rel, sw.points[:, :3].astype(np.float64))
-        pts[:, 3] = sw.points[:, 3]
-        pts[:, 4] = key_time - sw.timestamp
-        parts.append(pts)
-    return np.concatenate(parts) if parts else np.zeros((0, 5), np.float32)
+        part[:, :3] = transform_points(rel, sw.points[:, :3].astype(np.float64))
+        part[:, 3] = sw.points[:, 3]
+        part[:, 4] = key_time - sw.timestamp
+        start += len(sw.points)
+    return out
 
 
-def _boxes_in_ego(objs: list[SceneObject], t: float, pose: np.ndarray) -> np.ndarray:
-    world = np.array([o.box_at(t) for o in objs]).reshape(-1, 9)
+def _world_to_ego(world: np.ndarray, pose: np.ndarray) -> np.ndarray:
     inv = invert_pose(pose)
     out = world.copy()
     out[:, :3] = transform_points(inv, world[:, :3])
@@ -461,43 +461,58 @@ def _boxes_in_ego(objs: list[SceneObject], t: float, pose: np.ndarray) -> np.nda
     return out
 
 
+def _boxes_in_ego(objs: list[SceneObject], t: float, pose: np.ndarray) -> np.ndarray:
+    return _world_to_ego(np.array([o.box_at(t) for o in objs]).reshape(-1, 9), pose)
+
+
 def _visibility(lidar: Lidar, scan: Scan, boxes: np.ndarray, index: np.ndarray) -> np.ndarray:
-    """Per box: unblocked rays / rays aimed into the box, on the keyframe sweep (see module)."""
+    """Per box: unblocked rays / rays aimed into the box, on the keyframe sweep (see module).
+
+    All (box, ray) pairs at once: rays are azimuth-major, so a box's azimuth span is a block
+    of ray indices, and each pair is a slab test in the box's frame.
+    """
     vis = np.zeros(len(boxes), dtype=np.float32)
-    dirs = lidar.directions
     n_az, beams = lidar.sensor.azimuth_steps, lidar.sensor.beams
     step = 2 * np.pi / n_az
     hit_any = np.zeros(max(int(index.max(initial=-1)) + 1, 1), dtype=bool)
     seen = scan.ray_object[(scan.ray_object >= 0) & (scan.ray_object < len(hit_any))]
     hit_any[seen] = True
-    for m, (box, idx) in enumerate(zip(boxes, index, strict=True)):
-        if not hit_any[idx]:
-            continue  # no ray reaches it: visibility 0 whatever blocks it
-        # rays are azimuth-major, so the box's azimuth span is a block of ray indices
-        dist, reach = float(np.hypot(box[0], box[1])), 0.5 * float(np.hypot(box[3], box[4]))
-        if dist <= reach:
-            sel = np.arange(len(dirs))
-        else:
-            half = int(np.ceil(np.arcsin(min(reach / dist, 1.0)) / step)) + 1
-            k_c = int(round(np.arctan2(box[1], box[0]) / step))
-            ks = (k_c + np.arange(-half, min(half, (n_az - 1) // 2) + 1)) % n_az
-            sel = (ks[:, None] * beams + np.arange(beams)).ravel()
-        c, s = np.cos(box[6]), np.sin(box[6])
-        d = dirs[sel]
-        dl = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
-        o = -box[:3]
-        ol = np.array([c * o[0] + s * o[1], -s * o[0] + c * o[1], o[2]])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t1 = (-box[3:6] / 2 - ol) / dl
-            t2 = (box[3:6] / 2 - ol) / dl
+    todo = np.nonzero(hit_any[index])[0] if len(index) else np.zeros(0, np.int64)
+    if len(todo) == 0:
+        return vis  # no ray reaches any box: visibility 0 whatever blocks it
+    bx = boxes[todo]
+    dist, reach = np.hypot(bx[:, 0], bx[:, 1]), 0.5 * np.hypot(bx[:, 3], bx[:, 4])
+    around = dist <= reach  # the sensor is inside the box's circle: every ray
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.minimum(reach / np.where(around, 1.0, dist), 1.0)
+    half = np.ceil(np.arcsin(ratio) / step).astype(np.int64) + 1
+    k_c = np.round(np.arctan2(bx[:, 1], bx[:, 0]) / step).astype(np.int64)
+    first = np.where(around, 0, k_c - half)
+    count = np.where(around, n_az, half + np.minimum(half, (n_az - 1) // 2) + 1)
+    owner = np.repeat(np.arange(len(bx)), count)
+    ks = (first[owner] + np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count))
+    ks %= n_az
+    sel = (ks[:, None] * beams + np.arange(beams)).ravel()
+    owner = np.repeat(owner, beams)
+    c, s = np.cos(bx[:, 6])[owner], np.sin(bx[:, 6])[owner]
+    d = lidar.directions[sel]
+    dl = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+    o = -bx[:, :3]
+    cb, sb = np.cos(bx[:, 6]), np.sin(bx[:, 6])
+    ol = np.stack([cb * o[:, 0] + sb * o[:, 1], -sb * o[:, 0] + cb * o[:, 1], o[:, 2]], 1)
+    size = bx[:, 3:6]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = ((-size / 2 - ol)[owner]) / dl
+        t2 = ((size / 2 - ol)[owner]) / dl
         t_in = np.nanmax(np.minimum(t1, t2), axis=1)
         t_out = np.nanmin(np.maximum(t1, t2), axis=1)
-        aimed = (t_in <= t_out) & (t_out > 0) & (t_in < lidar.sensor.max_range)
-        rays = sel[aimed]
-        reached = int((scan.ray_object[rays] == idx).sum())
-        blocked = int((scan.ray_range[rays] < np.maximum(t_in[aimed], 0) - 0.05).sum())
-        if reached + blocked:
-            vis[m] = reached / (reached + blocked)
+    aimed = (t_in <= t_out) & (t_out > 0) & (t_in < lidar.sensor.max_range)
+    rays, who = sel[aimed], owner[aimed]
+    reached = np.bincount(who, scan.ray_object[rays] == index[todo][who], len(bx))
+    blocked = np.bincount(who, scan.ray_range[rays] < np.maximum(t_in[aimed], 0) - 0.05,
+                          len(bx))  # fmt: skip
+    seen_any = reached + blocked > 0
+    vis[todo[seen_any]] = reached[seen_any] / (reached[seen_any] + blocked[seen_any])
     return vis
 
 
@@ -508,11 +523,11 @@ def make_keyframe(world: World, lidar: Lidar, history: list[Sweep], scan: Scan, 
     t, pose = key.timestamp, key.ego_pose
     merged = _merge(history, pose, t)
     targets = [(i, o) for i, o in enumerate(world.objects) if o.is_target]
-    ego_xy = pose[:2, 3]
-    in_range = [(i, o) for i, o in targets
-                if np.hypot(*(np.array(o.box_at(t)[:2]) - ego_xy)) <= lidar.sensor.max_range]  # fmt: skip
-    objs = [o for _, o in in_range]
-    boxes = _boxes_in_ego(objs, t, pose)
+    world_boxes = np.array([o.box_at(t) for _, o in targets]).reshape(-1, 9)
+    gap = world_boxes[:, :2] - pose[:2, 3]
+    near = np.nonzero(np.hypot(gap[:, 0], gap[:, 1]) <= lidar.sensor.max_range)[0]
+    objs = [targets[k][1] for k in near]
+    boxes = _world_to_ego(world_boxes[near], pose)
     return Frame(
         token=f"{scene}_{index:04d}",
         scene=scene,
@@ -521,9 +536,10 @@ def make_keyframe(world: World, lidar: Lidar, history: list[Sweep], scan: Scan, 
         ego_pose=pose.copy(),
         boxes=Boxes(boxes.astype(np.float32), [o.kind for o in objs]),
         attributes=[o.attribute_at(t) for o in objs],
-        num_lidar_pts=points_in_boxes(merged[:, :3], boxes),
+        num_lidar_pts=points_in_boxes(merged, boxes),
         instance_ids=[f"{scene}_{o.uid:04d}" for o in objs],
-        visibility=_visibility(lidar, scan, boxes, np.array([i for i, _ in in_range], np.int64)),
+        visibility=_visibility(lidar, scan, boxes, np.array([targets[k][0] for k in near],
+                                                             np.int64)),  # fmt: skip
         index_in_scene=index,
     )
 

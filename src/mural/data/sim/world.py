@@ -470,7 +470,8 @@ class World:
             cached[1] < radius
         ):
             near = _near(poses, radii, center, radius + self.static_margin)
-            layer = mesh_layer(self.objects, t, near[self._static_mask[near]], poses=poses)
+            layer = mesh_layer(self.objects, t, near[self._static_mask[near]], with_spans=True,
+                               poses=poses)  # fmt: skip
             self._static = cached = (center.copy(), radius, layer)
         near = _near(poses, radii, center, radius)
         moving = near[~self._static_mask[near]]
@@ -529,8 +530,8 @@ def mesh_layer(objects: list[SceneObject], t: float, index: np.ndarray,
                coarse: np.ndarray | None = None) -> MeshLayer:  # fmt: skip
     """The meshes of ``objects[index]`` at time ``t``; ``face_object`` indexes ``objects``.
 
-    ``with_spans`` records each object's bounding circle so the LiDAR casts only the rays
-    that can reach it (worth it for a few small moving objects, not for long facades).
+    ``with_spans`` records each object's bounding circle and top so the LiDAR casts only the
+    rays that can reach it.
     """
     index = np.asarray(index, dtype=np.int64)
     if len(index) == 0:
@@ -553,9 +554,12 @@ def mesh_layer(objects: list[SceneObject], t: float, index: np.ndarray,
     verts[:, 2] = local[:, 2] + p[:, 2]
     offsets = np.concatenate([[0], np.cumsum(nv)[:-1]])
     faces = np.concatenate([f for _, f in meshes]) + np.repeat(offsets, nf)[:, None]
+    if not with_spans:
+        return MeshLayer(verts, faces, np.repeat(index, nf))
     radii = np.array([objects[i].radius for i in index])
     spans = np.column_stack([poses[:, 0], poses[:, 1], radii + 0.05])
-    return MeshLayer(verts, faces, np.repeat(index, nf), spans if with_spans else None)
+    tops = np.maximum.reduceat(verts[:, 2], offsets) + 0.05
+    return MeshLayer(verts, faces, np.repeat(index, nf), spans, tops)
 
 
 def build_cast_scene(objects: list[SceneObject], t: float, road: RoadLayout,

@@ -1,0 +1,264 @@
+"""Algorithm 1, the static WCET scheduler, and the four predictors."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+import torch
+
+from mural.anytime.emulate import LayerCounts, MaxPoolEmulator
+from mural.anytime.latency import (
+    LatencyModel,
+    LayerFit,
+    LookupTable,
+    Quadratic,
+    ResolutionLatency,
+)
+from mural.anytime.predictors import (
+    HistoryPredictor,
+    LookupTablePredictor,
+    MuralPredictor,
+    StaticWCETPredictor,
+    build_predictor,
+)
+from mural.anytime.scheduler import DeadlineError, DynamicScheduler, StaticScheduler
+from mural.models.config import ModelConfig
+from mural.models.detector import Detector
+from mural.ops.sparse import recording
+from mural.types import GridSpec, PointCloud, Resolution, StageTimes
+
+RANGE = (-16.0, -16.0, -3.0, 16.0, 16.0, 3.0)
+SIZES = (0.25, 0.4, 0.5)
+
+
+def res(size: float) -> Resolution:
+    return Resolution(GridSpec.pillars(RANGE, size))
+
+
+CLOUD = PointCloud.from_array(
+    np.random.default_rng(0).uniform([-16, -16, -2, 0, 0], [16, 16, 2, 1, 0], (4000, 5)).astype(
+        np.float32
+    )
+)
+
+
+class FakeClock:
+    """Advances only when told (or by ``tick`` per reading)."""
+
+    def __init__(self, start: float = 100.0, tick: float = 0.0) -> None:
+        self.now = start
+        self.tick = tick
+
+    def __call__(self) -> float:
+        t = self.now
+        self.now += self.tick
+        return t
+
+
+class FixedPredictor:
+    """Predicts fixed totals; may advance a clock while predicting (scheduling overhead)."""
+
+    def __init__(self, totals: dict[str, float], clock: FakeClock | None = None,
+                 cost: float = 0.0) -> None:
+        self.totals = totals
+        self.clock = clock
+        self.cost = cost
+        self.asked: list[str] = []
+
+    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        self.asked.append(resolution.name)
+        if self.clock is not None:
+            self.clock.now += self.cost
+        return StageTimes(sparse=self.totals[resolution.name])
+
+    def observe(self, measured, counts, resolution, cloud=None) -> None:  # type: ignore[no-untyped-def]
+        pass
+
+
+RESOLUTIONS = [res(0.5), res(0.25), res(0.4)]  # deliberately unsorted
+TOTALS = {"0.250": 0.090, "0.400": 0.060, "0.500": 0.040}
+
+
+# ----------------------------------------------------------------------------- Algorithm 1
+
+
+def test_picks_the_finest_that_fits() -> None:
+    p = FixedPredictor(TOTALS)
+    s = DynamicScheduler(RESOLUTIONS, p, FakeClock())
+    d = s.choose(CLOUD, 0.070)
+    assert d.resolution.name == "0.400" and not d.fallback
+    assert p.asked == ["0.250", "0.400"]  # finest first, stops at the first fit
+    assert [c.fits for c in d.candidates] == [False, True]
+    assert d.predicted.total == pytest.approx(0.060)
+    assert d.remaining == pytest.approx(0.070)
+    assert d.reason == (
+        "0.400 m: predicted 60.0 ms <= 70.0 ms left; 0.250 m predicted 90.0 ms did not fit"
+    )
+    assert s.choose(CLOUD, 0.090).resolution.name == "0.250"  # <= fits exactly
+
+
+def test_remaining_time_is_reread_after_each_prediction() -> None:
+    # 0.400 would fit a 70 ms deadline, but each prediction costs 6 ms of the budget: after
+    # two predictions 58 ms remain, so 0.400 (60 ms) no longer fits and 0.500 is chosen.
+    clock = FakeClock()
+    s = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS, clock, cost=0.006), clock)
+    d = s.choose(CLOUD, 0.070)
+    assert d.resolution.name == "0.500"
+    assert [round(c.remaining, 6) for c in d.candidates] == [0.064, 0.058, 0.052]
+    # Time spent before scheduling (frame_start earlier) counts too.
+    clock2 = FakeClock(start=10.0)
+    s2 = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), clock2)
+    assert s2.choose(CLOUD, 0.070, frame_start=10.0).resolution.name == "0.400"
+    assert s2.choose(CLOUD, 0.070, frame_start=9.985).resolution.name == "0.500"
+
+
+def test_a_later_candidate_fits_only_while_time_is_left() -> None:
+    # 9.9 ms per prediction: 40.3 ms remain for 0.500 (40 ms): it fits.
+    clock = FakeClock()
+    s = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS, clock, cost=0.0099), clock)
+    d = s.choose(CLOUD, 0.070)
+    assert d.resolution.name == "0.500" and not d.fallback
+    assert d.remaining == pytest.approx(0.0403)
+    # 11 ms per prediction: 37 ms remain, nothing fits, the coarsest is the fallback.
+    clock = FakeClock()
+    s = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS, clock, cost=0.011), clock)
+    d = s.choose(CLOUD, 0.070)
+    assert d.resolution.name == "0.500" and d.fallback
+    assert d.remaining == pytest.approx(0.037)
+
+
+def test_nothing_fits_falls_back_to_the_coarsest() -> None:
+    s = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock())
+    d = s.choose(CLOUD, 0.010)
+    assert d.fallback and d.resolution.name == "0.500"
+    assert len(d.candidates) == 3 and not any(c.fits for c in d.candidates)
+    assert d.reason.startswith("0.500 m (coarsest, nothing fit): predicted 40.0 ms > 10.0 ms")
+    assert "0.250 m predicted 90.0 ms did not fit" in d.reason
+
+
+@pytest.mark.parametrize("deadline", [0.0, -0.05, math.nan, math.inf, -math.inf, "soon"])
+def test_bad_deadlines_are_refused(deadline: object) -> None:
+    s = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock())
+    with pytest.raises(DeadlineError, match="deadline must be"):
+        s.choose(CLOUD, deadline)  # type: ignore[arg-type]
+    assert issubclass(DeadlineError, ValueError)
+
+
+def test_no_resolutions_is_refused() -> None:
+    with pytest.raises(ValueError, match="at least one resolution"):
+        DynamicScheduler([], FixedPredictor(TOTALS))
+
+
+# ----------------------------------------------------------------------------- hand-made model
+
+
+def _fit(c2: float, c1: float, c0: float, x_max: float = 5000.0) -> Quadratic:
+    return Quadratic((c2, c1, c0), 0.0, 0.0, 10, 0.0, x_max)
+
+
+def latency_model(layer_names: Sequence[str] = ("a", "b")) -> LatencyModel:
+    entries = []
+    for k, size in enumerate(SIZES):
+        scale = 1.0 / (k + 1)  # coarser is faster
+        entries.append(
+            ResolutionLatency(
+                resolution=res(size),
+                pfe=_fit(0.0, 1e-7, 0.001),
+                layers=tuple(LayerFit(n, _fit(0.0, 2e-6 * scale, 0.0)) for n in layer_names),
+                stage_p99=StageTimes(0.004, 0.02 * scale, 0.01 * scale, 0.002),
+                e2e_p99=0.05 * scale,
+                e2e_min=0.02 * scale,
+                num_samples=10,
+            )
+        )
+    rows = [[StageTimes(sparse=t * s) for s in (1.0, 0.5, 1 / 3)] for t in (0.03, 0.06, 0.09)]
+    lut = LookupTable(("0.250", "0.400", "0.500"), rows)
+    return LatencyModel("m", "pillarnet", "h", "cpu", 1, entries, lut)
+
+
+def test_static_scheduler_uses_the_wcet() -> None:
+    lat = latency_model()
+    s = StaticScheduler(lat, FakeClock())
+    assert s.choose(CLOUD, 0.05).resolution.name == "0.250"  # WCET 50 ms fits exactly
+    assert s.choose(CLOUD, 0.03).resolution.name == "0.400"  # 25 ms
+    d = s.choose(CLOUD, 0.01)
+    assert d.fallback and d.resolution.name == "0.500"
+    p = StaticWCETPredictor(lat).predict(CLOUD, res(0.4))
+    assert p.total == pytest.approx(0.025)
+
+
+# ----------------------------------------------------------------------------- predictors
+
+
+def test_history_predictor_uses_last_counts_then_scales_then_falls_back() -> None:
+    lat = latency_model()
+    h = HistoryPredictor(lat)
+    r25, r40 = res(0.25), res(0.4)
+    # Never seen: each layer's calibration maximum (5000).
+    assert h.layer_inputs(CLOUD, r25) == [5000.0, 5000.0]
+    h.observe(StageTimes(), [LayerCounts("a", 1000, 900), LayerCounts("b", 900, 900)], r25,
+              CLOUD)
+    assert h.layer_inputs(CLOUD, r25) == [1000.0, 900.0]  # last frame ran r25: as they are
+    expect = 1e-7 * 4000 + 0.001 + 2e-6 * 1900 + 0.01 + 0.002
+    assert h.predict(CLOUD, r25).total == pytest.approx(expect)
+    # The next frame ran r40; r25's counts are older now: scaled by points (2000 / 4000).
+    half = PointCloud(CLOUD.points[:2000])
+    h.observe(StageTimes(), [LayerCounts("a", 10, 10), LayerCounts("b", 10, 10)], r40, CLOUD)
+    assert h.layer_inputs(half, r25) == [500.0, 450.0]
+    assert h.layer_inputs(half, r40) == [10.0, 10.0]
+
+
+def test_lookup_predictor_takes_the_nearest_row() -> None:
+    lat = latency_model()
+    p = LookupTablePredictor(lat)
+    assert p.predict(CLOUD, res(0.25)).total == pytest.approx(0.09)  # no history: slowest
+    p.observe(StageTimes(sparse=0.032), None, res(0.4))  # row 1 at 0.400 is 30 ms
+    assert p.row() == 1
+    assert p.predict(CLOUD, res(0.25)).total == pytest.approx(0.06)
+    assert p.predict(CLOUD, res(0.5)).total == pytest.approx(0.02)
+    with pytest.raises(KeyError, match="no resolution 0.320"):
+        p.observe(StageTimes(), None, Resolution(GridSpec.from_grid(RANGE, 100)))
+    no_table = latency_model()
+    no_table.lookup = None
+    with pytest.raises(ValueError, match="no lookup table"):
+        build_predictor("lookup", no_table)
+
+
+def test_mural_predictor_sums_layer_fits_at_the_real_counts() -> None:
+    torch.manual_seed(0)
+    cfg = ModelConfig(
+        name="tiny", arch="pillarnet", point_range=RANGE, pillar_sizes=list(SIZES),
+        pfe={"channels": [8]}, sparse={"channels": [8, 16, 16, 16]},
+        bev={"layer_nums": [1], "layer_strides": [1], "num_filters": [16],
+             "upsample_factors": [2.0], "num_upsample_filters": [16]},
+        head={"shared_channels": 8, "head_channels": 8},
+    )
+    model = Detector(cfg).eval()
+    emulator = MaxPoolEmulator.from_detector(model)
+    lat = latency_model(emulator.layer_names)
+    p = MuralPredictor(lat, emulator)
+    for k, size in enumerate(SIZES):
+        model.set_grid(cfg.grid_for(size))
+        with torch.no_grad(), recording(model.sparse_backbone) as rec:
+            model.run_sparse(model.run_pfe([torch.from_numpy(CLOUD.points)]))
+        real_inputs = sum(v[-1][0] for v in rec.values())
+        want = 2e-6 / (k + 1) * real_inputs
+        got = p.predict(CLOUD, res(size))
+        assert got.sparse == pytest.approx(want)
+        assert got.pfe == pytest.approx(1e-7 * CLOUD.num_points + 0.001)
+        assert got.dense == pytest.approx(0.01 / (k + 1))
+    # Predictions differ with the cloud: fewer points, fewer active sites, less time.
+    sparse_cloud = PointCloud(CLOUD.points[:500])
+    assert p.predict(sparse_cloud, res(0.25)).sparse < p.predict(CLOUD, res(0.25)).sparse
+
+
+def test_dynamic_scheduler_on_the_real_clock() -> None:
+    lat = latency_model()
+    s = DynamicScheduler(lat.resolutions, StaticWCETPredictor(lat))
+    d = s.choose(CLOUD, 0.03)
+    assert d.resolution.name == "0.400" and 0 < d.remaining <= 0.03
+    with pytest.raises(ValueError, match="unknown predictor"):
+        build_predictor("oracle", lat)
