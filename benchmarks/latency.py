@@ -1,0 +1,166 @@
+"""Latency prediction error (MURAL max-pool vs VALO history) and scheduling overhead.
+
+1. Calibrates the model on simulated train-recipe frames (``mural.anytime.calibrate``).
+2. Drives through simulated val scenes in order, at each resolution: before each frame the
+   MURAL and history predictors predict the sparse stage and end-to-end time, then the frame
+   runs (per-layer timing) and the history predictor observes it. Errors are predicted minus
+   measured.
+3. Times ``choose()`` of each scheduler variant per frame; overhead is also given as a share
+   of the median end-to-end time at the finest resolution.
+
+Writes ``benchmarks/results/latency.json`` and ``benchmarks/results/latency_error_cdf.png``.
+
+    python benchmarks/latency.py --checkpoint runs/pn_0.250/model.safetensors
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from mural.anytime.calibrate import calibrate  # noqa: E402
+from mural.anytime.emulate import LayerCounts, MaxPoolEmulator  # noqa: E402
+from mural.anytime.latency import model_resolutions  # noqa: E402
+from mural.anytime.predictors import HistoryPredictor, MuralPredictor  # noqa: E402
+from mural.anytime.scheduler import DynamicScheduler, StaticScheduler  # noqa: E402
+from mural.anytime.timing import apply_resolution, run_timed  # noqa: E402
+from mural.atomic import atomic_write, atomic_write_json  # noqa: E402
+from mural.data.sim import iter_frames, load_recipe, recipe_seeds  # noqa: E402
+from mural.models.checkpoint import build_from_checkpoint  # noqa: E402
+from mural.models.detector import Detector  # noqa: E402
+from mural.train.config import load_run_config  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from baselines import machine  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"
+
+
+def load_model(checkpoint: str | None, config: str) -> tuple[Detector, str]:
+    if checkpoint and Path(checkpoint).exists():
+        return build_from_checkpoint(checkpoint), str(checkpoint)
+    model = Detector(load_run_config(REPO / config).model).eval()
+    return model, f"random weights from {config} (no checkpoint given or found)"
+
+
+def p95_abs(errors: list[float]) -> float:
+    return float(np.percentile(np.abs(errors), 95)) if errors else float("nan")
+
+
+def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredictor) -> dict:
+    out: dict[str, dict] = {}
+    for res in model_resolutions(model):
+        apply_resolution(model, res)
+        rec: dict[str, list[float]] = {k: [] for k in
+                                       ("sparse_mural", "sparse_history", "e2e_mural",
+                                        "e2e_history", "sparse_ms", "e2e_ms")}
+        for frame in tqdm(frames, desc=f"drive @ {res.name} m", leave=False):
+            pm = mural.predict(frame.cloud, res)
+            ph = history.predict(frame.cloud, res)
+            run = run_timed(model, frame.cloud, per_layer=True)
+            counts = [LayerCounts(t.name, t.num_in, t.num_out) for t in run.layers]
+            history.observe(run.times, counts, res, frame.cloud)
+            t = run.times
+            rec["sparse_mural"].append(1e3 * (pm.sparse - t.sparse))
+            rec["sparse_history"].append(1e3 * (ph.sparse - t.sparse))
+            rec["e2e_mural"].append(1e3 * (pm.total - t.total))
+            rec["e2e_history"].append(1e3 * (ph.total - t.total))
+            rec["sparse_ms"].append(1e3 * t.sparse)
+            rec["e2e_ms"].append(1e3 * t.total)
+        med = statistics.median(rec["e2e_ms"])
+        out[res.name] = {
+            "errors_ms": {k: rec[k] for k in rec if "_" in k and not k.endswith("_ms")},
+            "median_sparse_ms": statistics.median(rec["sparse_ms"]),
+            "median_e2e_ms": med,
+            "p95_abs_error_ms": {k: p95_abs(rec[k]) for k in
+                                 ("sparse_mural", "sparse_history", "e2e_mural", "e2e_history")},
+            "e2e_mural_p95_over_median_e2e": p95_abs(rec["e2e_mural"]) / med,
+        }
+    return out
+
+
+def overhead(model: Detector, frames, latency, emulator) -> dict[str, float]:
+    """Median ms of one ``choose()`` per variant, at a deadline the finest fits and at one
+    nothing fits (every candidate predicted)."""
+    res = model_resolutions(model)
+    variants = {
+        "DS (MURAL max-pool)": DynamicScheduler(res, MuralPredictor(latency, emulator)),
+        "DS (history)": DynamicScheduler(res, HistoryPredictor(latency)),
+        "SS (static WCET)": StaticScheduler(latency),
+    }
+    result: dict[str, float] = {}
+    for name, sched in variants.items():
+        for label, deadline in (("finest fits", 10.0), ("nothing fits", 1e-6)):
+            times = []
+            for frame in frames:
+                t0 = time.perf_counter()
+                sched.choose(frame.cloud, deadline)
+                times.append(time.perf_counter() - t0)
+            result[f"{name}, {label}"] = 1e3 * statistics.median(times)
+    return result
+
+
+def plot_cdf(results: dict, path: Path) -> None:
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, stage in zip(axes, ("sparse", "e2e"), strict=True):
+        for rname, r in results.items():
+            for method, style in (("mural", "-"), ("history", "--")):
+                e = np.sort(r["errors_ms"][f"{stage}_{method}"])
+                ax.plot(e, np.linspace(0, 1, len(e)), style, label=f"{method} @ {rname} m")
+        ax.axvline(0, color="gray", linewidth=0.5)
+        ax.set_xlabel(f"{'sparse stage' if stage == 'sparse' else 'end-to-end'}: predicted - actual (ms)")
+        ax.set_ylabel("CDF")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    atomic_write(path, lambda p: fig.savefig(p, dpi=110, format="png"))
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", default=str(REPO / "runs" / "pn_0.250" / "model.safetensors"))
+    p.add_argument("--config", default="configs/pillarnet_synth.yaml",
+                   help="used with random weights when the checkpoint does not exist")
+    p.add_argument("--calib-samples", type=int, default=60)
+    p.add_argument("--calib-scenes", type=int, default=3)
+    p.add_argument("--val-scenes", type=int, default=2)
+    p.add_argument("--frames", type=int, default=10, help="keyframes per scene")
+    args = p.parse_args(argv)
+    model, source = load_model(args.checkpoint, args.config)
+    train, val = load_recipe("train"), load_recipe("val")
+    calib_frames = list(iter_frames(train, recipe_seeds(train, args.calib_scenes), args.frames))
+    val_frames = list(iter_frames(val, recipe_seeds(val, args.val_scenes), args.frames))
+    latency = calibrate(model, None, calib_frames, args.calib_samples,
+                        RESULTS / "latency_model" / "latency.json", resume=False)
+    emulator = MaxPoolEmulator.from_detector(model)
+    results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency))
+    over = overhead(model, val_frames, latency, emulator)
+    finest = min(results, key=float)
+    share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}
+    plot_cdf(results, RESULTS / "latency_error_cdf.png")
+    atomic_write_json(RESULTS / "latency.json", {
+        "machine": machine(), "model": source, "arch": model.config.arch,
+        "calibration": {"samples_per_resolution": args.calib_samples, "frames": len(calib_frames)},
+        "val_frames": len(val_frames), "resolutions": results,
+        "overhead_ms": over, "overhead_share_of_finest_median_e2e": share,
+    })
+    for name, r in results.items():
+        print(name, {k: round(v, 2) for k, v in r["p95_abs_error_ms"].items()},
+              f"median e2e {r['median_e2e_ms']:.1f} ms")
+    print({k: round(v, 2) for k, v in over.items()})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
