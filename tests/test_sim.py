@@ -311,3 +311,71 @@ def test_recipe_rejects_negative_speed():
                                         "vehicle_stopped_fraction": 0.5}})  # fmt: skip
     with pytest.raises(RecipeError, match="unknown recipe 'nope'"):
         load_recipe("nope")
+
+
+# ---------------------------------------------------------------- speed-ups keep results
+
+
+def test_ray_preselection_changes_no_return():
+    """Casting only the rays the span/top test lets through equals casting every ray."""
+    from dataclasses import replace
+
+    from mural.data.sim.lidar import CastScene
+
+    rec = load_recipe("train")
+    world, ego = generate_world(rec, seed=2, duration=1.0)
+    lidar = Lidar(rec.sensor.model_copy(update={"beams": 16, "azimuth_steps": 500}))
+    for t in (0.0, 0.5):
+        pose = ego.pose_at(t)
+        scene = world.cast_scene(t, pose[:2, 3], rec.sensor.max_range)
+        assert all(layer.spans is not None and layer.tops is not None for layer in scene.layers)
+        every = CastScene([replace(layer, spans=None, tops=None) for layer in scene.layers],
+                          scene.object_reflectivity, scene.ground_reflectivity)  # fmt: skip
+        a = lidar.cast(scene, pose, np.random.default_rng(5))
+        b = lidar.cast(every, pose, np.random.default_rng(5))
+        assert a.points.tobytes() == b.points.tobytes()
+        assert np.array_equal(a.ray_object, b.ray_object)
+        assert np.array_equal(a.ray_range, b.ray_range)
+        assert (a.point_object >= 0).sum() > 100  # objects were hit, not just the ground
+
+
+def test_embree_mesh_matches_trimesh_intersector():
+    import trimesh
+    from trimesh import util
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    from mural.data.sim.lidar import EmbreeMesh
+
+    rng = np.random.default_rng(3)
+    parts = [trimesh.creation.box(extents=rng.uniform(0.5, 4, 3)) for _ in range(30)]
+    for p in parts:
+        p.apply_translation(rng.uniform(-30, 30, 3))
+    mesh = trimesh.util.concatenate(parts)
+    origin = np.array([0.3, -0.2, 1.8])
+    dirs = rng.normal(size=(4000, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    ref = RayMeshIntersector(mesh).intersects_first(np.broadcast_to(origin, dirs.shape), dirs)
+    unit = util.unitize(np.array(dirs, dtype=np.float32)).astype(np.float32)
+    got = EmbreeMesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)).first(
+        origin.astype(np.float32), unit
+    )
+    assert (ref >= 0).sum() > 100
+    assert np.array_equal(got, ref)
+
+
+def test_points_in_boxes_float32_cloud_near_box_faces():
+    rng = np.random.default_rng(4)
+    boxes = np.column_stack([rng.uniform(-40, 40, (30, 2)), rng.uniform(-1, 0, 30),
+                             rng.uniform(0.3, 6, (30, 3)), rng.uniform(-np.pi, np.pi, 30),
+                             np.zeros((30, 2))])  # fmt: skip
+    # points spread over the boxes and their surroundings, many right at their faces
+    centre = boxes[rng.integers(0, 30, 40000)]
+    local = rng.uniform(-0.6, 0.6, (40000, 3)) * centre[:, 3:6]
+    c, s = np.cos(centre[:, 6]), np.sin(centre[:, 6])
+    pts = np.column_stack([centre[:, 0] + c * local[:, 0] - s * local[:, 1],
+                           centre[:, 1] + s * local[:, 0] + c * local[:, 1],
+                           centre[:, 2] + local[:, 2]]).astype(np.float32)  # fmt: skip
+    pts = np.concatenate([pts, rng.uniform(-60, 60, (20000, 3)).astype(np.float32)])
+    got = points_in_boxes(pts, boxes)
+    assert got.sum() > 10000
+    assert np.array_equal(got, _brute_force_counts(pts.astype(np.float64), boxes))

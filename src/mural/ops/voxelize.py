@@ -273,11 +273,18 @@ class _SortedRuns:
         return out.index_copy_(0, self.order, cell_id)
 
 
-def _order_cells(cell_key: Tensor, first: Tensor, cells_per_sample: int) -> Tensor:
-    """Permutation of cells by (sample, input index of first point)."""
+def _order_cells(cell_key: Tensor, first: Tensor, cells_per_sample: int,
+                 first_sorted: bool = False) -> Tensor | None:  # fmt: skip
+    """Permutation of cells by (sample, input index of first point); None if the identity.
+
+    ``first_sorted``: ``first`` is ascending, so the cells are in order already when their
+    samples never decrease (always for one sample, or samples passed as a list).
+    """
     if not first.numel():
-        return first
+        return None
     sample = torch.div(cell_key, cells_per_sample, rounding_mode="floor")
+    if first_sorted and bool((sample[1:] >= sample[:-1]).all()):
+        return None
     return torch.argsort(sample * (int(first.max()) + 1) + first)
 
 
@@ -293,8 +300,9 @@ def _group_dense(key: Tensor, trash: int, cells_per_sample: int) -> _Groups:
     # A point is its cell's first exactly where the table holds its own index.
     first = torch.nonzero(table.index_select(0, key) == ar).squeeze(1)
     cell_key = key.index_select(0, first)
-    order = _order_cells(cell_key, first, cells_per_sample)
-    cell_key = cell_key.index_select(0, order)
+    order = _order_cells(cell_key, first, cells_per_sample, first_sorted=True)
+    if order is not None:
+        cell_key = cell_key.index_select(0, order)
     m = cell_key.shape[0]
     table.index_copy_(0, cell_key, torch.arange(m, device=dev, dtype=itype))
     p2c = table.index_select(0, key).long()
@@ -318,6 +326,8 @@ def _group_sort(key: Tensor, trash: int, cells_per_sample: int) -> _Groups:
     run_counts = torch.diff(starts, append=torch.tensor([n], device=dev))[:m]
     run = torch.cumsum(new, 0) - 1
     order = _order_cells(run_keys[:m], perm.index_select(0, starts[:m]), cells_per_sample)
+    if order is None:
+        order = torch.arange(m, device=dev)
     return _Groups(
         run_keys[:m].index_select(0, order),
         run_counts.index_select(0, order),

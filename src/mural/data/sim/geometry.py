@@ -6,6 +6,8 @@ Poses are 4x4 world-from-ego (or world-from-object) float64 matrices. Boxes are 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 
@@ -63,6 +65,7 @@ def _inside_one(xyz: np.ndarray, box: np.ndarray) -> np.ndarray:
 
 _CELL = 1.0  # metres: points are bucketed in a 1 m BEV grid, sorted by (column, row)
 _OFF = 16384  # cell offset, so that keys of +-16 km fit an int32
+_PRE_CELL = 0.5  # metres: cells of the coarse test of which points can be in a box at all
 
 
 def _cell_keys(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -113,43 +116,64 @@ def points_in_boxes_mask(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return mask
 
 
-def _near_any_box(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """Indices of the points in a BEV cell that some box's bounding square meets.
+@dataclass(frozen=True)
+class _BoxCells:
+    """The cells of a coarse BEV grid that each box's bounding square meets.
 
-    A superset of the points inside any box (squares grow by a margin far above the
-    rounding of the points' dtype), computed in that dtype: most of a merged cloud is road
-    and walls far from every box, and only the rest needs the float64 test.
+    Squares grow by a margin far above the rounding of float32 points, so every point
+    inside a box lies in one of its cells.
     """
-    r = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + 0.01
-    lo = np.array([(boxes[:, 0] - r).min(), (boxes[:, 1] - r).min()]) - _CELL
-    side = np.ceil((np.array([(boxes[:, 0] + r).max(), (boxes[:, 1] + r).max()]) - lo)
-                   / _CELL).astype(np.int64) + 2  # fmt: skip
-    # rectangles of covered cells, marked with a 2D difference array and two cumulative sums
-    a = np.floor((boxes[:, :2] - r[:, None] - lo) / _CELL).astype(np.int64)
-    b = np.floor((boxes[:, :2] + r[:, None] - lo) / _CELL).astype(np.int64) + 1
-    diff = np.zeros((side[0] + 1, side[1] + 1), dtype=np.int32)
-    np.add.at(diff, (a[:, 0], a[:, 1]), 1)
-    np.add.at(diff, (b[:, 0], a[:, 1]), -1)
-    np.add.at(diff, (a[:, 0], b[:, 1]), -1)
-    np.add.at(diff, (b[:, 0], b[:, 1]), 1)
-    covered = (diff.cumsum(0).cumsum(1) > 0).ravel()
-    dt = points.dtype if points.dtype in (np.float32, np.float64) else np.float64
-    gx = np.floor((points[:, 0] - dt.type(lo[0])) / dt.type(_CELL))
-    gy = np.floor((points[:, 1] - dt.type(lo[1])) / dt.type(_CELL))
-    ok = (gx >= 0) & (gx < side[0]) & (gy >= 0) & (gy < side[1])
-    cell = np.where(ok, gx, 0).astype(np.int64) * (side[1] + 1) + np.where(ok, gy, 0).astype(np.int64)
-    return np.nonzero(ok & covered[cell])[0]
+
+    lo: np.ndarray  # (2,) float64 corner of the grid
+    side: np.ndarray  # (2,) int64 cells along x and y
+    first: np.ndarray  # (M, 2) int64 first cell of each box's square along x and y
+    stop: np.ndarray  # (M, 2) int64 one past the last
+
+    @staticmethod
+    def of(boxes: np.ndarray) -> _BoxCells:
+        r = 0.5 * np.hypot(boxes[:, 3], boxes[:, 4]) + 0.01
+        lo = np.array([(boxes[:, 0] - r).min(), (boxes[:, 1] - r).min()]) - _PRE_CELL
+        hi = np.array([(boxes[:, 0] + r).max(), (boxes[:, 1] + r).max()])
+        side = np.ceil((hi - lo) / _PRE_CELL).astype(np.int64) + 2
+        first = np.floor((boxes[:, :2] - r[:, None] - lo) / _PRE_CELL).astype(np.int64)
+        stop = np.floor((boxes[:, :2] + r[:, None] - lo) / _PRE_CELL).astype(np.int64) + 1
+        return _BoxCells(lo, side, first, stop)
+
+    def point_cells(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Indices of the points inside the grid, and their cells (computed in their dtype)."""
+        dt = points.dtype if points.dtype in (np.float32, np.float64) else np.float64
+        gx = np.floor((points[:, 0] - dt.type(self.lo[0])) / dt.type(_PRE_CELL))
+        gy = np.floor((points[:, 1] - dt.type(self.lo[1])) / dt.type(_PRE_CELL))
+        ok = np.nonzero((gx >= 0) & (gx < self.side[0]) & (gy >= 0) & (gy < self.side[1]))[0]
+        return ok, gx[ok].astype(np.int64) * self.side[1] + gy[ok].astype(np.int64)
+
+    def covered(self) -> np.ndarray:
+        """(side_x * side_y,) bool: the cell lies in some box's square."""
+        diff = np.zeros((self.side[0] + 1, self.side[1] + 1), dtype=np.int32)
+        # rectangles marked in a 2D difference array, filled by two cumulative sums
+        np.add.at(diff, (self.first[:, 0], self.first[:, 1]), 1)
+        np.add.at(diff, (self.stop[:, 0], self.first[:, 1]), -1)
+        np.add.at(diff, (self.first[:, 0], self.stop[:, 1]), -1)
+        np.add.at(diff, (self.stop[:, 0], self.stop[:, 1]), 1)
+        return (diff.cumsum(0).cumsum(1)[: self.side[0], : self.side[1]] > 0).ravel()
 
 
 def points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(M,) int64: how many of the points lie inside each box (see :func:`points_in_boxes_mask`)."""
+    """(M,) int64: how many of the points lie inside each box (see :func:`points_in_boxes_mask`).
+
+    Only the points in a coarse cell that some box's bounding square meets are tested (in
+    float64); the cells are found in the points' own dtype, so a float32 cloud is not
+    converted as a whole (most of a merged cloud is road and walls far from every box).
+    """
     pts, bx = np.asarray(points), np.asarray(boxes)
     _check(pts[:0], bx)
     bx = bx[:, :7].astype(np.float64)
     counts = np.zeros(len(bx), dtype=np.int64)
     if len(pts) == 0 or len(bx) == 0:
         return counts
-    xyz = pts[_near_any_box(pts, bx), :3].astype(np.float64)
+    grid = _BoxCells.of(bx)
+    idx, cell = grid.point_cells(pts)
+    xyz = pts[idx[grid.covered()[cell]], :3].astype(np.float64)
     if len(xyz) == 0:
         return counts
     order, keys = _sort_points(xyz)

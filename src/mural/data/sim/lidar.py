@@ -15,6 +15,7 @@ clipped to 0..255.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -42,6 +43,26 @@ def _device() -> rtcore.EmbreeDevice:
     return _DEVICE
 
 
+_FACE_ROWS: OrderedDict[bytes, np.ndarray] = OrderedDict()
+
+
+def _face_rows(faces: np.ndarray) -> np.ndarray:
+    """``faces`` as a 1-D object array of (i, j, k) tuples, cached for the last few meshes.
+
+    embreex copies the index buffer in an untyped Cython loop (``faces[i][0]``), where a
+    tuple row costs a fraction of a numpy row view; and the moving objects' layer has the
+    same faces sweep after sweep (only the vertices move), so the tuples are made once.
+    """
+    key = faces.dtype.str.encode() + faces.tobytes()
+    rows = _FACE_ROWS.get(key)
+    if rows is None:
+        rows = np.fromiter(map(tuple, faces.tolist()), dtype=object, count=len(faces))
+        _FACE_ROWS[key] = rows
+        if len(_FACE_ROWS) > 8:
+            _FACE_ROWS.popitem(last=False)
+    return rows
+
+
 class EmbreeMesh:
     """An embree scene of one triangle soup, queried for the first triangle along rays.
 
@@ -58,9 +79,13 @@ class EmbreeMesh:
         diag = float((np.ptp(used, axis=0) ** 2).sum() ** 0.5) if len(used) else 1.0
         self.scale = 100.0 / (diag if diag >= 1e-13 else 1.0)  # trimesh's tol.zero
         self.origin = verts.min(axis=0)
-        self.scene = rtcore_scene.EmbreeScene(_device())
         scaled = ((verts - self.origin) * self.scale).astype(np.float32)
-        TriangleMesh(scene=self.scene, vertices=scaled, indices=faces.astype(np.int32))
+        try:
+            self.scene = rtcore_scene.EmbreeScene(_device())
+            TriangleMesh(scene=self.scene, vertices=scaled, indices=_face_rows(faces))
+        except (TypeError, ValueError):  # an embreex that wants a typed index array
+            self.scene = rtcore_scene.EmbreeScene(_device())
+            TriangleMesh(scene=self.scene, vertices=scaled, indices=faces.astype(np.int32))
 
     def first(self, origin32: np.ndarray, unit32: np.ndarray) -> np.ndarray:
         """(R,) int32 first triangle along each ray (-1: none) from one float32 origin along
@@ -157,6 +182,7 @@ class Lidar:
         )
         self._beam_tan = np.tan(el)
         self._placed: tuple[bytes, _Placed] | None = None
+        self._ground: tuple[_Placed, float, np.ndarray] | None = None
 
     @property
     def num_rays(self) -> int:
@@ -171,6 +197,18 @@ class Lidar:
             vertical = bool(np.array_equal(rot[2], [0.0, 0.0, 1.0]))
             self._placed = (key, _Placed(dirs, unit32, vertical))
         return self._placed[1]
+
+    def _ground_range(self, rays: _Placed, drop: float) -> np.ndarray:
+        """(R,) range along each ray to the ground plane ``drop`` metres below (above if
+        positive) the sensor; inf for rays that do not point down. Read-only, cached."""
+        if self._ground is None or self._ground[0] is not rays or self._ground[1] != drop:
+            # rays pointing down meet the plane at drop / dz
+            down = rays.dirs[:, 2] < -1e-9
+            ground_r = np.full(len(rays.dirs), np.inf)
+            ground_r[down] = drop / rays.dirs[down, 2]
+            ground_r.flags.writeable = False
+            self._ground = (rays, drop, ground_r)
+        return self._ground[2]
 
     def _layer_hits(self, layer: MeshLayer, origin: np.ndarray, rays: _Placed, yaw: float,
                     ground_z: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
@@ -266,10 +304,7 @@ class Lidar:
         for k, layer in enumerate(scene.layers):
             won = np.nonzero(layer_of == k)[0]
             obj[won] = layer.face_object[tri_of[won]]
-        # the ground plane: rays pointing down meet it at (ground_z - z0) / dz
-        down = dirs[:, 2] < -1e-9
-        ground_r = np.full(len(dirs), np.inf)
-        ground_r[down] = (scene.ground_z - origin[2]) / dirs[down, 2]
+        ground_r = self._ground_range(rays, float(scene.ground_z - origin[2]))
         on_ground = ground_r < mesh_r
         rng_true = np.where(on_ground, ground_r, mesh_r)
         obj = np.where(on_ground, GROUND, obj)

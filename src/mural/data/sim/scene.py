@@ -445,7 +445,10 @@ def _merge(sweeps: list[Sweep], key_pose: np.ndarray, key_time: float) -> np.nda
     for sw in sweeps:
         part = out[start:start + len(sw.points)]
         rel = inv @ sw.ego_pose
-        part[:, :3] = transform_points(rel, sw.points[:, :3].astype(np.float64))
+        # transform_points, with the translation added in place (same arithmetic)
+        moved = sw.points[:, :3].astype(np.float64) @ rel[:3, :3].T
+        moved += rel[:3, 3]
+        part[:, :3] = moved
         part[:, 3] = sw.points[:, 3]
         part[:, 4] = key_time - sw.timestamp
         start += len(sw.points)

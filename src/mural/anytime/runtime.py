@@ -1,0 +1,546 @@
+"""The anytime detector: schedule a resolution for the frame in hand, run it, time it, merge
+forecasts, and always hand back a :class:`Result`.
+
+One call of :meth:`AnytimeDetector.detect` is one frame (MURAL, sections 4.4-4.7)::
+
+    validate + range-crop the cloud  -> "empty cloud" / "no points in range": no model run
+    Scheduler.choose(cloud, deadline) -> Decision (dynamic: Algorithm 1; static: WCET)
+    pfe -> sparse -> [region drop] -> dense (crop + sparse attributes) -> post
+    Forecaster: forecast earlier on-time detections to now, merge (current ones win)
+
+Whatever happens to the frame's data (NaN points, an empty cloud, points all out of range, a
+sparse-backend error) the result is a :class:`Result` with a reason; only a bad *deadline*
+(<= 0, NaN: a programming error at the call site) raises :class:`DeadlineError`.
+
+Timing modes: ``measured`` reads the (injectable) clock around each stage, synchronising the
+device first; ``emulated`` lets a latency profile stand in for the clock: each stage takes the
+MURAL prediction for the resolution and crop actually run, times a seeded lognormal noise,
+times ``emulate_device_factor`` (a slower device, as the paper emulated for its closed loop;
+the scheduler's latency model is scaled by the same factor, as a calibration on that device
+would be). Emulated runs are deterministic for a seed.
+
+Late results: a late job counts as aborted (the paper's open-loop protocol), so its detections
+never enter the forecaster's history; :attr:`Result.standin` is what stands in for it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from mural.anytime.dense_opt import (
+    DEFAULT_MARGIN_CELLS,
+    CropPlan,
+    crop_alignment,
+    dense_stage,
+    plan_crop,
+    post_stage,
+)
+from mural.anytime.emulate import EmulatorError, MaxPoolEmulator
+from mural.anytime.forecast import Forecaster
+from mural.anytime.latency import LatencyModel, Quadratic, ResolutionLatency
+from mural.anytime.predictors import MuralPredictor, Predictor, build_predictor
+from mural.anytime.region_drop import plan_region_drop
+from mural.anytime.scheduler import (
+    Decision,
+    DynamicScheduler,
+    StaticScheduler,
+    check_deadline,
+    sort_finest_first,
+)
+from mural.anytime.timing import apply_resolution, cloud_tensor, model_device, synchronizer
+from mural.types import Detections, PointCloud, PointCloudError, Resolution, StageTimes
+
+Clock = Callable[[], float]
+
+SCHEDULERS = ("dynamic", "static")
+TIMINGS = ("measured", "emulated")
+
+
+class RuntimeOptionsError(ValueError):
+    """Options or inputs the runtime cannot be built from (never raised per frame)."""
+
+
+@dataclass(frozen=True)
+class RuntimeOptions:
+    """What the anytime runtime does; the paper's ablation is five of these (:data:`ABLATION`)."""
+
+    scheduler: str = "dynamic"  # "dynamic" (Algorithm 1) or "static" (WCET)
+    use_synthesized: bool = True  # APS: candidates include synthesized resolutions
+    dense_opt: bool = True  # DCO: BEV crop + attribute convs at heatmap peaks
+    forecasting: bool = True  # FRC
+    region_drop: bool = False  # voxel models: drop BEV columns when time runs short
+    predictor: str = "mural"  # "mural" | "history" | "lookup" | "wcet" (dynamic scheduler)
+    timing: str = "measured"  # "measured" | "emulated"
+    noise_sigma: float = 0.05  # emulated: sigma of the per-stage lognormal factor
+    emulate_device_factor: float = 1.0  # emulated: every time scaled by this
+    seed: int = 0
+    margin_cells: int = DEFAULT_MARGIN_CELLS
+
+    def __post_init__(self) -> None:
+        if self.scheduler not in SCHEDULERS:
+            raise RuntimeOptionsError(f"RuntimeOptions.scheduler: {self.scheduler!r}; use {SCHEDULERS}")
+        if self.timing not in TIMINGS:
+            raise RuntimeOptionsError(f"RuntimeOptions.timing: {self.timing!r}; use {TIMINGS}")
+        if self.predictor not in ("mural", "history", "lookup", "wcet"):
+            raise RuntimeOptionsError(f"RuntimeOptions.predictor: unknown {self.predictor!r}")
+        if not (self.noise_sigma >= 0 and math.isfinite(self.noise_sigma)):
+            raise RuntimeOptionsError(f"RuntimeOptions.noise_sigma must be >= 0, got {self.noise_sigma}")
+        f = self.emulate_device_factor
+        if not (f > 0 and math.isfinite(f)):
+            raise RuntimeOptionsError(f"RuntimeOptions.emulate_device_factor must be > 0, got {f}")
+
+    def to_dict(self) -> dict[str, object]:
+        return dataclasses.asdict(self)
+
+
+#: The paper's ablation (Table "Normalized accuracy of MURAL variants").
+ABLATION: dict[str, RuntimeOptions] = {
+    "SS": RuntimeOptions("static", False, False, False, predictor="wcet"),
+    "DS": RuntimeOptions("dynamic", False, False, False),
+    "DS-APS": RuntimeOptions("dynamic", True, False, False),
+    "DS-APS-DCO": RuntimeOptions("dynamic", True, True, False),
+    "DS-APS-DCO-FRC": RuntimeOptions("dynamic", True, True, True),
+}
+
+
+@dataclass
+class Result:
+    """One frame's outcome."""
+
+    detections: Detections  # what the run produced (merged with forecasts when on)
+    decision: Decision | None  # None when nothing was scheduled (no run, or one fixed resolution)
+    times: StageTimes  # measured (or emulated) stage seconds; zeros when the model did not run
+    deadline: float
+    deadline_met: bool
+    reason: str
+    latency: float  # end to end: scheduling + stages, seconds
+    overhead: float = 0.0  # scheduling seconds
+    resolution: Resolution | None = None
+    ran: bool = True  # the model ran to the end
+    crop_width: int | None = None  # BEV columns the dense stage ran on
+    full_width: int | None = None
+    region_drop: int = 0  # BEV columns dropped per side
+    forecasts_used: int = 0  # forecast boxes in ``detections``
+    standin: Detections | None = None  # forecast of earlier on-time results, to stand in if late
+    tiles: tuple[int, ...] = ()  # VALO: tiles processed
+
+    @property
+    def predicted(self) -> StageTimes | None:
+        return self.decision.predicted if self.decision is not None else None
+
+
+# --------------------------------------------------------------------------- latency helpers
+
+
+def dense_at_width(entry: ResolutionLatency, width: int, full_width: int) -> float:
+    """Predicted dense seconds on ``width`` BEV columns: the calibrated per-width p99s,
+    linearly interpolated, the full map's p99 at ``full_width``."""
+    table = {w: t for w, t in entry.dense_p99_by_width.items() if 0 < w < full_width}
+    table[full_width] = entry.dense_p99
+    ws = np.array(sorted(table), dtype=np.float64)
+    ts = np.array([table[int(w)] for w in ws])
+    return float(np.interp(min(width, full_width), ws, ts))
+
+
+def bev_width(model: nn.Module, resolution: Resolution) -> int:
+    return resolution.grid.shape[0] // int(model.sparse_stride)  # type: ignore[attr-defined]
+
+
+def predicted_crop(model: nn.Module, cloud: PointCloud, resolution: Resolution,
+                   margin_cells: int) -> CropPlan:
+    """The dense crop the points' x extent will give (a superset of the BEV's occupied
+    columns, plus the margin), before anything runs."""
+    width = bev_width(model, resolution)
+    if cloud.num_points == 0:
+        return plan_crop(width, None, crop_alignment(model), margin_cells)  # type: ignore[arg-type]
+    g = resolution.grid
+    col = g.cell_size[0] * int(model.sparse_stride)  # type: ignore[attr-defined]
+    x = cloud.points[:, 0]
+    lo = int(np.clip((float(x.min()) - g.point_range[0]) // col, 0, width - 1))
+    hi = int(np.clip((float(x.max()) - g.point_range[0]) // col, 0, width - 1))
+    return plan_crop(width, (lo, hi), crop_alignment(model), margin_cells)  # type: ignore[arg-type]
+
+
+class CropAwarePredictor:
+    """A predictor whose dense time is that of the crop the cloud's extent gives (DCO on)."""
+
+    def __init__(self, base: Predictor, latency: LatencyModel, model: nn.Module,
+                 margin_cells: int) -> None:
+        self.base, self.latency, self.model, self.margin = base, latency, model, margin_cells
+
+    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        p = self.base.predict(cloud, resolution)
+        entry = self.latency.entry(resolution)
+        width = predicted_crop(self.model, cloud, resolution, self.margin).width
+        dense = dense_at_width(entry, width, bev_width(self.model, resolution))
+        return dataclasses.replace(p, dense=min(p.dense, dense))
+
+    def observe(self, measured, counts, resolution, cloud=None) -> None:  # type: ignore[no-untyped-def]
+        self.base.observe(measured, counts, resolution, cloud)
+
+
+def scale_latency(latency: LatencyModel, factor: float) -> LatencyModel:
+    """The latency model of a device ``factor`` times slower (every time scaled)."""
+    if factor == 1.0:
+        return latency
+
+    def q(fit: Quadratic | None) -> Quadratic | None:
+        if fit is None:
+            return None
+        c = tuple(factor * v for v in fit.coeffs)
+        return dataclasses.replace(fit, coeffs=c, residual_rms=factor * fit.residual_rms,
+                                   residual_max=factor * fit.residual_max)
+
+    def st(t: StageTimes) -> StageTimes:
+        return StageTimes(factor * t.pfe, factor * t.sparse, factor * t.dense, factor * t.post)
+
+    entries = [
+        dataclasses.replace(
+            e, pfe=q(e.pfe), layers=tuple(dataclasses.replace(lf, fit=q(lf.fit)) for lf in e.layers),
+            stage_p99=st(e.stage_p99), e2e_p99=factor * e.e2e_p99, e2e_min=factor * e.e2e_min,
+            dense_p99_by_width={w: factor * t for w, t in e.dense_p99_by_width.items()},
+            sparse_other=q(e.sparse_other),
+        )
+        for e in latency.entries
+    ]
+    lookup = latency.lookup
+    if lookup is not None:
+        lookup = dataclasses.replace(lookup, rows=[[st(t) for t in row] for row in lookup.rows])
+    return dataclasses.replace(latency, entries=entries, lookup=lookup,
+                               device=f"{latency.device} x{factor:g} (emulated)")
+
+
+def restrict_latency(latency: LatencyModel, resolutions: Sequence[Resolution]) -> LatencyModel:
+    """``latency`` with only the entries of ``resolutions`` (e.g. the trained ones)."""
+    keep = [latency.entry(r) for r in resolutions]
+    return dataclasses.replace(latency, entries=keep)
+
+
+def make_emulator(model: nn.Module) -> MaxPoolEmulator | None:
+    try:
+        return MaxPoolEmulator.from_detector(model)
+    except EmulatorError:
+        return None  # PointPillars: no sparse CNN, its sparse time is the p99
+
+
+class EmulatedTiming:
+    """Stage times from the latency profile: MURAL's prediction for the cloud, resolution and
+    crop that ran, times a seeded lognormal factor per stage."""
+
+    def __init__(self, latency: LatencyModel, model: nn.Module, sigma: float, seed: int) -> None:
+        self.latency = latency
+        self.model = model
+        self.truth = MuralPredictor(latency, make_emulator(model))
+        self.sigma = sigma
+        self.rng = np.random.default_rng(seed)
+
+    def reseed(self, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def draw(self) -> np.ndarray:
+        """Four noise factors (pfe, sparse, dense, post), drawn together for determinism."""
+        if self.sigma == 0:
+            return np.ones(4)
+        return self.rng.lognormal(0.0, self.sigma, 4)
+
+    def front(self, cloud: PointCloud, res: Resolution, noise: np.ndarray) -> tuple[float, float]:
+        p = self.truth.predict(cloud, res)
+        return float(p.pfe * noise[0]), float(p.sparse * noise[1])
+
+    def back(self, res: Resolution, width: int, full: int, noise: np.ndarray) -> tuple[float, float]:
+        entry = self.latency.entry(res)
+        return (float(dense_at_width(entry, width, full) * noise[2]),
+                float(entry.post_p99 * noise[3]))
+
+
+# --------------------------------------------------------------------------- input checks
+
+
+@dataclass(frozen=True)
+class Prepared:
+    cloud: PointCloud | None  # None: nothing to run on
+    reason: str
+
+
+def prepare_cloud(cloud: object, point_range: Sequence[float]) -> Prepared:
+    """A finite, in-range PointCloud, or None and why; never raises."""
+    if isinstance(cloud, np.ndarray):
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                cloud = PointCloud.from_array(cloud, source="detect(cloud)")
+            for w in caught:
+                warnings.warn(str(w.message), stacklevel=3)
+        except PointCloudError as err:
+            return Prepared(None, f"bad cloud: {err}")
+    if not isinstance(cloud, PointCloud):
+        return Prepared(None, f"bad cloud: expected a PointCloud, got {type(cloud).__name__}")
+    pts = cloud.points
+    if pts.ndim != 2 or pts.shape[1] != 5 or pts.dtype != np.float32:
+        return Prepared(None, f"bad cloud: expected (N, 5) float32, got {pts.shape} {pts.dtype}")
+    finite = np.isfinite(pts).all(axis=1)
+    if not finite.all():
+        warnings.warn(f"detect: dropped {int((~finite).sum())} of {len(pts)} points with NaN "
+                      "or inf values", stacklevel=3)
+        pts = pts[finite]
+    if len(pts) == 0:
+        return Prepared(None, "empty cloud")
+    r = point_range
+    inside = np.ones(len(pts), dtype=bool)
+    for a in range(3):
+        inside &= (pts[:, a] >= r[a]) & (pts[:, a] < r[a + 3])
+    if not inside.any():
+        return Prepared(None, f"no points in range ({len(pts)} points all outside {tuple(r)})")
+    if not inside.all():
+        pts = pts[inside]
+    return Prepared(PointCloud(np.ascontiguousarray(pts)), "")
+
+
+# --------------------------------------------------------------------------- the runtime
+
+
+@dataclass
+class _Run:
+    cloud: PointCloud
+    detections: Detections
+    times: StageTimes
+    crop_width: int
+    full_width: int
+    region_drop: int
+
+
+class _FrozenClock:
+    """Emulated mode: scheduling costs no time."""
+
+    def __call__(self) -> float:
+        return 0.0
+
+
+class AnytimeDetector:
+    """A multi-resolution detector behind a deadline-aware scheduler (see the module doc).
+
+    ``resolutions`` default to the model's slot table (minus synthesized slots when
+    ``use_synthesized`` is off); ``latency`` may be None only for a single resolution in
+    measured mode (nothing to schedule: the fixed baseline).
+    """
+
+    def __init__(
+        self,
+        model: nn.Module,
+        latency: LatencyModel | None,
+        options: RuntimeOptions = RuntimeOptions(),
+        resolutions: Sequence[Resolution] | None = None,
+        clock: Clock = time.perf_counter,
+        forecaster: Forecaster | None = None,
+        name: str = "mural",
+    ) -> None:
+        self.model = model.eval()
+        self.options = options
+        self.name = name
+        table = list(resolutions) if resolutions is not None else list(model.resolutions)  # type: ignore[attr-defined]
+        if not options.use_synthesized:
+            table = [r for r in table if not r.synthesized]
+        if not table:
+            raise RuntimeOptionsError("AnytimeDetector: no candidate resolutions (all synthesized?)")
+        self.resolutions = sort_finest_first(table)
+        emulated = options.timing == "emulated"
+        if latency is None and (emulated or len(self.resolutions) > 1):
+            raise RuntimeOptionsError(
+                "AnytimeDetector: a latency model is needed to schedule several resolutions or "
+                "to emulate timing; run `mural calibrate`"
+            )
+        self.latency = None
+        if latency is not None:
+            self.latency = restrict_latency(scale_latency(latency, options.emulate_device_factor),
+                                            self.resolutions)
+        self.clock: Clock = _FrozenClock() if emulated else clock
+        self.emulation = (EmulatedTiming(self.latency, model, options.noise_sigma, options.seed)
+                          if emulated and self.latency is not None else None)
+        self.scheduler = self._build_scheduler()
+        self.forecaster = (forecaster or Forecaster()) if options.forecasting else None
+        self._device = model_device(model)
+        self._sync = synchronizer(self._device)
+        self._virtual_now = 0.0
+        self._counter = MuralPredictor(self.latency, make_emulator(model)) \
+            if self.latency is not None else None
+
+    def _build_scheduler(self) -> DynamicScheduler | StaticScheduler | None:
+        if self.latency is None:
+            return None
+        o = self.options
+        if o.scheduler == "static":
+            return StaticScheduler(self.latency, clock=self.clock)
+        predictor = build_predictor(o.predictor, self.latency, make_emulator(self.model))
+        if o.dense_opt:
+            predictor = CropAwarePredictor(predictor, self.latency, self.model, o.margin_cells)
+        return DynamicScheduler(self.resolutions, predictor, clock=self.clock)
+
+    # ----- state -------------------------------------------------------------------------
+
+    @property
+    def forecasting(self) -> bool:
+        return self.forecaster is not None
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the forecaster's and predictors' history (a new scene); ``seed`` also
+        restarts the emulated noise (a new run)."""
+        if self.forecaster is not None:
+            self.forecaster.reset()
+        self.scheduler = self._build_scheduler()
+        if seed is not None and self.emulation is not None:
+            self.emulation.reseed(seed)
+        if seed is not None:
+            self._virtual_now = 0.0
+
+    # ----- one frame ---------------------------------------------------------------------
+
+    def detect(
+        self,
+        cloud: PointCloud | np.ndarray,
+        deadline: float,
+        now: float | None = None,
+        ego_pose: np.ndarray | None = None,
+    ) -> Result:
+        """Detect in ``cloud`` within ``deadline`` seconds; ``now`` is scene time (seconds) and
+        ``ego_pose`` the 4x4 world-from-ego pose, both for forecasting."""
+        d = check_deadline(deadline)  # a programming error: raises DeadlineError
+        start = self.clock()
+        now = self._now(now)
+        pose = np.eye(4) if ego_pose is None else ego_pose
+        standin, why = self._forecast(now, pose)
+        prep = prepare_cloud(cloud, self.model.config.point_range)  # type: ignore[attr-defined]
+        if prep.cloud is None:
+            return self._no_run(standin, d, prep.reason, ran=False, met=True, why=why)
+        try:
+            decision = self._choose(prep.cloud, d, start)
+            overhead = self.clock() - start
+            run = self._execute(prep.cloud, decision.resolution if decision else self.resolutions[0],
+                                d - overhead)
+        except Exception as err:  # noqa: BLE001 - a frame never raises; the reason says why
+            return self._no_run(standin, d, f"error: {type(err).__name__}: {err}",
+                                ran=False, met=False, why=why)
+        return self._finish(run, decision, overhead, d, now, pose, standin, why)
+
+    def _now(self, now: float | None) -> float:
+        if now is not None:
+            return float(now)
+        if self.emulation is not None:
+            return self._virtual_now
+        return float(self.clock())
+
+    def _choose(self, cloud: PointCloud, deadline: float, start: float) -> Decision | None:
+        if self.scheduler is None:
+            return None
+        return self.scheduler.choose(cloud, deadline, frame_start=start)
+
+    def _forecast(self, now: float, pose: np.ndarray) -> tuple[Detections | None, str]:
+        if self.forecaster is None:
+            return None, ""
+        try:
+            return self.forecaster.forecast(now, pose), ""
+        except Exception as err:  # noqa: BLE001 - bad pose/time: no forecast this frame
+            return None, f"forecast skipped: {err}"
+
+    def _no_run(self, standin: Detections | None, deadline: float, reason: str, *, ran: bool,
+                met: bool, why: str) -> Result:
+        dets = standin if standin is not None else Detections.empty(self._class_names())
+        reason = "; ".join(x for x in (reason, why) if x)
+        return Result(dets, None, StageTimes(), deadline, met, reason, 0.0, ran=ran,
+                      forecasts_used=len(dets) if standin is not None else 0, standin=standin)
+
+    def _class_names(self) -> tuple[str, ...]:
+        return tuple(self.model.head.class_names)  # type: ignore[union-attr]
+
+    def _finish(self, run: _Run, decision: Decision | None, overhead: float, deadline: float,
+                now: float, pose: np.ndarray, standin: Detections | None, why: str) -> Result:
+        latency = overhead + run.times.total
+        met = latency <= deadline
+        dets, used = run.detections, 0
+        if self.forecaster is not None:
+            try:
+                if standin is not None:
+                    dets = self.forecaster.merge(run.detections, standin)
+                    used = len(dets) - len(run.detections)
+                if met:  # a late job is aborted: its output never enters the history
+                    self.forecaster.update(run.detections, now, pose)
+            except Exception as err:  # noqa: BLE001
+                why = "; ".join(x for x in (why, f"forecast skipped: {err}") if x)
+        if self.emulation is not None:
+            self._virtual_now = now + latency
+        self._observe(run, decision)
+        res = decision.resolution if decision is not None else self.resolutions[0]
+        head = decision.reason if decision is not None else f"{res.name} m (fixed)"
+        verdict = "met" if met else f"late: {1e3 * latency:.1f} ms > {1e3 * deadline:.1f} ms"
+        reason = "; ".join(x for x in (head, verdict, why) if x)
+        return Result(dets, decision, run.times, deadline, met, reason, latency, overhead, res,
+                      True, run.crop_width, run.full_width, run.region_drop, used, standin)
+
+    def _observe(self, run: _Run, decision: Decision | None) -> None:
+        """Feed history-based predictors what this frame ran (counts: the emulator's, which
+        are exact)."""
+        if self.scheduler is None or decision is None:
+            return
+        res = decision.resolution
+        counts = None
+        if self.options.predictor == "history" and self._counter is not None \
+                and self._counter.emulator is not None:
+            counts = self._counter.counts(run.cloud, res)
+        self.scheduler.predictor.observe(run.times, counts, res, run.cloud)
+
+    @torch.no_grad()
+    def _execute(self, cloud: PointCloud, res: Resolution, remaining: float) -> _Run:
+        """Run the four stages at ``res``; ``remaining``: seconds left after scheduling."""
+        model, sync, clock = self.model, self._sync, self.clock
+        apply_resolution(model, res)
+        noise = self.emulation.draw() if self.emulation is not None else None
+        sync()
+        t0 = clock()
+        pfe = model.run_pfe([cloud_tensor(cloud, self._device)])
+        sync()
+        t1 = clock()
+        bev = model.run_sparse(pfe)
+        sync()
+        t2 = clock()
+        pfe_t, sparse_t = t1 - t0, t2 - t1
+        if self.emulation is not None:
+            pfe_t, sparse_t = self.emulation.front(cloud, res, noise)
+        full = int(bev.shape[-1])
+        window = self._region_window(bev, res, cloud, remaining - pfe_t - sparse_t)
+        o = self.options
+        t2 = clock()
+        out = dense_stage(model, bev, crop=o.dense_opt, sparse_attributes=o.dense_opt,
+                          margin_cells=o.margin_cells, window=window)
+        sync()
+        t3 = clock()
+        dets = post_stage(model, out)[0]
+        sync()
+        t4 = clock()
+        dense_t, post_t = t3 - t2, t4 - t3
+        if self.emulation is not None:
+            dense_t, post_t = self.emulation.back(res, out.info.crop_width, full, noise)
+        drop = window.x0 if window is not None else 0
+        return _Run(cloud, dets, StageTimes(pfe_t, sparse_t, dense_t, post_t), out.info.crop_width,
+                    full, drop)
+
+    def _region_window(self, bev: torch.Tensor, res: Resolution, cloud: PointCloud,
+                       left: float) -> CropPlan | None:
+        if not self.options.region_drop or self.latency is None:
+            return None
+        entry = self.latency.entry(res)
+        full = int(bev.shape[-1])
+        occupied = (predicted_crop(self.model, cloud, res, self.options.margin_cells)
+                    if self.options.dense_opt else None)
+        plan = plan_region_drop(
+            full, max(0.0, left), lambda w: dense_at_width(entry, w, full) + entry.post_p99,
+            crop_alignment(self.model), occupied=occupied,  # type: ignore[arg-type]
+        )
+        return plan.window(full) if plan.drop_per_side > 0 else None
