@@ -7,6 +7,7 @@ import pickle
 
 import pytest
 import torch
+from _shared import TINY_MODEL as TINY  # noqa: F401
 
 from mural.models.checkpoint import (
     SCHEMA_VERSION,
@@ -25,26 +26,6 @@ from mural.models.checkpoint import (
 )
 from mural.models.config import ModelConfig
 from mural.models.detector import Detector
-
-TINY = {
-    "name": "tiny",
-    "arch": "pointpillars",
-    "class_names": ["car", "pedestrian"],
-    "point_range": [-8, -8, -3, 8, 8, 3],
-    "pillar_sizes": [0.25, 0.5],
-    "pfe": {"channels": [8]},
-    "bev": {"layer_nums": [1, 1, 1], "num_filters": [8, 8, 8], "num_upsample_filters": [8, 8, 8]},
-    "head": {"tasks": [["car"], ["pedestrian"]], "shared_channels": 8, "head_channels": 8},
-}
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny convolutions are far faster on one thread when the cores are shared
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def _config(**update) -> ModelConfig:

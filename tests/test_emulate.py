@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
+from _shared import REAL_SCAN, SHARED  # noqa: F401
 
 from mural.anytime.emulate import (
     EmulatorError,
@@ -28,8 +27,6 @@ from mural.ops.sparse import (
 from mural.ops.voxelize import voxelize
 from mural.types import PointCloud
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-REAL_SCAN = SHARED / "data" / "real" / "nuscenes_n015_LIDAR_TOP_1532402927647951.pcd.bin"
 SIZES = [0.25, 0.4, 0.5]  # grids 128 / 80 / 64 over 32 m, all multiples of the stride 8
 
 

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from _shared import REAL_SCAN, SHARED  # noqa: F401
 
 from mural.data.kitti import (
     BinFileError,
@@ -16,9 +15,6 @@ from mural.data.kitti import (
     read_bin,
     write_bin,
 )
-
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-REAL_SCAN = SHARED / "data" / "real" / "nuscenes_n015_LIDAR_TOP_1532402927647951.pcd.bin"
 
 
 def random_points(n: int, cols: int, seed: int = 0) -> np.ndarray:

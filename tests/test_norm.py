@@ -7,6 +7,7 @@ import copy
 
 import pytest
 import torch
+from _shared import TINY_MODEL as TINY  # noqa: F401
 from torch import nn
 
 from mural.data.dataset import random_frames
@@ -33,26 +34,6 @@ from mural.models.norm import set_resolution as set_slot
 from mural.train.config import RunConfig
 from mural.train.trainer import train
 from mural.types import Resolution
-
-TINY = {
-    "name": "tiny",
-    "arch": "pointpillars",
-    "class_names": ["car", "pedestrian"],
-    "point_range": [-8, -8, -3, 8, 8, 3],
-    "pillar_sizes": [0.25, 0.5],
-    "pfe": {"channels": [8]},
-    "bev": {"layer_nums": [1, 1, 1], "num_filters": [8, 8, 8], "num_upsample_filters": [8, 8, 8]},
-    "head": {"tasks": [["car"], ["pedestrian"]], "shared_channels": 8, "head_channels": 8},
-}
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
 
 # ----------------------------------------------------------------------------- a foreign CNN
 

@@ -9,6 +9,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
+from _shared import one_thread  # noqa: F401
 
 from mural.anytime.synthesis import (
     BN_PARAMS,
@@ -57,13 +58,6 @@ CENTERPOINT = TINY | {
 AREA_SCALE = 6400.0  # 80 x 80, the finest trained grid
 NEW_GRIDS = [48, 16, 96]  # between trained ones, beyond the coarsest, beyond the finest
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def _coeffs(channels: int, param: str, g: torch.Generator) -> torch.Tensor:

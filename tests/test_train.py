@@ -15,6 +15,7 @@ import pytest
 import safetensors.torch
 import torch
 import yaml
+from _shared import TINY_MODEL, one_thread  # noqa: F401
 
 from mural.config import ConfigError
 from mural.data.dataset import cache_frames, random_frames
@@ -33,25 +34,7 @@ from mural.train.trainer import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-TINY_MODEL = {
-    "name": "tiny",
-    "arch": "pointpillars",
-    "class_names": ["car", "pedestrian"],
-    "point_range": [-8, -8, -3, 8, 8, 3],
-    "pillar_sizes": [0.25, 0.5],
-    "pfe": {"channels": [8]},
-    "bev": {"layer_nums": [1, 1, 1], "num_filters": [8, 8, 8], "num_upsample_filters": [8, 8, 8]},
-    "head": {"tasks": [["car"], ["pedestrian"]], "shared_channels": 8, "head_channels": 8},
-}
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny convolutions are far faster on one thread when the cores are shared
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
 
 
 def _run(**train) -> RunConfig:

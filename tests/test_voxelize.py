@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
+from _shared import REAL_SCAN as SCAN  # noqa: F401
 
 from mural.ops.voxelize import (
     Decoration,
@@ -18,8 +17,6 @@ from mural.ops.voxelize import (
 )
 from mural.types import GridSpec
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-SCAN = SHARED / "data" / "real" / "nuscenes_n015_LIDAR_TOP_1532402927647951.pcd.bin"
 RANGE = (-10.0, -8.0, -3.0, 10.0, 8.0, 1.0)
 PILLARS = GridSpec(RANGE, (0.5, 0.5, 4.0))
 VOXELS = GridSpec(RANGE, (0.5, 0.5, 0.25))

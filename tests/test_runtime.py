@@ -1,0 +1,245 @@
+"""The anytime runtime: a Result on every frame, scheduling under deadlines, emulated timing."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mural.anytime.calibrate import calibrate
+from mural.anytime.latency import LatencyModel
+from mural.anytime.runtime import (
+    ABLATION,
+    AnytimeDetector,
+    RuntimeOptions,
+    RuntimeOptionsError,
+    dense_at_width,
+    scale_latency,
+)
+from mural.anytime.scheduler import DeadlineError
+from mural.baselines.fixed import fixed_detector
+from mural.models.config import ModelConfig
+from mural.models.detector import Detector
+from mural.models.multires import make_multires, trained_resolutions
+from mural.types import GridSpec, PointCloud, Resolution
+
+RANGE = (-16.0, -16.0, -3.0, 16.0, 16.0, 3.0)
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+REAL_SCAN = SHARED / "data/real/nuscenes_n015_LIDAR_TOP_1532402927647951.pcd.bin"
+
+
+def tiny_config() -> ModelConfig:
+    return ModelConfig(
+        name="tiny_runtime", arch="pillarnet", point_range=RANGE, pillar_sizes=[0.25, 0.4, 0.5],
+        pfe={"channels": [8]}, sparse={"channels": [8, 16, 16, 16]},
+        bev={"layer_nums": [1], "layer_strides": [1], "num_filters": [16],
+             "upsample_factors": [2.0], "num_upsample_filters": [16]},
+        head={"shared_channels": 8, "head_channels": 8},
+    )
+
+
+def random_cloud(n: int, seed: int = 0) -> PointCloud:
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform([-16, -16, -2, 0, 0], [16, 16, 2, 1, 0], (n, 5)).astype(np.float32)
+    return PointCloud.from_array(pts)
+
+
+def build_tiny(folder: Path) -> tuple[Detector, LatencyModel]:
+    """Three trained pillar sizes and one synthesized (0.333 m), calibrated on 5 samples."""
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    model = Detector(cfg)
+    synth = Resolution(GridSpec.from_grid(RANGE, 96, stride=model.total_stride), synthesized=True)
+    make_multires(model, trained_resolutions(cfg) + [synth])
+    model.eval()
+    clouds = [random_cloud(1000 + 1500 * i, i) for i in range(3)]
+    latency = calibrate(model, None, clouds, num_samples=5, out_path=folder / "latency.json",
+                        progress=False, warmup=1, plots=False)
+    return model, latency
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[Detector, LatencyModel]:
+    return build_tiny(tmp_path_factory.mktemp("lat"))
+
+
+def emulated(**kw: object) -> RuntimeOptions:
+    return RuntimeOptions(timing="emulated", **kw)  # type: ignore[arg-type]
+
+
+def test_empty_cloud_returns_a_result(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    det = AnytimeDetector(model, lat, emulated())
+    r = det.detect(PointCloud(np.zeros((0, 5), np.float32)), 0.1, now=0.0)
+    assert r.reason.startswith("empty cloud")
+    assert not r.ran and len(r.detections) == 0 and r.times.total == 0
+
+
+def test_nan_points_are_dropped_not_raised(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    det = AnytimeDetector(model, lat, emulated())
+    pts = random_cloud(2000).points.copy()
+    pts[::7, 1] = np.nan
+    with pytest.warns(UserWarning, match="NaN"):
+        r = det.detect(pts, 0.1, now=0.0)  # a raw array: validated by PointCloud.from_array
+    assert r.ran and r.resolution is not None
+    with pytest.warns(UserWarning, match="NaN"):
+        r2 = det.detect(PointCloud(pts), 0.1, now=0.25)  # the trusting constructor
+    assert r2.ran
+    r3 = det.detect(np.zeros((5, 3), np.float32), 0.1, now=0.5)  # wrong shape
+    assert not r3.ran and "bad cloud" in r3.reason
+
+
+def test_points_all_out_of_range(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    det = AnytimeDetector(model, lat, emulated())
+    pts = random_cloud(500).points.copy()
+    pts[:, 0] += 100.0
+    r = det.detect(PointCloud(pts), 0.1, now=0.0)
+    assert "no points in range" in r.reason and not r.ran
+
+
+def test_real_scan(tiny: tuple[Detector, LatencyModel]) -> None:
+    if not REAL_SCAN.exists():
+        pytest.skip(f"real scan not found at {REAL_SCAN} (/work/shared absent)")
+    from mural.data.kitti import load_pcd_bin
+
+    model, lat = tiny
+    frame = load_pcd_bin(REAL_SCAN)
+    r = AnytimeDetector(model, lat, emulated()).detect(frame.cloud, 0.2, now=0.0,
+                                                       ego_pose=frame.ego_pose)
+    assert r.ran and r.resolution is not None and r.reason
+    assert r.latency == pytest.approx(r.times.total)
+
+
+def test_backend_error_returns_the_forecast(tiny: tuple[Detector, LatencyModel],
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    model, lat = tiny
+    det = AnytimeDetector(model, lat, emulated(forecasting=True))
+    cloud = random_cloud(3000)
+    first = det.detect(cloud, 1.0, now=0.0)
+    assert first.ran and first.deadline_met
+
+    def boom(pfe: object) -> None:
+        raise RuntimeError("sparse backend exploded")
+
+    monkeypatch.setattr(model, "run_sparse", boom)
+    r = det.detect(cloud, 1.0, now=0.25)
+    assert not r.ran and not r.deadline_met
+    assert "RuntimeError" in r.reason and "exploded" in r.reason
+    assert len(r.detections) == len(first.detections)  # forecast of the earlier frame
+
+
+@pytest.mark.parametrize("deadline", [0.0, -0.01, math.nan, math.inf])
+def test_bad_deadline_is_an_error(tiny: tuple[Detector, LatencyModel], deadline: float) -> None:
+    model, lat = tiny
+    with pytest.raises(DeadlineError):
+        AnytimeDetector(model, lat, emulated()).detect(random_cloud(100), deadline)
+
+
+def test_bad_options_are_errors() -> None:
+    with pytest.raises(RuntimeOptionsError, match="scheduler"):
+        RuntimeOptions(scheduler="fast")
+    with pytest.raises(RuntimeOptionsError, match="device_factor"):
+        RuntimeOptions(emulate_device_factor=0)
+
+
+def test_tighter_deadlines_pick_coarser_resolutions(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    det = AnytimeDetector(model, lat, emulated(forecasting=False, dense_opt=False))
+    cloud = random_cloud(3000, 5)
+    predicted = {c.resolution.name: c.predicted.total
+                 for c in det.detect(cloud, 1e-4, now=0.0).decision.candidates}
+    # Deadlines just above each resolution's prediction, plus one below all and one above all.
+    deadlines = sorted([1e-4, 10.0] + [t * 1.001 for t in predicted.values()])
+    sizes = [det.detect(cloud, d, now=0.0).resolution.pillar_size for d in deadlines]
+    assert all(a >= b for a, b in zip(sizes, sizes[1:], strict=False))  # looser: finer
+    assert sizes[0] == max(r.pillar_size for r in det.resolutions)
+    assert sizes[-1] == min(r.pillar_size for r in det.resolutions)
+    assert len(set(sizes)) >= 2
+
+
+def test_synthesized_resolutions_only_when_on(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    off = AnytimeDetector(model, lat, emulated(use_synthesized=False))
+    on = AnytimeDetector(model, lat, emulated(use_synthesized=True))
+    assert not any(r.synthesized for r in off.resolutions)
+    assert any(r.synthesized for r in on.resolutions)
+    r = off.detect(random_cloud(2000), 1e-4, now=0.0)
+    assert not any(c.resolution.synthesized for c in r.decision.candidates)
+
+
+def test_emulated_timing_is_deterministic_for_a_seed(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    cloud = random_cloud(2500, 3)
+
+    def times(seed: int) -> list[float]:
+        det = AnytimeDetector(model, lat, emulated(seed=seed, noise_sigma=0.2))
+        return [det.detect(cloud, 0.05, now=0.25 * i).latency for i in range(4)]
+
+    assert times(1) == times(1)
+    assert times(1) != times(2)
+
+
+def test_device_factor_scales_emulated_times(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    cloud = random_cloud(2500, 4)
+    base = fixed_detector(model, 0.4, lat, timing="emulated", seed=3).detect(cloud, 1.0, now=0)
+    slow = fixed_detector(model, 0.4, lat, timing="emulated", seed=3,
+                          emulate_device_factor=2.5).detect(cloud, 1.0, now=0)
+    assert slow.times.total == pytest.approx(2.5 * base.times.total, rel=1e-6)
+    scaled = scale_latency(lat, 2.0)
+    assert scaled.entries[0].e2e_p99 == pytest.approx(2.0 * lat.entries[0].e2e_p99)
+
+
+def test_dense_opt_crops_and_region_drop_drops(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    pts = random_cloud(3000, 6).points.copy()
+    pts[:, 0] = np.abs(pts[:, 0]) * 0.25  # only 0..4 m ahead: a narrow occupied extent
+    cloud = PointCloud(pts)
+    full = AnytimeDetector(model, lat, emulated(dense_opt=False)).detect(cloud, 1.0, now=0)
+    crop = AnytimeDetector(model, lat, emulated(dense_opt=True, margin_cells=0)).detect(
+        cloud, 1.0, now=0)  # the default margin (32 cells) is wider than this tiny map
+    assert crop.crop_width < crop.full_width == full.crop_width
+    tight = AnytimeDetector(model, lat, emulated(dense_opt=False, region_drop=True))
+    r = tight.detect(cloud, 1e-4, now=0)
+    assert r.region_drop > 0 and r.crop_width == r.full_width - 2 * r.region_drop
+
+
+def test_measured_mode_uses_the_injected_clock(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+
+    class Tick:
+        """Every reading advances 1 ms."""
+
+        def __init__(self) -> None:
+            self.t = 0.0
+
+        def __call__(self) -> float:
+            self.t += 1e-3
+            return self.t
+
+    det = AnytimeDetector(model, lat, RuntimeOptions(predictor="wcet", forecasting=False),
+                          clock=Tick())
+    r = det.detect(random_cloud(1000), 0.5, now=0.0)
+    # Each stage spans whole clock ticks, so every measured time is a multiple of 1 ms.
+    for t in (r.times.pfe, r.times.sparse, r.times.dense, r.times.post):
+        assert t == pytest.approx(round(t / 1e-3) * 1e-3) and t > 0
+
+
+def test_ablation_is_five_options() -> None:
+    assert list(ABLATION) == ["SS", "DS", "DS-APS", "DS-APS-DCO", "DS-APS-DCO-FRC"]
+    assert ABLATION["SS"].scheduler == "static"
+    assert ABLATION["DS-APS-DCO-FRC"].forecasting and not ABLATION["DS-APS-DCO"].forecasting
+
+
+def test_dense_at_width_interpolates(tiny: tuple[Detector, LatencyModel]) -> None:
+    _, lat = tiny
+    e = lat.entries[0]
+    full = e.resolution.grid.shape[0] // 8
+    assert dense_at_width(e, full, full) == pytest.approx(e.dense_p99)
+    w = min(e.dense_p99_by_width)
+    assert dense_at_width(e, w, full) == pytest.approx(e.dense_p99_by_width[w])
