@@ -17,6 +17,9 @@ COMMANDS = [
     ["eval"],
     ["synthesize"],
     ["calibrate"],
+    ["run"],
+    ["bench"],
+    ["bench", "deadlines"],
     ["demo"],
 ]
 
@@ -63,3 +66,40 @@ def test_bad_pillar_size_names_the_problem(capsys) -> None:
     assert main(["viz", "frame", "--pillar-sizes", "0.3", "--recipe", "demo"]) == 2
     err = capsys.readouterr().err
     assert "0.3" in err and "whole cells" in err
+
+
+def test_calibrate_run_and_bench_deadlines_end_to_end(tmp_path, capsys) -> None:
+    """A tiny two-resolution checkpoint through `mural calibrate`, `mural run` (trace) and
+    `mural bench deadlines` (emulated timing) on a simulated drive."""
+    import json
+
+    import torch
+    from _shared import TINY_MODEL
+
+    from mural.models.checkpoint import save_checkpoint
+    from mural.models.config import ModelConfig
+    from mural.models.detector import Detector
+    from mural.models.multires import make_multires
+
+    torch.manual_seed(0)
+    model = make_multires(Detector(ModelConfig.model_validate(TINY_MODEL))).eval()
+    ckpt = tmp_path / "tiny.safetensors"
+    save_checkpoint(ckpt, model)
+    data = tmp_path / "D"
+    assert main(["data", "synth", "--recipe", "demo", "--scenes", "1", "--frames", "3",
+                 "--out", str(data), "--quiet"]) == 0
+    lat = tmp_path / "lat" / "latency.json"
+    assert main(["calibrate", str(ckpt), "--data", str(data), "--out", str(lat),
+                 "--samples", "4", "--no-progress"]) == 0
+    assert json.loads(lat.read_text())["schema_version"] >= 1
+    trace = tmp_path / "trace.jsonl"
+    assert main(["run", str(ckpt), "--data", str(data), "--latency", str(lat),
+                 "--deadline-ms", "200", "--trace", str(trace)]) == 0
+    lines = [json.loads(x) for x in trace.read_text().splitlines()]
+    assert len(lines) == 3 and all("reason" in x for x in lines)
+    out = tmp_path / "bench"
+    assert main(["bench", "deadlines", str(ckpt), "--data", str(data), "--latency", str(lat),
+                 "--deadlines", "100:200:100", "--timing", "emulated", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert results and (out / "accuracy_vs_deadline.png").exists()
+    capsys.readouterr()

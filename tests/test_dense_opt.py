@@ -155,6 +155,7 @@ def test_crop_and_patches_match_full_detections_near_crop_edge() -> None:
         full = det.run_post(det.run_dense(bev))[0]
     dets, info = run_dense_optimised(det, bev)
     assert info.occupied == OCCUPIED and info.crop_width < info.full_width
+    assert info.sparse_attributes  # the patch path ran
     full, crop = _in_occupied(full), _in_occupied(dets[0])
     _match(full, crop, tol=1e-4)
     near_edge = np.min(np.abs(full.boxes[:, :1] - np.array([-8.0, 8.0])), axis=1) < 1.0
@@ -213,3 +214,17 @@ def test_rejects_train_mode_and_bad_shapes() -> None:
     det.train()
     with pytest.raises(ValueError, match="eval"):
         run_dense_optimised(det, _bev(5))
+
+
+def test_flat_heatmaps_fall_back_to_full_attribute_maps() -> None:
+    """An untrained head scores nearly every cell alike; patches at every peak would cost more
+    than the full maps, so the full maps run, with the same detections."""
+    det = _model(6, shifted_bn=False)
+    with torch.no_grad():
+        for head in det.head.heatmap_heads:
+            head[-1].bias.fill_(3.0)  # every cell far above the score threshold
+    bev = _bev(6)
+    dets, info = run_dense_optimised(det, bev, crop=False)
+    assert not info.sparse_attributes
+    with torch.no_grad():
+        _match(det.run_post(det.run_dense(bev))[0], dets[0], tol=1e-4)

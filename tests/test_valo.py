@@ -37,10 +37,12 @@ def test_tiles_advance_and_wrap(tiny: tuple[Detector, LatencyModel]) -> None:
     model, lat = tiny
     valo = Valo(model, lat, timing="emulated", noise_sigma=0.0)
     cloud = random_cloud(4000, 1)  # every tile occupied
-    p = valo.predictor.predict(cloud, cloud.num_points).total
-    deadline = 0.45 * p  # room for part of the cloud only
+    assert len(valo.detect(cloud, 10.0, now=-0.25).tiles) == DEFAULT_TILES  # learns counts
+    tiles = tile_index(cloud.points[:, 0], RANGE[0], RANGE[3], DEFAULT_TILES)
+    quarter = PointCloud(np.ascontiguousarray(cloud.points[tiles < 4]))
+    deadline = 1.01 * valo.predictor.predict(quarter, cloud.num_points).total  # about 4 tiles
     seen: list[tuple[int, ...]] = []
-    for i in range(8):
+    for i in range(12):
         r = valo.detect(cloud, deadline, now=0.25 * i)
         assert r.ran and 1 <= len(r.tiles) < DEFAULT_TILES
         if seen:

@@ -150,6 +150,29 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
     print(f"wrote {args.out} ({len(model.resolutions)} resolutions)")
 
 
+def cmd_run(args: argparse.Namespace) -> None:
+    from mural.eval.deadline import run_trace
+
+    result = run_trace(args.checkpoint, args.data, args.deadline_ms, args.trace, args.latency,
+                       max_frames=args.max_frames)
+    point = result.points[0]
+    print(f"{point.num_frames} frames, {point.num_missed} missed (rate {point.miss_rate:.3f}); "
+          f"mAP {point.mean_ap:.4f}, NDS {point.nds:.4f}; mean end-to-end "
+          f"{1e3 * point.mean_latency_s:.1f} ms")
+    print(f"trace: {args.trace}")
+
+
+def cmd_bench_deadlines(args: argparse.Namespace) -> None:
+    from mural.eval.deadline import bench_deadlines
+
+    path = bench_deadlines(
+        args.checkpoint, args.data, args.deadlines, args.methods, args.out, args.timing,
+        args.latency, fixed=args.fixed, period=args.period_ms / 1e3, max_frames=args.max_frames,
+        emulate_device_factor=args.device_factor, seed=args.seed,
+    )
+    print(f"wrote {path} and the figures and tables beside it")
+
+
 # ---------------------------------------------------------------- viz
 
 
@@ -304,6 +327,53 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--no-resume", action="store_true", help="start over instead of resuming")
     cal.add_argument("--no-progress", action="store_true", help="no progress bar")
     cal.set_defaults(func=cmd_calibrate)
+
+    run = sub.add_parser(
+        "run",
+        help="the anytime detector on a drive under one deadline, with a per-frame trace",
+        description="Run MURAL's deadline-aware runtime (dynamic scheduler, synthesized "
+        "resolutions, dense-CNN optimisation, forecasting) on every frame of --data in order, "
+        "each frame given --deadline-ms; writes one JSON line per frame to --trace (the chosen "
+        "resolution and why, predicted and measured stage times, met or missed) and prints "
+        "mAP / NDS / miss rate.",
+    )
+    run.add_argument("checkpoint", help="model .safetensors")
+    run.add_argument("--data", required=True, help="data folder or file, frames in drive order")
+    run.add_argument("--latency", required=True, help="latency JSON from `mural calibrate`")
+    run.add_argument("--deadline-ms", type=float, required=True, help="deadline per frame (ms)")
+    run.add_argument("--trace", required=True, help="per-frame JSONL trace to write")
+    run.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    run.set_defaults(func=cmd_run)
+
+    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(
+        dest="bench_command", required=True, metavar="SUBCOMMAND"
+    )
+    bd = bench.add_parser(
+        "deadlines",
+        help="open-loop accuracy under deadlines: MURAL vs fixed resolutions vs VALO",
+        description="Process the drives of --data in order at a fixed period; every frame gets "
+        "the deadline; a late result is discarded and the last on-time one (forecast to now "
+        "where forecasting is on) stands in. Per deadline: mAP and NDS (devkit), miss rate, "
+        "resolution selection rates, mean end-to-end time. Methods: mural, fixed (each trained "
+        "resolution), valo, and the ablation names SS, DS, DS-APS, DS-APS-DCO, DS-APS-DCO-FRC.",
+    )
+    bd.add_argument("checkpoint", help="multi-resolution model .safetensors")
+    bd.add_argument("--data", required=True, help="data folder or file, frames in drive order")
+    bd.add_argument("--latency", required=True, help="latency JSON from `mural calibrate`")
+    bd.add_argument("--deadlines", default="60:240:30",
+                    help="start:stop:step in ms, stop included (default 60:240:30)")
+    bd.add_argument("--methods", type=lambda t: [m for m in t.split(",") if m],
+                    default=["mural", "fixed", "valo"], help="comma-separated (default mural,fixed,valo)")
+    bd.add_argument("--fixed", nargs="*", default=[], help="separately trained fixed-resolution checkpoints")
+    bd.add_argument("--timing", choices=("measured", "emulated"), default="measured",
+                    help="this machine's clock, or the latency model with noise (deterministic)")
+    bd.add_argument("--device-factor", type=float, default=1.0,
+                    help="emulated mode: scale times to emulate a slower device")
+    bd.add_argument("--period-ms", type=float, default=250.0, help="frame period (default 250)")
+    bd.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
+    bd.add_argument("--seed", type=int, default=0)
+    bd.add_argument("--out", required=True, help="output folder (results.json, PNGs, tables)")
+    bd.set_defaults(func=cmd_bench_deadlines)
 
     viz = sub.add_parser("viz", help="pictures").add_subparsers(
         dest="viz_command", required=True, metavar="SUBCOMMAND"

@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from mural.models.detector import Detector
 from mural.models.heads import BevGeometry, HeadOutput, TaskOutput
@@ -30,6 +31,10 @@ from mural.types import Detections, GridSpec
 
 #: Columns kept beyond the occupied extent on each side (BEV cells; see the module doc).
 DEFAULT_MARGIN_CELLS = 32
+#: The patch path costs about ten map cells of convolution per peak (a 5 x 5 patch, then 3 x 3,
+#: then 1), so past this fraction of head cells holding a peak above the score threshold
+#: (an untrained model's flat heatmaps) the full attribute maps are cheaper.
+PATCH_BREAK_EVEN = 0.1
 
 
 @dataclass(frozen=True)
@@ -77,7 +82,7 @@ class DenseOptInfo:
     crop_width: int
     full_width: int
     occupied: tuple[int, int] | None  # [first, last] non-zero column, None for an empty map
-    sparse_attributes: bool
+    sparse_attributes: bool  # the patch path ran (asked for, and enough cells were quiet)
 
 
 @dataclass
@@ -194,6 +199,7 @@ def dense_stage(
     head = detector.head
     shared = head.forward_shared(feats)
     heatmaps = head.forward_heatmaps(shared)
+    sparse_attributes = sparse_attributes and _patches_pay(heatmaps, head.config.score_threshold)
     attributes = None if sparse_attributes else head.forward_attributes(shared)
     grid = crop_grid(detector.grid, plan, detector.sparse_stride)
     info = DenseOptInfo(plan.x0, plan.width, plan.full_width, occupied, sparse_attributes)
@@ -225,6 +231,17 @@ def run_dense_optimised(
     """In place of ``detector.run_post(detector.run_dense(bev))``: detections and the crop."""
     out = dense_stage(detector, bev, crop, sparse_attributes, margin_cells, window)
     return post_stage(detector, out), out.info
+
+
+def _patches_pay(heatmaps: list[torch.Tensor], threshold: float) -> bool:
+    """Whether few enough cells hold a peak above ``threshold`` for the patch path to win."""
+    peaks, cells = 0, 0
+    for logits in heatmaps:
+        heat = torch.sigmoid(logits)
+        local_max = F.max_pool2d(heat, 3, stride=1, padding=1)
+        peaks += int(((heat == local_max) & (heat >= threshold)).sum())
+        cells += logits[:, 0].numel()
+    return peaks <= PATCH_BREAK_EVEN * cells
 
 
 def _check_bev(bev: torch.Tensor) -> None:

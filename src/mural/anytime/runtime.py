@@ -309,7 +309,9 @@ def prepare_cloud(cloud: object, point_range: Sequence[float]) -> Prepared:
 
 
 @dataclass
-class _Run:
+class StageRun:
+    """What :meth:`AnytimeDetector.run_stages` ran and produced."""
+
     cloud: PointCloud
     detections: Detections
     times: StageTimes
@@ -370,7 +372,7 @@ class AnytimeDetector:
         self._device = model_device(model)
         self._sync = synchronizer(self._device)
         self._virtual_now = 0.0
-        self._counter = MuralPredictor(self.latency, make_emulator(model)) \
+        self.counter = MuralPredictor(self.latency, make_emulator(model)) \
             if self.latency is not None else None
 
     def _build_scheduler(self) -> DynamicScheduler | StaticScheduler | None:
@@ -423,7 +425,7 @@ class AnytimeDetector:
         try:
             decision = self._choose(prep.cloud, d, start)
             overhead = self.clock() - start
-            run = self._execute(prep.cloud, decision.resolution if decision else self.resolutions[0],
+            run = self.run_stages(prep.cloud, decision.resolution if decision else self.resolutions[0],
                                 d - overhead)
         except Exception as err:  # noqa: BLE001 - a frame never raises; the reason says why
             return self._no_run(standin, d, f"error: {type(err).__name__}: {err}",
@@ -460,7 +462,7 @@ class AnytimeDetector:
     def _class_names(self) -> tuple[str, ...]:
         return tuple(self.model.head.class_names)  # type: ignore[union-attr]
 
-    def _finish(self, run: _Run, decision: Decision | None, overhead: float, deadline: float,
+    def _finish(self, run: StageRun, decision: Decision | None, overhead: float, deadline: float,
                 now: float, pose: np.ndarray, standin: Detections | None, why: str) -> Result:
         latency = overhead + run.times.total
         met = latency <= deadline
@@ -484,20 +486,20 @@ class AnytimeDetector:
         return Result(dets, decision, run.times, deadline, met, reason, latency, overhead, res,
                       True, run.crop_width, run.full_width, run.region_drop, used, standin)
 
-    def _observe(self, run: _Run, decision: Decision | None) -> None:
+    def _observe(self, run: StageRun, decision: Decision | None) -> None:
         """Feed history-based predictors what this frame ran (counts: the emulator's, which
         are exact)."""
         if self.scheduler is None or decision is None:
             return
         res = decision.resolution
         counts = None
-        if self.options.predictor == "history" and self._counter is not None \
-                and self._counter.emulator is not None:
-            counts = self._counter.counts(run.cloud, res)
+        if self.options.predictor == "history" and self.counter is not None \
+                and self.counter.emulator is not None:
+            counts = self.counter.counts(run.cloud, res)
         self.scheduler.predictor.observe(run.times, counts, res, run.cloud)
 
     @torch.no_grad()
-    def _execute(self, cloud: PointCloud, res: Resolution, remaining: float) -> _Run:
+    def run_stages(self, cloud: PointCloud, res: Resolution, remaining: float) -> StageRun:
         """Run the four stages at ``res``; ``remaining``: seconds left after scheduling."""
         model, sync, clock = self.model, self._sync, self.clock
         apply_resolution(model, res)
@@ -528,7 +530,7 @@ class AnytimeDetector:
         if self.emulation is not None:
             dense_t, post_t = self.emulation.back(res, out.info.crop_width, full, noise)
         drop = window.x0 if window is not None else 0
-        return _Run(cloud, dets, StageTimes(pfe_t, sparse_t, dense_t, post_t), out.info.crop_width,
+        return StageRun(cloud, dets, StageTimes(pfe_t, sparse_t, dense_t, post_t), out.info.crop_width,
                     full, drop)
 
     def _region_window(self, bev: torch.Tensor, res: Resolution, cloud: PointCloud,
