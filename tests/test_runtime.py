@@ -120,14 +120,16 @@ def test_backend_error_returns_the_forecast(tiny: tuple[Detector, LatencyModel],
     model, lat = tiny
     det = AnytimeDetector(model, lat, emulated(forecasting=True))
     cloud = random_cloud(3000)
-    first = det.detect(cloud, 1.0, now=0.0)
+    # Emulated times come from a calibration measured on this (shared, noisy) machine: a
+    # deadline far above any of them keeps the test about the error path, not the load.
+    first = det.detect(cloud, 100.0, now=0.0)
     assert first.ran and first.deadline_met
 
     def boom(pfe: object) -> None:
         raise RuntimeError("sparse backend exploded")
 
     monkeypatch.setattr(model, "run_sparse", boom)
-    r = det.detect(cloud, 1.0, now=0.25)
+    r = det.detect(cloud, 100.0, now=0.25)
     assert not r.ran and not r.deadline_met
     assert "RuntimeError" in r.reason and "exploded" in r.reason
     assert len(r.detections) == len(first.detections)  # forecast of the earlier frame

@@ -50,7 +50,9 @@ def test_tiles_advance_and_wrap(tiny: tuple[Detector, LatencyModel]) -> None:
         seen.append(r.tiles)
     covered = {t for tiles in seen for t in tiles}
     assert covered == set(range(DEFAULT_TILES))
-    assert any(list(t) != sorted(t) for t in seen)  # some frame wrapped past tile 15 to 0
+    # Wrapped past tile 15 back to tile 0: within a frame, or at a frame boundary (when the
+    # prefix length divides 16 the wrap falls between frames).
+    assert any(0 in t for t in seen[1:])
 
 
 def test_loose_deadline_processes_every_tile(tiny: tuple[Detector, LatencyModel]) -> None:
