@@ -53,7 +53,12 @@ def training_record(run_dir: Path) -> dict[str, float]:
 
 
 def evaluate_at(model, frames: list[Frame], size: float) -> dict[str, object]:
-    model.set_grid(model.config.grid_for(size))
+    """Metrics and stage times at ``size``: one of the model's resolutions (grid and BN slot),
+    or any other valid pillar size on the grid alone (the pillar-size mismatch table)."""
+    if f"{size:.3f}" in {r.name for r in model.resolutions}:
+        model.set_resolution(size)
+    else:
+        model.set_grid(model.config.grid_for(size))
     dets, times = [], []
     for frame in tqdm(frames, desc=f"{model.config.name} @ {size:.3f} m", leave=False):
         d, t = time_stages(model, frame.cloud)

@@ -16,7 +16,7 @@ model:
     num_upsample_filters: [96]
   head: {shared_channels: 32, head_channels: 32}
 train:
-  epochs: 12
+  epochs: 8
   batch_size: 2
   lr: 0.003
   checkpoint_every: 100
@@ -24,3 +24,4 @@ data:
   recipe: train
   seeds: [0, 40]
   keyframes_per_scene: 10
+  cache_dir: cache/sim_train   # shared with the other synth configs (same recipe, seeds, frames)

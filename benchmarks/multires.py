@@ -1,0 +1,121 @@
+"""The paper's multi-resolution accuracy tables on the simulated benchmark.
+
+Needs finished runs of ``benchmarks/train_baselines.py``: for each architecture ``A`` in
+(pp, pn), the fixed baselines ``A_0.250``, ``A_0.320``, ``A_0.500``, the MURAL model
+``mural_A`` (three resolutions, resolution-aware BN) and, for the ablation, ``mural_A_sharedbn``.
+Writes ``benchmarks/results/multires.json`` and ``benchmarks/results/bn_parameters.png``:
+
+- per-resolution mAP of MURAL against the separately trained baselines;
+- synthesized resolutions (``--grids``) against their trained neighbours;
+- without vs with resolution-aware BN (normalized to the finest baseline);
+- parameter memory of MURAL against N separate models, from the real state dicts;
+- the BN-parameter figure (channel means per layer against grid area).
+
+    python benchmarks/multires.py [--grids 240,224,96]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from safetensors import safe_open
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from baselines import evaluate_at, machine  # noqa: E402
+
+from mural.anytime.synthesis import bn_parameter_means, synthesize  # noqa: E402
+from mural.anytime.synthesis_plot import plot_bn_parameters  # noqa: E402
+from mural.atomic import atomic_write_json  # noqa: E402
+from mural.data.sim import iter_frames, load_recipe, recipe_seeds  # noqa: E402
+from mural.models.checkpoint import build_from_checkpoint  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"
+SIZES = ("0.250", "0.320", "0.500")
+PAPER = {
+    "mural_minus_baseline_pillarnet": [0.000, 0.023, -0.007],
+    "normalized_without_rabn": [75, 93, 62],
+    "normalized_with_rabn": [100, 99, 88],
+    "param_mib_mural_vs_one": [61.378, 61.003],
+}
+
+
+def param_mib(ckpt: Path) -> float:
+    """MiB of every tensor in the weights file (parameters and BN buffers), as stored."""
+    total = 0
+    with safe_open(str(ckpt), framework="pt") as f:
+        for key in f.keys():  # noqa: SIM118 - safe_open has no iterator
+            t = f.get_tensor(key)
+            total += t.numel() * t.element_size()
+    return total / 2**20
+
+
+def mean_ap_at(ckpt: Path, frames, sizes) -> dict[str, float]:
+    model = build_from_checkpoint(ckpt)
+    out = {}
+    for size in sizes:
+        out[f"{float(size):.3f}"] = float(evaluate_at(model, frames, float(size))["mAP"])
+    return out
+
+
+def arch_tables(prefix: str, runs: Path, frames, grids: str) -> dict | None:
+    mural = runs / f"mural_{prefix}" / "model.safetensors"
+    bases = {s: runs / f"{prefix}_{s}" / "model.safetensors" for s in SIZES}
+    if not mural.exists() or not all(p.exists() for p in bases.values()):
+        return None
+    base_map = {s: mean_ap_at(p, frames, [s])[s] for s, p in bases.items()}
+    mural_map = mean_ap_at(mural, frames, SIZES)
+    table: dict = {
+        "baseline_mAP": base_map,
+        "mural_mAP": mural_map,
+        "mural_minus_baseline": {s: mural_map[s] - base_map[s] for s in SIZES},
+        "param_mib": {"mural": param_mib(mural), "one_baseline": param_mib(bases["0.250"]),
+                      "n_baselines": sum(param_mib(p) for p in bases.values())},
+    }
+    table["param_ratio_mural_over_one"] = table["param_mib"]["mural"] / table["param_mib"]["one_baseline"]
+    shared = runs / f"mural_{prefix}_sharedbn" / "model.safetensors"
+    if shared.exists():
+        ref = base_map["0.250"] or float("nan")
+        shared_map = mean_ap_at(shared, frames, SIZES)
+        table["normalized_without_rabn"] = {s: 100 * shared_map[s] / ref for s in SIZES}
+        table["normalized_with_rabn"] = {s: 100 * mural_map[s] / ref for s in SIZES}
+    if prefix == "pp":
+        synth = runs / "mural_pp" / "synthesized.safetensors"
+        report = synthesize(mural, [int(g) for g in grids.split(",")], synth)
+        model = build_from_checkpoint(synth)
+        added = [r for r in model.resolutions if r.synthesized]
+        table["synthesized_mAP"] = {}
+        for r in added:
+            table["synthesized_mAP"][r.name] = float(evaluate_at(model, frames, r.pillar_size)["mAP"])
+        table["synthesis_clamped_variances"] = report.clamped
+        plot_bn_parameters(bn_parameter_means(synth), RESULTS / "bn_parameters.png")
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs-dir", default=str(REPO / "runs"))
+    p.add_argument("--grids", default="240,224,96",
+                   help="grids to synthesize for PointPillars (default 240,224,96: 0.267, 0.286, 0.667 m)")
+    p.add_argument("--scenes", type=int, default=10)
+    p.add_argument("--frames", type=int, default=10)
+    args = p.parse_args(argv)
+    recipe = load_recipe("val")
+    frames = list(iter_frames(recipe, recipe_seeds(recipe, args.scenes), args.frames))
+    tables = {a: arch_tables(a, Path(args.runs_dir), frames, args.grids) for a in ("pp", "pn")}
+    missing = [a for a, t in tables.items() if t is None]
+    if len(missing) == len(tables):
+        print("no architecture has all its runs yet: train them with benchmarks/train_baselines.py")
+        return 1
+    atomic_write_json(RESULTS / "multires.json", {
+        "machine": machine(), "val_frames": len(frames), "paper": PAPER,
+        "tables": {a: t for a, t in tables.items() if t is not None}, "missing": missing,
+    })
+    print(f"wrote {RESULTS / 'multires.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
