@@ -106,7 +106,9 @@ def test_a_late_job_does_not_feed_the_forecaster(tiny: tuple[Detector, LatencyMo
     det = AnytimeDetector(model, lat, RuntimeOptions(timing="emulated"))
     det.detect(frames[0].cloud, 1e-4, now=0.0, ego_pose=frames[0].ego_pose)  # late
     assert det.forecaster.num_kept == 0
-    det.detect(frames[1].cloud, 0.25, now=0.25, ego_pose=frames[1].ego_pose)  # on time
+    # Emulated times come from a calibration measured on this shared machine; a deadline far
+    # above them is on time whatever the load was.
+    det.detect(frames[1].cloud, 100.0, now=0.25, ego_pose=frames[1].ego_pose)  # on time
     assert det.forecaster.num_kept == 1
 
 
@@ -116,9 +118,12 @@ def test_benchmark_metrics_and_outputs(tiny: tuple[Detector, LatencyModel],
     frames = make_frames()
     setup = BenchSetup(model, lat, frames, max_dist=16.0)
     predicted = [e.e2e_p99 for e in lat.entries]
-    deadlines = [min(predicted) * 0.5, min(0.25, max(predicted) * 2)]
+    # Deadlines relative to the calibrated (machine-dependent) times; the period is stretched
+    # to admit the loose one, since the protocol refuses deadlines past the period.
+    deadlines = [min(predicted) * 0.5, max(predicted) * 2]
     methods = ["mural", "fixed", "valo", "SS", "DS-APS-DCO-FRC"]
-    results = bench_results(setup, deadlines, methods, "emulated", seed=1)
+    results = bench_results(setup, deadlines, methods, "emulated", seed=1,
+                            period=max(0.25, deadlines[1]))
     text = json.dumps(results, allow_nan=False)  # strict JSON
     names = [m["method"] for m in json.loads(text)["methods"]]
     assert names[0] == "mural" and "valo" in names and "SS" in names

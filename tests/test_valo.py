@@ -37,7 +37,7 @@ def test_tiles_advance_and_wrap(tiny: tuple[Detector, LatencyModel]) -> None:
     model, lat = tiny
     valo = Valo(model, lat, timing="emulated", noise_sigma=0.0)
     cloud = random_cloud(4000, 1)  # every tile occupied
-    assert len(valo.detect(cloud, 10.0, now=-0.25).tiles) == DEFAULT_TILES  # learns counts
+    assert len(valo.detect(cloud, 100.0, now=-0.25).tiles) == DEFAULT_TILES  # learns counts
     tiles = tile_index(cloud.points[:, 0], RANGE[0], RANGE[3], DEFAULT_TILES)
     quarter = PointCloud(np.ascontiguousarray(cloud.points[tiles < 4]))
     deadline = 1.01 * valo.predictor.predict(quarter, cloud.num_points).total  # about 4 tiles
@@ -57,7 +57,7 @@ def test_tiles_advance_and_wrap(tiny: tuple[Detector, LatencyModel]) -> None:
 
 def test_loose_deadline_processes_every_tile(tiny: tuple[Detector, LatencyModel]) -> None:
     model, lat = tiny
-    r = Valo(model, lat, timing="emulated").detect(random_cloud(3000, 2), 10.0, now=0.0)
+    r = Valo(model, lat, timing="emulated").detect(random_cloud(3000, 2), 100.0, now=0.0)
     assert sorted(r.tiles) == list(range(DEFAULT_TILES)) and r.deadline_met
 
 
