@@ -118,9 +118,9 @@ def test_benchmark_metrics_and_outputs(tiny: tuple[Detector, LatencyModel],
     frames = make_frames()
     setup = BenchSetup(model, lat, frames, max_dist=16.0)
     predicted = [e.e2e_p99 for e in lat.entries]
-    # Deadlines relative to the calibrated (machine-dependent) times; the period is stretched
-    # to admit the loose one, since the protocol refuses deadlines past the period.
-    deadlines = [min(predicted) * 0.5, max(predicted) * 2]
+    # The loose deadline is relative to the latency model; the period is stretched to admit
+    # it, since the protocol refuses deadlines past the period.
+    deadlines = [1e-4, max(predicted) * 2]  # nothing fits 0.1 ms; everything fits the other
     methods = ["mural", "fixed", "valo", "SS", "DS-APS-DCO-FRC"]
     results = bench_results(setup, deadlines, methods, "emulated", seed=1,
                             period=max(0.25, deadlines[1]))
@@ -134,7 +134,7 @@ def test_benchmark_metrics_and_outputs(tiny: tuple[Detector, LatencyModel],
             assert p["num_frames"] == len(frames) and 0 <= p["miss_rate"] <= 1
             assert p["mean_ap"] is not None and p["nds"] is not None
     mural = results["methods"][0]["points"]
-    assert mural[0]["miss_rate"] > mural[1]["miss_rate"]  # nothing fits half the fastest p99
+    assert mural[0]["miss_rate"] > mural[1]["miss_rate"]
     fine = min(mural[1]["selection"], key=float)
     coarse = max(mural[0]["selection"], key=float)
     assert float(fine) <= float(coarse)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -10,7 +11,7 @@ import pytest
 import torch
 
 from mural.anytime.calibrate import calibrate
-from mural.anytime.latency import LatencyModel
+from mural.anytime.latency import LatencyModel, Quadratic, ResolutionLatency
 from mural.anytime.runtime import (
     ABLATION,
     AnytimeDetector,
@@ -24,7 +25,7 @@ from mural.baselines.fixed import fixed_detector
 from mural.models.config import ModelConfig
 from mural.models.detector import Detector
 from mural.models.multires import make_multires, trained_resolutions
-from mural.types import GridSpec, PointCloud, Resolution
+from mural.types import GridSpec, PointCloud, Resolution, StageTimes
 
 RANGE = (-16.0, -16.0, -3.0, 16.0, 16.0, 3.0)
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -58,7 +59,33 @@ def build_tiny(folder: Path) -> tuple[Detector, LatencyModel]:
     clouds = [random_cloud(1000 + 1500 * i, i) for i in range(3)]
     latency = calibrate(model, None, clouds, num_samples=5, out_path=folder / "latency.json",
                         progress=False, warmup=1, plots=False)
-    return model, latency
+    return model, deterministic_latency(latency)
+
+
+def _linear(c0: float, c1: float, like: Quadratic) -> Quadratic:
+    return dataclasses.replace(like, coeffs=(0.0, c1, c0))
+
+
+def _deterministic_entry(e: ResolutionLatency) -> ResolutionLatency:
+    """Fixed, increasing costs in place of five noisy measurements: the logic under test
+    (scheduling, deadlines, VALO's tiles) must not depend on how loaded the machine was."""
+    area = e.resolution.grid.num_bev_cells
+    pfe = _linear(1e-3, 2e-6, e.pfe)
+    layers = tuple(dataclasses.replace(lf, fit=_linear(1e-4, 1e-6, lf.fit)) for lf in e.layers)
+    other = _linear(0.0, 1e-7, e.sparse_other) if e.sparse_other is not None else None
+    dense, post = 2e-6 * area, 1e-3
+    x = e.pfe.x_max
+    sparse = sum(lf.fit(x) for lf in layers) + (other(x) if other else 0.0)
+    stage = StageTimes(pfe=pfe(x), sparse=sparse, dense=dense, post=post)
+    full = max(e.dense_p99_by_width, default=1)
+    widths = {w: dense * w / full for w in e.dense_p99_by_width}
+    return dataclasses.replace(e, pfe=pfe, layers=layers, sparse_other=other, stage_p99=stage,
+                               e2e_p99=stage.total, e2e_min=0.5 * stage.total,
+                               dense_p99_by_width=widths)
+
+
+def deterministic_latency(latency: LatencyModel) -> LatencyModel:
+    return dataclasses.replace(latency, entries=[_deterministic_entry(e) for e in latency.entries])
 
 
 @pytest.fixture(scope="module")
