@@ -28,6 +28,7 @@ from mural.atomic import atomic_write_json
 from mural.data.sim import iter_frames, load_recipe, recipe_seeds
 from mural.eval.metrics import evaluate
 from mural.models.checkpoint import build_from_checkpoint
+from mural.models.multires import run_at
 from mural.types import STAGES, Frame
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,10 +56,7 @@ def training_record(run_dir: Path) -> dict[str, float]:
 def evaluate_at(model, frames: list[Frame], size: float) -> dict[str, object]:
     """Metrics and stage times at ``size``: one of the model's resolutions (grid and BN slot),
     or any other valid pillar size on the grid alone (the pillar-size mismatch table)."""
-    if f"{size:.3f}" in {r.name for r in model.resolutions}:
-        model.set_resolution(size)
-    else:
-        model.set_grid(model.config.grid_for(size))
+    run_at(model, size)
     dets, times = [], []
     for frame in tqdm(frames, desc=f"{model.config.name} @ {size:.3f} m", leave=False):
         d, t = time_stages(model, frame.cloud)

@@ -21,7 +21,13 @@ from mural.models.checkpoint import (
 )
 from mural.models.config import ModelConfig
 from mural.models.detector import Detector
-from mural.models.multires import ResolutionError, make_multires, resolutions_of, set_resolution
+from mural.models.multires import (
+    ResolutionError,
+    make_multires,
+    resolutions_of,
+    run_at,
+    set_resolution,
+)
 from mural.models.norm import (
     BATCH_NORMS,
     ResolutionAwareBatchNorm,
@@ -218,6 +224,14 @@ def test_detector_set_resolution_switches_grid_and_slot_and_keeps_outputs() -> N
     assert active_slot(model) == 0 and model.grid.shape == (64, 64, 1)
     with pytest.raises(ResolutionError, match=r"no resolution with pillar size 0.3 m; it holds \[0.250, 0.500\]"):
         set_resolution(model, 0.3)
+
+
+def test_run_at_uses_the_slot_when_held_and_the_grid_alone_otherwise() -> None:
+    model = make_multires(Detector(_config())).eval()
+    run_at(model, 0.5)
+    assert active_slot(model) == 1 and model.grid.shape == (32, 32, 1)
+    run_at(model, 0.125)  # not held: a mismatched pillar size keeps the current slot
+    assert active_slot(model) == 1 and model.grid.shape == (128, 128, 1)
 
 
 def test_a_shared_bn_detector_switches_only_the_grid() -> None:

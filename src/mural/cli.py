@@ -120,7 +120,7 @@ def cmd_eval(args: argparse.Namespace) -> None:
     from mural.models.checkpoint import build_from_checkpoint
 
     model = build_from_checkpoint(args.checkpoint)
-    sizes = args.pillar_sizes or list(model.config.pillar_sizes)
+    sizes = args.pillar_sizes or [r.pillar_size for r in model.resolutions]
     frames = _eval_frames(args)
     results = {}
     for size in sizes:

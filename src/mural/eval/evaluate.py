@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -10,6 +11,7 @@ from tqdm import tqdm
 
 from mural.eval.metrics import DetectionMetrics, evaluate
 from mural.models.detector import Detector
+from mural.models.multires import run_at
 from mural.types import Detections, Frame
 
 
@@ -25,8 +27,6 @@ def detect_frames(
     model: Detector, frames: Iterable[Frame], progress: bool = False, desc: str = "detect"
 ) -> tuple[list[Frame], list[Detections], float]:
     """Detections for every frame (batch of one, eval mode), and the mean seconds per frame."""
-    import time
-
     model.eval()
     kept: list[Frame] = []
     dets: list[Detections] = []
@@ -51,7 +51,7 @@ def evaluate_model(
 ) -> EvalRun:
     """mAP/NDS of ``model`` at ``pillar_size`` on ``frames`` (class ranges capped at the
     model's point range, so boxes the model cannot see are not counted against it)."""
-    model.set_grid(model.config.grid_for(pillar_size))
+    run_at(model, pillar_size)
     kept, dets, spf = detect_frames(model, frames, progress, desc=f"eval {pillar_size:.3f} m")
     r = model.config.point_range
     max_dist = min(abs(r[0]), abs(r[1]), r[3], r[4])

@@ -102,3 +102,14 @@ def set_resolution(detector: nn.Module, resolution: float | Resolution) -> Resol
         set_norm_slot(detector, index)
     detector.set_grid(chosen.grid)
     return chosen
+
+
+def run_at(detector: nn.Module, pillar_size: float) -> None:
+    """Run at ``pillar_size``: through its slot when the model holds that resolution, else on
+    the grid alone, keeping the current BatchNorm slot (a size the model never saw: the
+    paper's pillar-size mismatch experiment)."""
+    held = {r.name for r in resolutions_of(detector)}
+    if f"{pillar_size:.3f}" in held:
+        set_resolution(detector, pillar_size)
+    else:
+        detector.set_grid(detector.config.grid_for(pillar_size))
