@@ -107,11 +107,30 @@ def baselines_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+def dense_opt_section(d: dict) -> list[str]:
+    rows = ["| weights | input | crop / base | patches / base | both / base | crop width |",
+            "|---|---|---|---|---|---|"]
+    for weights in ("random_weights", "trained_weights"):
+        for name, r in d.get(weights, {}).items():
+            if not isinstance(r, dict) or "ratio_crop_over_base" not in r:
+                continue
+            width = sum(r["crop_width_fraction"]) / len(r["crop_width_fraction"])
+            rows.append(f"| {weights.split('_')[0]} | {name} | {r['ratio_crop_over_base']:.2f} "
+                        f"| {r['ratio_patches_over_base']:.2f} "
+                        f"| {r['ratio_crop+patches_over_base']:.2f} | {width:.2f} |")
+    ckpt = d.get("checkpoint", {}).get("kind", "none")
+    return ["## Dense-CNN optimisations (`benchmarks/dense_opt.py`)", "", _machine_line(d), "",
+            f"Dense + post time with each optimisation over without, PointPillars-synth at "
+            f"0.25 m, {d['frames']} simulated val frames; 'trained' weights: {ckpt} "
+            "(rerun with the final model for the accuracy check).", "", *rows, ""]
+
+
 SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("baselines", "benchmarks/baselines.py", baselines_section),
     ("sim_speed", "benchmarks/sim_speed.py", sim_section),
     ("voxelize", "benchmarks/voxelize.py", voxelize_section),
     ("sparse_conv", "benchmarks/sparse_conv.py", sparse_section),
+    ("dense_opt", "benchmarks/dense_opt.py", dense_opt_section),
 ]
 
 
