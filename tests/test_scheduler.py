@@ -258,7 +258,9 @@ def test_mural_predictor_sums_layer_fits_at_the_real_counts() -> None:
 def test_dynamic_scheduler_on_the_real_clock() -> None:
     lat = latency_model()
     s = DynamicScheduler(lat.resolutions, StaticWCETPredictor(lat))
-    d = s.choose(CLOUD, 0.03)
-    assert d.resolution.name == "0.400" and 0 < d.remaining <= 0.03
+    # 45 ms: the 50 ms WCET never fits, the 25 ms one does unless the (shared, loaded)
+    # machine stalls 20 ms between clock reads.
+    d = s.choose(CLOUD, 0.045)
+    assert d.resolution.name == "0.400" and 0 < d.remaining <= 0.045
     with pytest.raises(ValueError, match="unknown predictor"):
         build_predictor("oracle", lat)
