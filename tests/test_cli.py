@@ -44,6 +44,12 @@ def test_synth_nuscenes_loads_in_the_devkit_and_summarises(tmp_path, capsys) -> 
     for sample in nusc.sample:
         path = nusc.get_sample_data_path(sample["data"]["LIDAR_TOP"])
         assert path.endswith(".pcd.bin")
+    from mural.data.nuscenes import NuScenesSource
+    from mural.data.sim.geometry import points_in_boxes
+
+    for frame in NuScenesSource(out, sweeps=5):  # the demo recipe merges 5 sweeps
+        recount = points_in_boxes(frame.cloud.points[:, :3], frame.boxes.data)
+        assert (recount == frame.num_lidar_pts).all()
     capsys.readouterr()
     assert main(["data", "info", str(out), "--sweeps", "5"]) == 0
     table = capsys.readouterr().out

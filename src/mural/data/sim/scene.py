@@ -530,14 +530,15 @@ def make_keyframe(world: World, lidar: Lidar, history: list[Sweep], scan: Scan, 
     gap = world_boxes[:, :2] - pose[:2, 3]
     near = np.nonzero(np.hypot(gap[:, 0], gap[:, 1]) <= lidar.sensor.max_range)[0]
     objs = [targets[k][1] for k in near]
-    boxes = _world_to_ego(world_boxes[near], pose)
+    # Counted against the boxes as stored (float32), so a recount of the Frame agrees exactly.
+    boxes = _world_to_ego(world_boxes[near], pose).astype(np.float32)
     return Frame(
         token=f"{scene}_{index:04d}",
         scene=scene,
         timestamp=float(t),
         cloud=PointCloud.from_array(merged, source=f"{scene} keyframe {index}"),
         ego_pose=pose.copy(),
-        boxes=Boxes(boxes.astype(np.float32), [o.kind for o in objs]),
+        boxes=Boxes(boxes, [o.kind for o in objs]),
         attributes=[o.attribute_at(t) for o in objs],
         num_lidar_pts=points_in_boxes(merged, boxes),
         instance_ids=[f"{scene}_{o.uid:04d}" for o in objs],
