@@ -17,6 +17,7 @@ from nuscenes.eval.detection.evaluate import DetectionEval
 from nuscenes.eval.detection.tests import test_algo as devkit_test_algo
 from pyquaternion import Quaternion
 
+from mural.data.nuscenes import REQUIRED_TABLES
 from mural.eval.metrics import (
     MAX_BOXES_PER_SAMPLE,
     MetricsError,
@@ -335,24 +336,7 @@ def _write_tables(root: Path, version: str, scenes: list[list[dict]]) -> None:
 
     Objects move linearly so that the devkit's finite-difference velocities are exact.
     """
-    t: dict[str, list[dict]] = {
-        k: []
-        for k in (
-            "category",
-            "attribute",
-            "visibility",
-            "instance",
-            "sensor",
-            "calibrated_sensor",
-            "ego_pose",
-            "log",
-            "scene",
-            "sample",
-            "sample_data",
-            "sample_annotation",
-            "map",
-        )
-    }
+    t: dict[str, list[dict]] = {k: [] for k in REQUIRED_TABLES}
     t["category"] = [
         {"token": f"cat-{n}", "name": c, "description": "", "index": i}
         for i, (n, c) in enumerate(_CATEGORIES.items())

@@ -528,122 +528,52 @@ class SparseConvNd(SparseModule):
         return SparseTensor.from_spconv(out)
 
 
-class SparseConv2d(SparseConvNd):
+class _ForwardConv(SparseConvNd):
+    """A regular or submanifold conv of fixed dimension (the subclass's ``NDIM`` / ``SUBM``)."""
+
+    NDIM = 0
+    SUBM = False
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: Any,
+        stride: Any = 1,
+        padding: Any = 0,
+        dilation: Any = 1,
+        bias: bool = False,
+        indice_key: str | None = None,
+        backend: str | None = None,
+    ) -> None:
+        super().__init__(self.NDIM, in_channels, out_channels, kernel_size, stride, padding,
+                         dilation, bias, indice_key, subm=self.SUBM, backend=backend)
+
+
+class SparseConv2d(_ForwardConv):
     """Regular 2-D sparse conv: output active where any input in its receptive field is."""
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: Any,
-        stride: Any = 1,
-        padding: Any = 0,
-        dilation: Any = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-        backend: str | None = None,
-    ) -> None:
-        super().__init__(
-            2,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride,
-            padding,
-            dilation,
-            bias,
-            indice_key,
-            backend=backend,
-        )
+    NDIM = 2
 
 
-class SparseConv3d(SparseConvNd):
+class SparseConv3d(_ForwardConv):
     """Regular 3-D sparse conv: output active where any input in its receptive field is."""
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: Any,
-        stride: Any = 1,
-        padding: Any = 0,
-        dilation: Any = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-        backend: str | None = None,
-    ) -> None:
-        super().__init__(
-            3,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride,
-            padding,
-            dilation,
-            bias,
-            indice_key,
-            backend=backend,
-        )
+    NDIM = 3
 
 
-class SubMConv2d(SparseConvNd):
+class SubMConv2d(_ForwardConv):
     """Submanifold 2-D conv: output sites are the input sites; layers sharing a key share maps."""
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: Any,
-        stride: Any = 1,
-        padding: Any = 0,
-        dilation: Any = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-        backend: str | None = None,
-    ) -> None:
-        super().__init__(
-            2,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride,
-            padding,
-            dilation,
-            bias,
-            indice_key,
-            subm=True,
-            backend=backend,
-        )
+    NDIM = 2
+    SUBM = True
 
 
-class SubMConv3d(SparseConvNd):
+class SubMConv3d(_ForwardConv):
     """Submanifold 3-D conv: output sites are the input sites; layers sharing a key share maps."""
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: Any,
-        stride: Any = 1,
-        padding: Any = 0,
-        dilation: Any = 1,
-        bias: bool = False,
-        indice_key: str | None = None,
-        backend: str | None = None,
-    ) -> None:
-        super().__init__(
-            3,
-            in_channels,
-            out_channels,
-            kernel_size,
-            stride,
-            padding,
-            dilation,
-            bias,
-            indice_key,
-            subm=True,
-            backend=backend,
-        )
+    NDIM = 3
+    SUBM = True
 
 
 class SparseInverseConv2d(SparseConvNd):
