@@ -21,15 +21,12 @@ import time
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
-from mural.anytime.timing import time_stages
 from mural.atomic import atomic_write_json
 from mural.data.sim import iter_frames, load_recipe, recipe_seeds
-from mural.eval.metrics import evaluate
+from mural.eval.evaluate import evaluate_model
 from mural.models.checkpoint import build_from_checkpoint
-from mural.models.multires import run_at
-from mural.types import STAGES, Frame
+from mural.types import Frame
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "benchmarks" / "results" / "baselines.json"
@@ -54,23 +51,15 @@ def training_record(run_dir: Path) -> dict[str, float]:
 
 
 def evaluate_at(model, frames: list[Frame], size: float) -> dict[str, object]:
-    """Metrics and stage times at ``size``: one of the model's resolutions (grid and BN slot),
-    or any other valid pillar size on the grid alone (the pillar-size mismatch table)."""
-    run_at(model, size)
-    dets, times = [], []
-    for frame in tqdm(frames, desc=f"{model.config.name} @ {size:.3f} m", leave=False):
-        d, t = time_stages(model, frame.cloud)
-        dets.append(d)
-        times.append(t)
-    r = model.config.point_range
-    metrics = evaluate(frames, dets, max_dist=min(-r[0], -r[1], r[3], r[4]))
-    stage_ms = {s: 1e3 * statistics.median(getattr(t, s) for t in times) for s in STAGES}
+    """Metrics and median stage times at ``size``: one of the model's resolutions (grid and
+    BN slot), or any other valid pillar size on the grid alone (the mismatch table)."""
+    run = evaluate_model(model, frames, size)
     return {
-        "mAP": metrics.mean_ap,
-        "NDS": metrics.nd_score,
-        "AP": {c.name: c.ap for c in metrics.classes},
-        "median_stage_ms": stage_ms,
-        "median_total_ms": 1e3 * statistics.median(t.total for t in times),
+        "mAP": run.metrics.mean_ap,
+        "NDS": run.metrics.nd_score,
+        "AP": {c.name: c.ap for c in run.metrics.classes},
+        "median_stage_ms": run.median_stage_ms(),
+        "median_total_ms": 1e3 * statistics.median(t.total for t in run.times),
     }
 
 

@@ -75,8 +75,8 @@ def test_bad_pillar_size_names_the_problem(capsys) -> None:
 
 
 def test_calibrate_run_and_bench_deadlines_end_to_end(tmp_path, capsys) -> None:
-    """A tiny two-resolution checkpoint through `mural calibrate`, `mural run` (trace) and
-    `mural bench deadlines` (emulated timing) on a simulated drive."""
+    """A tiny two-resolution checkpoint through `mural eval`, `mural calibrate`, `mural run`
+    (trace) and `mural bench deadlines` (emulated timing) on a simulated drive."""
     import json
 
     import torch
@@ -94,6 +94,11 @@ def test_calibrate_run_and_bench_deadlines_end_to_end(tmp_path, capsys) -> None:
     data = tmp_path / "D"
     assert main(["data", "synth", "--recipe", "demo", "--scenes", "1", "--frames", "3",
                  "--out", str(data), "--quiet"]) == 0
+    metrics = tmp_path / "eval.json"
+    assert main(["eval", str(ckpt), "--data", str(data), "--sweeps", "5", "--out", str(metrics),
+                 "--no-progress"]) == 0
+    by_size = json.loads(metrics.read_text())["resolutions"]
+    assert set(by_size) == {"0.250", "0.500"} and all("ms_per_frame" in v for v in by_size.values())
     lat = tmp_path / "lat" / "latency.json"
     assert main(["calibrate", str(ckpt), "--data", str(data), "--out", str(lat),
                  "--samples", "4", "--no-progress"]) == 0
