@@ -41,7 +41,6 @@ import platform  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
-import tempfile  # noqa: E402
 import time  # noqa: E402
 from datetime import UTC, datetime  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -53,6 +52,7 @@ try:  # a dependency of scikit-learn (nuscenes-devkit); the env variables above 
 except ImportError:  # pragma: no cover
     from contextlib import nullcontext as threadpool_limits  # type: ignore[assignment]
 
+from mural.atomic import atomic_write_json  # noqa: E402
 from mural.data.sim.lidar import Lidar  # noqa: E402
 from mural.data.sim.recipe import load_recipe  # noqa: E402
 from mural.data.sim.scene import generate_world, iter_frames  # noqa: E402
@@ -186,14 +186,6 @@ def time_against_baseline(args: argparse.Namespace) -> dict[str, object]:
     }
 
 
-def write_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(payload, fh, indent=2)
-    os.replace(tmp, path)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--recipe", default="train")
@@ -243,7 +235,7 @@ def main() -> None:
         "commit": commit(),
         "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
     }
-    write_atomic(args.out, payload)
+    atomic_write_json(args.out, payload)
     print(json.dumps(payload, indent=2))
 
 

@@ -13,13 +13,11 @@ machine, the commit and the time, and printed as a table with the ratio native /
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -28,6 +26,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from mural.atomic import atomic_write_json
 from mural.ops import sparse as sp
 from mural.ops.sparse import SparseTensor
 
@@ -209,18 +208,6 @@ def git_commit() -> str | None:
     return res.stdout.strip() if res.returncode == 0 else None
 
 
-def write_atomic(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def print_table(rows: list[Timing]) -> None:
     head = (
         f"{'case':30s} {'in':>6s} {'out':>6s} | {'fwd spconv':>10s} {'native':>8s} "
@@ -263,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         "thread inside its calls, native on torch_threads",
         "results": [asdict(r) for r in rows],
     }
-    write_atomic(args.out, payload)
+    atomic_write_json(args.out, payload)
     print(f"wrote {args.out}")
     return 0
 

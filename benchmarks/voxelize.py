@@ -14,13 +14,11 @@ writes benchmarks/results/voxelize.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -30,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mural.atomic import atomic_write_json
 from mural.ops.voxelize import voxelize
 from mural.types import GridSpec
 
@@ -144,18 +143,6 @@ def machine_info() -> dict[str, object]:
     }
 
 
-def write_json_atomic(path: Path, data: dict[str, object]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=300_000)
@@ -176,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
                 + f" dyn/spconv={r['ratio_ours_dynamic_over_spconv']:.2f}"
                 + f" capped/spconv={r['ratio_ours_capped_over_spconv']:.2f}"
             )
-    write_json_atomic(
+    atomic_write_json(
         args.out,
         {
             "benchmark": "voxelize",

@@ -18,6 +18,7 @@ from nuscenes.eval.detection.tests import test_algo as devkit_test_algo
 from pyquaternion import Quaternion
 
 from mural.data.nuscenes import REQUIRED_TABLES
+from mural.data.nuscenes_export import CLASS_TO_CATEGORY
 from mural.eval.metrics import (
     MAX_BOXES_PER_SAMPLE,
     MetricsError,
@@ -309,18 +310,7 @@ def test_results_file_round_trips_through_devkit_loader(tmp_path: Path):
 
 # ----------------------------------------------------------------------------- full devkit run
 
-_CATEGORIES = {
-    "car": "vehicle.car",
-    "truck": "vehicle.truck",
-    "bus": "vehicle.bus.rigid",
-    "trailer": "vehicle.trailer",
-    "construction_vehicle": "vehicle.construction",
-    "pedestrian": "human.pedestrian.adult",
-    "motorcycle": "vehicle.motorcycle",
-    "bicycle": "vehicle.bicycle",
-    "traffic_cone": "movable_object.trafficcone",
-    "barrier": "movable_object.barrier",
-}
+_CATEGORIES = CLASS_TO_CATEGORY
 _ATTRIBUTES = [
     "vehicle.moving",
     "vehicle.parked",

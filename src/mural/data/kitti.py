@@ -17,15 +17,14 @@ A size that is not a whole number of 4-byte floats is reported as a truncated fi
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mural.atomic import atomic_write_bytes
 from mural.types import Frame, PointCloud
 
 FLOAT_BYTES = 4
@@ -102,16 +101,7 @@ def write_bin(path: str | Path, points: np.ndarray) -> Path:
         raise BinFileError(f"{path}: points must have shape (N, 4) or (N, 5), got {arr.shape}")
     if not np.issubdtype(arr.dtype, np.number):
         raise BinFileError(f"{path}: points must be numeric, got dtype {arr.dtype}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(np.ascontiguousarray(arr, dtype="<f4").tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write_bytes(path, np.ascontiguousarray(arr, dtype="<f4").tobytes())
 
 
 def _stem(path: Path) -> str:

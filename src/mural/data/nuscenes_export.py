@@ -36,10 +36,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import re
 import struct
-import tempfile
 import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -47,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mural.atomic import atomic_write_bytes
 from mural.data.kitti import write_bin
 from mural.data.nuscenes import LIDAR_CHANNEL, SPLITS_FILE
 from mural.data.records import SweepSequence
@@ -154,18 +153,6 @@ def _blank_png() -> bytes:
         + chunk(b"IDAT", zlib.compress(b"\x00\x00"))
         + chunk(b"IEND", b"")
     )
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _check_scene(seq: SweepSequence) -> None:
@@ -354,7 +341,7 @@ class _Tables:
     def add_map(self, root: Path) -> None:
         map_tok = token("map", "semantic_prior")
         rel = f"maps/{map_tok}.png"
-        _write_atomic(root / rel, _blank_png())
+        atomic_write_bytes(root / rel, _blank_png())
         self.t["map"].append(
             {"token": map_tok, "log_tokens": [r["token"] for r in self.t["log"]],
              "category": "semantic_prior", "filename": rel}
@@ -435,9 +422,9 @@ def export_nuscenes(
         n_samples, n_anns = n_samples + s, n_anns + a
     tables.add_map(root)
     for name, records in tables.t.items():
-        _write_atomic(table_root / f"{name}.json", json.dumps(records, indent=0).encode())
+        atomic_write_bytes(table_root / f"{name}.json", json.dumps(records, indent=0).encode())
     full_splits = _splits_with_aliases(splits, version)
-    _write_atomic(table_root / SPLITS_FILE, json.dumps(full_splits, indent=1).encode())
+    atomic_write_bytes(table_root / SPLITS_FILE, json.dumps(full_splits, indent=1).encode())
     return NuScenesExport(
         root, version, len(scenes), n_samples, sum(len(s.sweeps) for s in scenes), n_anns,
         full_splits,

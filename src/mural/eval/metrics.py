@@ -25,7 +25,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -39,6 +38,7 @@ from nuscenes.eval.detection.data_classes import DetectionBox, DetectionConfig
 from nuscenes.eval.detection.data_classes import DetectionMetrics as DevkitMetrics
 from pyquaternion import Quaternion
 
+from mural.atomic import atomic_write_text
 from mural.types import NUSCENES_CLASSES, Detections, Frame
 
 #: The devkit's evaluation configuration that every number here uses.
@@ -451,17 +451,8 @@ def evaluate(
 
 
 def _atomic_write_json(path: str | os.PathLike, payload: dict) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(payload, f, allow_nan=False)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    # allow_nan=False: the devkit and other readers reject NaN, so fail here instead.
+    return atomic_write_text(path, json.dumps(payload, allow_nan=False))
 
 
 def write_metrics(path: str | os.PathLike, metrics: DetectionMetrics) -> Path:

@@ -576,7 +576,25 @@ class SubMConv3d(_ForwardConv):
     SUBM = True
 
 
-class SparseInverseConv2d(SparseConvNd):
+class _InverseConv(SparseConvNd):
+    """The inverse of a strided conv of fixed dimension (the subclass's ``NDIM``)."""
+
+    NDIM = 0
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: Any,
+        indice_key: str,
+        bias: bool = False,
+        backend: str | None = None,
+    ) -> None:
+        super().__init__(self.NDIM, in_channels, out_channels, kernel_size, bias=bias,
+                         indice_key=indice_key, inverse=True, backend=backend)
+
+
+class SparseInverseConv2d(_InverseConv):
     """Inverse of the 2-D strided conv keyed ``indice_key``: back to that conv's input sites.
 
     Equals a dense transposed conv with the same kernel, stride and padding, read at those
@@ -584,49 +602,13 @@ class SparseInverseConv2d(SparseConvNd):
     geometry it undoes is the strided conv's, found through ``indice_key``.
     """
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: Any,
-        indice_key: str,
-        bias: bool = False,
-        backend: str | None = None,
-    ) -> None:
-        super().__init__(
-            2,
-            in_channels,
-            out_channels,
-            kernel_size,
-            bias=bias,
-            indice_key=indice_key,
-            inverse=True,
-            backend=backend,
-        )
+    NDIM = 2
 
 
-class SparseInverseConv3d(SparseConvNd):
+class SparseInverseConv3d(_InverseConv):
     """Inverse of the 3-D strided conv keyed ``indice_key``; see :class:`SparseInverseConv2d`."""
 
-    def __init__(
-        self,
-        in_channels: int,
-        out_channels: int,
-        kernel_size: Any,
-        indice_key: str,
-        bias: bool = False,
-        backend: str | None = None,
-    ) -> None:
-        super().__init__(
-            3,
-            in_channels,
-            out_channels,
-            kernel_size,
-            bias=bias,
-            indice_key=indice_key,
-            inverse=True,
-            backend=backend,
-        )
+    NDIM = 3
 
 
 class SparseSequential(nn.Sequential, SparseModule):
