@@ -1,6 +1,7 @@
 """Train the reference runs on the simulated benchmark, one after another, resumably.
 
-Each run is ``(name, config, resolutions)``; a finished run (its ``model.safetensors``
+Each run is a :class:`Run` (config, pillar sizes trained together, shared BN, and an
+epoch count where it differs from the config's); a finished run (its ``model.safetensors``
 exists) is skipped, an interrupted one resumes from its last checkpoint, so re-running this
 script after a stop loses nothing. The recipe of every run is its config file plus the
 resolutions listed here; the run folder keeps the effective config (``run_config.json``) and
@@ -15,28 +16,59 @@ import argparse
 import shutil
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from mural.train.trainer import run_training
 
 REPO = Path(__file__).resolve().parents[1]
 
-RUNS: dict[str, tuple[str, list[float] | None, bool]] = {
-    # name: (config, pillar sizes trained together, shared BN). In priority order.
-    # Fixed-resolution PointPillars baselines, one model per pillar size.
-    "pp_0.250": ("configs/pointpillars_synth.yaml", [0.25], False),
-    "pp_0.320": ("configs/pointpillars_synth.yaml", [0.32], False),
-    "pp_0.500": ("configs/pointpillars_synth.yaml", [0.5], False),
+
+
+@dataclass(frozen=True)
+class Run:
+    config: str
+    sizes: list[float]  # pillar sizes trained together
+    shared_bn: bool = False
+    epochs: int | None = None  # None: the config's
+    init_from: str | None = None  # a run whose final weights start this one (fine-tuning)
+
+    def train_overrides(self, runs_dir: Path) -> dict[str, object]:
+        out: dict[str, object] = {}
+        if self.epochs is not None:
+            out["epochs"] = self.epochs
+        if self.init_from is not None:
+            out["init_from"] = str(runs_dir / self.init_from / "model.safetensors")
+        return out
+
+
+PP, PN, CP = ("configs/pointpillars_synth.yaml", "configs/pillarnet_synth.yaml",
+              "configs/centerpoint_synth.yaml")
+ALL = [0.25, 0.32, 0.5]
+
+RUNS: dict[str, Run] = {
+    # In priority order. Fixed-resolution PointPillars baselines, one model per pillar size.
+    "pp_0.250": Run(PP, [0.25]),
+    "pp_0.320": Run(PP, [0.32]),
+    "pp_0.500": Run(PP, [0.5]),
     # MURAL: one model for all three (resolution-aware BN), and the shared-BN ablation.
-    "mural_pp": ("configs/pointpillars_synth.yaml", [0.25, 0.32, 0.5], False),
-    "mural_pp_sharedbn": ("configs/pointpillars_synth.yaml", [0.25, 0.32, 0.5], True),
+    "mural_pp": Run(PP, ALL),
+    "mural_pp_sharedbn": Run(PP, ALL, shared_bn=True),
+    # The cheaper MURAL recipe used while the from-scratch run above is out of reach on two
+    # cores: the finest baseline's weights, BatchNorm copied into every slot, then two
+    # epochs of multi-resolution training (so 10 epochs at 0.25 m, 2 at 0.32 and 0.5 m).
+    "mural_pp_ft": Run(PP, ALL, epochs=2, init_from="pp_0.250"),
+    # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
+    # on how well a model is trained, so the latency benchmark can use it before the full
+    # PillarNet runs below exist; its accuracy is not a result.
+    "mural_pn_short": Run(PN, ALL, epochs=1),
     # PillarNet: baselines and MURAL; CenterPoint at its finest.
-    "pn_0.250": ("configs/pillarnet_synth.yaml", [0.25], False),
-    "pn_0.320": ("configs/pillarnet_synth.yaml", [0.32], False),
-    "pn_0.500": ("configs/pillarnet_synth.yaml", [0.5], False),
-    "mural_pn": ("configs/pillarnet_synth.yaml", [0.25, 0.32, 0.5], False),
-    "mural_pn_sharedbn": ("configs/pillarnet_synth.yaml", [0.25, 0.32, 0.5], True),
-    "cp_0.250": ("configs/centerpoint_synth.yaml", [0.25], False),
+    "pn_0.250": Run(PN, [0.25]),
+    "pn_0.320": Run(PN, [0.32]),
+    "pn_0.500": Run(PN, [0.5]),
+    "mural_pn": Run(PN, ALL),
+    "mural_pn_sharedbn": Run(PN, ALL, shared_bn=True),
+    "cp_0.250": Run(CP, [0.25]),
 }
 
 
@@ -46,19 +78,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(REPO / "runs"), help="folder of run folders (default runs/)")
     args = p.parse_args(argv)
     for name in args.runs:
-        config, sizes, shared_bn = RUNS[name]
+        run = RUNS[name]
         out = Path(args.out) / name
         if (out / "model.safetensors").exists():
             print(f"{name}: done, skipping", flush=True)
             continue
         resume = (out / "checkpoints" / "latest").exists()
-        print(f"{name}: {'resuming' if resume else 'starting'} ({config}, {sizes})", flush=True)
+        print(f"{name}: {'resuming' if resume else 'starting'} ({run})", flush=True)
         t0 = time.time()
         if out.exists() and not resume:
             # A run that died before its first checkpoint: nothing to keep.
             shutil.rmtree(out)
-        result = run_training(REPO / config, out, resume=resume, resolutions_override=sizes,
-                              shared_bn=shared_bn, progress=False)
+        result = run_training(REPO / run.config, out, resume=resume, resolutions_override=run.sizes,
+                              shared_bn=run.shared_bn,
+                              train_overrides=run.train_overrides(Path(args.out)), progress=False)
         print(f"{name}: {result.steps} steps, {(time.time() - t0) / 60:.1f} min this call", flush=True)
     return 0
 

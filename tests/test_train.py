@@ -236,6 +236,31 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path) -> None:
 # ----------------------------------------------------------------------------- configs
 
 
+def test_init_from_a_single_resolution_run_fills_every_batchnorm_slot(tmp_path) -> None:
+    from mural.models.norm import ResolutionAwareBatchNorm
+
+    single = train(_run(resolutions=[0.25], epochs=1), tmp_path / "single",
+                   frames_train=random_frames(2), progress=False)  # fmt: skip
+    start = safetensors.torch.load_file(str(single.checkpoint.with_suffix(".safetensors")))
+    checked: list[str] = []
+
+    def check_first_forward(model: torch.nn.Module, index: int, size: float) -> None:
+        if checked:
+            return
+        for name, m in model.named_modules():
+            if isinstance(m, ResolutionAwareBatchNorm):
+                # every slot starts from the single-resolution run's statistics
+                assert all(torch.equal(s.running_mean, start[f"{name}.running_mean"]) for s in m.slots)
+                checked.append(name)
+
+    multi = train(_run(init_from=str(single.checkpoint), epochs=1), tmp_path / "multi",
+                  frames_train=random_frames(2), progress=False, on_resolution=check_first_forward)
+    assert checked and load_meta(multi.checkpoint).resolution_aware_bn
+    with pytest.raises(CheckpointError, match="resolution-aware"):
+        train(_run(init_from=str(multi.checkpoint), epochs=1), tmp_path / "again",
+              frames_train=random_frames(2), progress=False)  # fmt: skip
+
+
 def test_run_config_rejects_unknown_keys_and_wrong_types(tmp_path) -> None:
     good = {"model": TINY_MODEL, "train": {"epochs": 1}}
     cases = [

@@ -110,6 +110,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     result = run_training(
         args.config, args.out, resume=args.resume, resolutions_override=args.resolutions,
         shared_bn=args.shared_bn, progress=not args.no_progress,
+        train_overrides={"init_from": args.init_from} if args.init_from else None,
     )
     print(f"trained {result.steps} steps in {result.seconds / 60:.1f} min; model: {result.checkpoint}")
 
@@ -271,6 +272,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train.add_argument("--shared-bn", action="store_true",
                        help="ablation: one BatchNorm shared by all resolutions")
+    train.add_argument(
+        "--init-from", metavar="CKPT", default=None,
+        help="start from this single-resolution checkpoint's weights (fine-tuning; its "
+        "BatchNorm is copied into every resolution slot)",
+    )
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=cmd_train)
 

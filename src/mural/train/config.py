@@ -45,6 +45,12 @@ class TrainConfig(_Strict):
         default=None, description="pillar sizes trained together; default: model.pillar_sizes"
     )
     find_unused_parameters: bool = False
+    init_from: str | None = Field(
+        default=None,
+        description="a plain-BatchNorm checkpoint of the same architecture and class list whose "
+        "weights start this run (fine-tuning); a multi-resolution run copies its BatchNorm "
+        "parameters and statistics into every slot",
+    )
 
     @field_validator("resolutions")
     @classmethod

@@ -347,6 +347,8 @@ def _build(run: RunConfig, frames: Sequence[Frame], out_dir: Path, resume: bool,
     np.random.seed(t.seed)
     random.seed(t.seed)
     detector = Detector(run.model).to(info.device)
+    if t.init_from is not None and latest is None:
+        _init_weights(detector, Path(t.init_from), run)
     if len(run.resolutions) > 1 and not shared_bn:
         # before the optimizer is built: it must hold the per-slot BatchNorm parameters
         make_multires(detector)
@@ -361,6 +363,22 @@ def _build(run: RunConfig, frames: Sequence[Frame], out_dir: Path, resume: bool,
     if latest is not None:
         step = _restore(latest, run, detector, optimizer, schedule.total_steps)
     return _Setup(run, info, folder, detector, optimizer, schedule, dataset, per_epoch, step)
+
+
+def _init_weights(detector: Detector, path: Path, run: RunConfig) -> None:
+    """Start from a plain-BN checkpoint, before any resolution-aware BN is added, so that
+    :func:`make_multires` copies its BatchNorm into every slot (the drop-in path)."""
+    source = f"train.init_from {path}"
+    _, weights, meta = load_checkpoint(path)
+    if meta.resolution_aware_bn:
+        raise CheckpointError(
+            f"{source} has resolution-aware BatchNorm; start from a single-resolution (plain "
+            "BatchNorm) checkpoint, or resume that run instead"
+        )
+    trained = [r.pillar_size for r in meta.resolutions if not r.synthesized]
+    sizes = run.model.model_copy(update={"pillar_sizes": trained})
+    check_compatible(meta, sizes, source)  # arch, classes, range; the sizes may differ
+    load_state_strict(detector, weights, source)
 
 
 def _restore(folder: Path, run: RunConfig, detector: Detector, optimizer: torch.optim.Optimizer,
@@ -591,13 +609,18 @@ def run_training(
     resolutions_override: list[float] | None = None,
     shared_bn: bool = False,
     progress: bool = True,
+    train_overrides: dict[str, Any] | None = None,
 ) -> TrainResult:
-    """Load a run config YAML and train it (the ``mural train`` command)."""
+    """Load a run config YAML and train it (the ``mural train`` command); ``train_overrides``
+    replace fields of its ``train`` section (validated like the file)."""
     run = load_run_config(config_path)
+    changes = dict(train_overrides or {})
     if resolutions_override is not None:
+        changes["resolutions"] = list(resolutions_override)
+    if changes:
         data = run.model_dump(mode="json")
-        data["train"]["resolutions"] = list(resolutions_override)
-        run = parse_config(data, RunConfig, f"{config_path} with --resolutions {resolutions_override}")
+        data["train"].update(changes)
+        run = parse_config(data, RunConfig, f"{config_path} with {changes}")
     return train(run, out_dir, resume=resume, progress=progress, shared_bn=shared_bn)
 
 
