@@ -32,6 +32,7 @@ from mural.anytime.calibrate import calibrate  # noqa: E402
 from mural.anytime.emulate import LayerCounts, MaxPoolEmulator  # noqa: E402
 from mural.anytime.latency import model_resolutions  # noqa: E402
 from mural.anytime.predictors import HistoryPredictor, MuralPredictor  # noqa: E402
+from mural.anytime.runtime import prepare_cloud  # noqa: E402
 from mural.anytime.scheduler import DynamicScheduler, StaticScheduler  # noqa: E402
 from mural.anytime.timing import apply_resolution, run_timed  # noqa: E402
 from mural.atomic import atomic_write, atomic_write_json  # noqa: E402
@@ -92,8 +93,10 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
 
 def overhead(model: Detector, frames, latency, emulator) -> dict[str, float]:
     """Median ms of one ``choose()`` per variant, at a deadline the finest fits and at one
-    nothing fits (every candidate predicted)."""
+    nothing fits (every candidate predicted), on each cloud as the runtime hands it to the
+    scheduler: validated and cropped to the model's range (the detector crops it anyway)."""
     res = model_resolutions(model)
+    clouds = [prepare_cloud(f.cloud, model.config.point_range).cloud for f in frames]
     variants = {
         "DS (MURAL max-pool)": DynamicScheduler(res, MuralPredictor(latency, emulator)),
         "DS (history)": DynamicScheduler(res, HistoryPredictor(latency)),
@@ -103,9 +106,9 @@ def overhead(model: Detector, frames, latency, emulator) -> dict[str, float]:
     for name, sched in variants.items():
         for label, deadline in (("finest fits", 10.0), ("nothing fits", 1e-6)):
             times = []
-            for frame in frames:
+            for cloud in clouds:
                 t0 = time.perf_counter()
-                sched.choose(frame.cloud, deadline)
+                sched.choose(cloud, deadline)
                 times.append(time.perf_counter() - t0)
             result[f"{name}, {label}"] = 1e3 * statistics.median(times)
     return result

@@ -10,6 +10,7 @@ from _shared import REAL_SCAN, SHARED  # noqa: F401
 from mural.anytime.emulate import (
     EmulatorError,
     MaxPoolEmulator,
+    Occupancy,
     check_against_recording,
     emulate_counts,
     occupancy_grids,
@@ -115,6 +116,20 @@ def test_occupancy_is_the_voxelizer_cell_set(ndim: int) -> None:
         idx = vox.coords[:, 2:] if ndim == 2 else vox.coords[:, 1:]
         want[tuple(idx.long().unbind(1))] = True
         assert torch.equal(occ, want)
+
+
+def test_occupancy_of_a_cropped_cloud_equals_the_full_one() -> None:
+    """The shortcut for clouds already in range (the runtime's) bins the same cells."""
+    cfg = tiny_config("pillarnet")
+    pts = _random_cloud(6, 5000)
+    lo, hi = cfg.point_range[:3], cfg.point_range[3:]
+    inside = ((pts[:, :3] >= torch.tensor(lo)) & (pts[:, :3] < torch.tensor(hi))).all(1)
+    assert 0 < int(inside.sum()) < len(pts)  # the test needs points on both sides
+    full, cropped = Occupancy(pts), Occupancy(pts[inside])
+    for size in SIZES:
+        grid = cfg.grid_for(size)
+        assert torch.equal(full.grid(grid), cropped.grid(grid))
+        assert full.grid(grid) is full.grid(grid)  # binned once, then cached
 
 
 def test_large_padding_and_inverse_conv() -> None:

@@ -22,7 +22,6 @@ the same cell as it does in the detector and the counts are exact, not estimates
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -157,68 +156,74 @@ def _pool(x: torch.Tensor, layer: EmulatedLayer) -> torch.Tensor:
 # --------------------------------------------------------------------------- occupancy
 
 
+class Occupancy:
+    """Occupancy grids of one sample's points, binned on demand and cached.
+
+    The shared work (the points' columns, the in-range test of each point range) is done once
+    per range; each grid then costs one pass over the points in range. Binning lazily lets
+    Algorithm 1, which stops at the first resolution that fits, pay for the grids it tried
+    and no more. A point counts where :func:`mural.ops.voxelize.voxelize` puts it: in the
+    half-open range ``[min, max)`` on every axis, cell ``floor((p - min) / size)`` in the
+    points' float32 arithmetic, clamped to the last cell.
+    """
+
+    def __init__(self, points: torch.Tensor, ndim: int = 2) -> None:
+        if ndim not in (2, 3):
+            raise EmulatorError(f"ndim must be 2 or 3, got {ndim}")
+        if points.ndim != 2 or points.shape[1] < 3:
+            raise EmulatorError(f"points: expected (N, >= 3), got shape {tuple(points.shape)}")
+        self.ndim = ndim
+        self._ctype = points.dtype if points.dtype in (torch.float32, torch.float64) else torch.float32
+        self._rows = points[:, :3].t().to(self._ctype).contiguous()  # (3, N): faster passes
+        self._in_range: dict[tuple[float, ...], torch.Tensor] = {}
+        self._grids: dict[GridSpec, torch.Tensor] = {}
+
+    def grid(self, g: GridSpec) -> torch.Tensor:
+        """Bool (ny, nx) for pillars or (nz, ny, nx) for voxels."""
+        occ = self._grids.get(g)
+        if occ is None:
+            occ = self._grids[g] = self._bin(g)
+        return occ
+
+    def _points_in(self, point_range: tuple[float, ...]) -> torch.Tensor:
+        sel = self._in_range.get(point_range)
+        if sel is None:
+            inside = torch.ones(self._rows.shape[1], dtype=torch.bool, device=self._rows.device)
+            for a in range(3):
+                inside &= (self._rows[a] >= self._scalar(point_range[a])) & (
+                    self._rows[a] < self._scalar(point_range[a + 3])
+                )
+            # the runtime hands over clouds already cropped to the range: skip the copy then
+            sel = self._rows if bool(inside.all()) else self._rows[:, inside]
+            self._in_range[point_range] = sel
+        return sel
+
+    def _scalar(self, v: float) -> torch.Tensor:
+        # the range in the points' dtype, exactly as the voxelizer compares
+        return torch.tensor(v, dtype=self._ctype, device=self._rows.device)
+
+    def _bin(self, g: GridSpec) -> torch.Tensor:
+        sel = self._points_in(tuple(g.point_range))
+        nx, ny, nz = g.shape
+        axes = (0, 1, 2) if self.ndim == 3 else (0, 1)
+        key = torch.zeros(sel.shape[1], dtype=torch.int64, device=sel.device)
+        mult = 1
+        for a, side in zip(axes, (nx, ny, nz), strict=False):
+            q = (sel[a] - self._scalar(g.point_range[a])).div_(self._scalar(g.cell_size[a]))
+            # in range, q >= 0, so truncation is floor; clamp: p < max can still round to n
+            key += q.to(torch.int64).clamp_(max=side - 1) * mult
+            mult *= side
+        flat = torch.zeros(mult, dtype=torch.bool, device=sel.device)
+        flat[key] = True
+        return flat.view(nz, ny, nx) if self.ndim == 3 else flat.view(ny, nx)
+
+
 def occupancy_grids(
     points: torch.Tensor, grids: Sequence[GridSpec], ndim: int = 2
 ) -> list[torch.Tensor]:
-    """Occupancy of each grid by ``points`` (N, >= 3), all grids binned in one pass.
-
-    Returns one bool tensor per grid: (ny, nx) for ``ndim=2`` (pillars) or (nz, ny, nx) for
-    ``ndim=3`` (voxels). A point counts where :func:`mural.ops.voxelize.voxelize` puts it: in
-    the half-open range ``[min, max)`` on every axis, cell ``floor((p - min) / size)`` in the
-    points' float32 arithmetic, clamped to the last cell.
-    """
-    if ndim not in (2, 3):
-        raise EmulatorError(f"ndim must be 2 or 3, got {ndim}")
-    if points.ndim != 2 or points.shape[1] < 3:
-        raise EmulatorError(f"points: expected (N, >= 3), got shape {tuple(points.shape)}")
-    if not grids:
-        return []
-    dev = points.device
-    ctype = points.dtype if points.dtype in (torch.float32, torch.float64) else torch.float32
-    rows = points[:, :3].t().to(ctype).contiguous()  # (3, N): contiguous passes are faster
-    shapes = [g.shape for g in grids]  # (nx, ny, nz)
-    cells = [nx * ny * (nz if ndim == 3 else 1) for nx, ny, nz in shapes]
-    offsets = [sum(cells[:i]) for i in range(len(cells))]
-    total = sum(cells)
-    ktype = torch.int32 if total < 2**31 else torch.int64
-    flat = torch.zeros(total, dtype=torch.bool, device=dev)
-    # Grids sharing a point range (the usual case: one range, several cell sizes) share the
-    # in-range test, and are binned together as (R, K) tensors of the K points in range.
-    groups: dict[tuple[float, ...], list[int]] = {}
-    for i, g in enumerate(grids):
-        groups.setdefault(tuple(g.point_range), []).append(i)
-    for point_range, members in groups.items():
-        inside = _in_range(rows, point_range, ctype)
-        sel = rows[:, inside]
-        key = torch.tensor([offsets[i] for i in members], dtype=ktype, device=dev)[:, None]
-        for a in ((0, 1, 2) if ndim == 3 else (0, 1)):
-            side = [shapes[i][a] for i in members]
-            size = torch.tensor([grids[i].cell_size[a] for i in members], dtype=ctype, device=dev)
-            lo = torch.tensor(point_range[a], dtype=ctype, device=dev)
-            q = (sel[a] - lo).unsqueeze(0).div(size[:, None]).floor_()
-            top = torch.tensor(side, dtype=ctype, device=dev)[:, None] - 1
-            q = torch.minimum(q.clamp_(min=0), top).to(ktype)
-            # key = offset + (z * ny + y) * nx + x: x's multiplier is 1, y's nx, z's nx * ny.
-            mult = [math.prod(shapes[i][:a]) for i in members]
-            key = key + q * torch.tensor(mult, dtype=ktype, device=dev)[:, None]
-        flat[key.reshape(-1).long()] = True
-    out = []
-    for i, (nx, ny, nz) in enumerate(shapes):
-        view = flat[offsets[i] : offsets[i] + cells[i]]
-        out.append(view.view(nz, ny, nx) if ndim == 3 else view.view(ny, nx))
-    return out
-
-
-def _in_range(
-    rows: torch.Tensor, point_range: Sequence[float], ctype: torch.dtype
-) -> torch.Tensor:
-    """(N,) points in ``[min, max)`` on every axis, in the points' dtype (as the voxelizer)."""
-    inside = torch.ones(rows.shape[1], dtype=torch.bool, device=rows.device)
-    for a in range(3):
-        lo = torch.tensor(point_range[a], dtype=ctype, device=rows.device)
-        hi = torch.tensor(point_range[a + 3], dtype=ctype, device=rows.device)
-        inside &= (rows[a] >= lo) & (rows[a] < hi)
-    return inside
+    """Occupancy of each grid by ``points`` (N, >= 3): see :class:`Occupancy`."""
+    occ = Occupancy(points, ndim)
+    return [occ.grid(g) for g in grids]
 
 
 def emulate_counts(

@@ -20,8 +20,8 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from mural.anytime.emulate import LayerCounts, MaxPoolEmulator, occupancy_grids
-from mural.anytime.latency import LatencyModel, ResolutionLatency, resolution_key
+from mural.anytime.emulate import LayerCounts, MaxPoolEmulator, Occupancy
+from mural.anytime.latency import LatencyModel, ResolutionLatency
 from mural.types import PointCloud, Resolution, StageTimes
 
 
@@ -46,9 +46,9 @@ def _stages(entry: ResolutionLatency, cloud: PointCloud, sparse: float) -> Stage
 class MuralPredictor:
     """Max-pool emulated counts + per-layer quadratics (+ PFE quadratic, dense/post p99).
 
-    The occupancy of every resolution in the latency model is binned in one pass the first
-    time a cloud is seen; the max-pools run only for the resolutions actually asked about, so
-    Algorithm 1 stopping at the first fit pays for the candidates it tried and no more.
+    Occupancy is binned, and the max-pools run, only for the resolutions actually asked about
+    (:class:`~mural.anytime.emulate.Occupancy` caches the per-cloud work), so Algorithm 1
+    stopping at the first fit pays for the candidates it tried and no more.
     Without an emulator (PointPillars: no sparse CNN) the sparse stage is its p99.
     """
 
@@ -62,24 +62,20 @@ class MuralPredictor:
         self.emulator = emulator
         self.device = torch.device(device)
         self._cloud: PointCloud | None = None
-        self._occupancy: dict[tuple[object, ...], torch.Tensor] = {}
+        self._occupancy: Occupancy | None = None
         self.last_counts: dict[str, list[LayerCounts]] = {}  # by resolution name, this cloud
 
     def counts(self, cloud: PointCloud, resolution: Resolution) -> list[LayerCounts]:
         """Emulated per-layer counts of ``cloud`` at ``resolution``."""
         if self.emulator is None:
             return []
-        if cloud is not self._cloud:
-            res = self.latency.resolutions
+        self.latency.entry(resolution)  # KeyError naming it if it is not in the latency model
+        if cloud is not self._cloud or self._occupancy is None:
             pts = torch.from_numpy(cloud.points).to(self.device)
-            grids = occupancy_grids(pts, [r.grid for r in res], self.emulator.ndim)
-            self._occupancy = {resolution_key(r): o for r, o in zip(res, grids, strict=True)}
+            self._occupancy = Occupancy(pts, self.emulator.ndim)
             self._cloud = cloud
             self.last_counts = {}
-        occ = self._occupancy.get(resolution_key(resolution))
-        if occ is None:
-            raise KeyError(f"resolution {resolution.name} m is not in the latency model")
-        counts = self.emulator.counts(occ)
+        counts = self.emulator.counts(self._occupancy.grid(resolution.grid))
         self.last_counts[resolution.name] = counts
         return counts
 
