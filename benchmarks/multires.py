@@ -1,8 +1,9 @@
 """The paper's multi-resolution accuracy tables on the simulated benchmark.
 
 Needs finished runs of ``benchmarks/train_baselines.py``: for each architecture ``A`` in
-(pp, pn), the fixed baselines ``A_0.250``, ``A_0.320``, ``A_0.500``, the MURAL model
-``mural_A`` (three resolutions, resolution-aware BN) and, for the ablation, ``mural_A_sharedbn``.
+(pp, pn), the fixed baselines ``A_0.250``, ``A_0.320``, ``A_0.500`` (those that exist are
+compared), the MURAL model ``mural_A`` (three resolutions, resolution-aware BN; else the
+fine-tuned ``mural_A_ft``) and, for the ablation, ``mural_A_sharedbn``.
 Writes ``benchmarks/results/multires.json`` and ``benchmarks/results/bn_parameters.png``:
 
 - per-resolution mAP of MURAL against the separately trained baselines;
@@ -60,45 +61,70 @@ def mean_ap_at(ckpt: Path, frames, sizes) -> dict[str, float]:
     return out
 
 
+def mural_run(runs: Path, prefix: str) -> Path | None:
+    """The from-scratch MURAL run where it exists, else the fine-tuned one."""
+    for name in (f"mural_{prefix}", f"mural_{prefix}_ft"):
+        if (runs / name / "model.safetensors").exists():
+            return runs / name
+    return None
+
+
 def arch_tables(prefix: str, runs: Path, frames, grids: str) -> dict | None:
-    mural = runs / f"mural_{prefix}" / "model.safetensors"
+    run = mural_run(runs, prefix)
     bases = {s: runs / f"{prefix}_{s}" / "model.safetensors" for s in SIZES}
-    if not mural.exists() or not all(p.exists() for p in bases.values()):
+    bases = {s: b for s, b in bases.items() if b.exists()}
+    if run is None or not bases:
         return None
+    mural = run / "model.safetensors"
     base_map = {s: mean_ap_at(p, frames, [s])[s] for s, p in bases.items()}
     mural_map = mean_ap_at(mural, frames, SIZES)
+    one = bases.get("0.250") or next(iter(bases.values()))
     table: dict = {
+        "mural_run": run.name,
         "baseline_mAP": base_map,
         "mural_mAP": mural_map,
-        "mural_minus_baseline": {s: mural_map[s] - base_map[s] for s in SIZES},
-        "param_mib": {"mural": param_mib(mural), "one_baseline": param_mib(bases["0.250"]),
-                      "n_baselines": sum(param_mib(p) for p in bases.values())},
+        "mural_minus_baseline": {s: mural_map[s] - base_map[s] for s in base_map},
+        "param_mib": {"mural": param_mib(mural), "one_baseline": param_mib(one),
+                      "n_baselines": len(SIZES) * param_mib(one)},
     }
     table["param_ratio_mural_over_one"] = table["param_mib"]["mural"] / table["param_mib"]["one_baseline"]
     shared = runs / f"mural_{prefix}_sharedbn" / "model.safetensors"
-    if shared.exists():
+    if shared.exists() and "0.250" in base_map:
         ref = base_map["0.250"] or float("nan")
         shared_map = mean_ap_at(shared, frames, SIZES)
         table["normalized_without_rabn"] = {s: 100 * shared_map[s] / ref for s in SIZES}
         table["normalized_with_rabn"] = {s: 100 * mural_map[s] / ref for s in SIZES}
     if prefix == "pp":
-        synth = runs / "mural_pp" / "synthesized.safetensors"
-        report = synthesize(mural, [int(g) for g in grids.split(",")], synth)
-        model = build_from_checkpoint(synth)
-        added = [r for r in model.resolutions if r.synthesized]
-        table["synthesized_mAP"] = {}
-        for r in added:
-            table["synthesized_mAP"][r.name] = float(evaluate_at(model, frames, r.pillar_size)["mAP"])
-        table["synthesis_clamped_variances"] = report.clamped
-        plot_bn_parameters(bn_parameter_means(synth), RESULTS / "bn_parameters.png")
+        table |= synthesized_table(mural, run / "synthesized.safetensors", frames, grids, mural_map)
     return table
+
+
+def synthesized_table(mural: Path, out: Path, frames, grids: str,
+                      mural_map: dict[str, float]) -> dict:
+    """Each synthesized resolution's mAP beside its trained neighbours' (MURAL's own)."""
+    report = synthesize(mural, [int(g) for g in grids.split(",")], out)
+    model = build_from_checkpoint(out)
+    trained = sorted((float(s), m) for s, m in mural_map.items())
+    rows = {}
+    for r in (r for r in model.resolutions if r.synthesized):
+        finer = [m for s, m in trained if s < r.pillar_size]
+        coarser = [m for s, m in trained if s > r.pillar_size]
+        rows[r.name] = {
+            "grid": r.grid.shape[0],
+            "mAP": float(evaluate_at(model, frames, r.pillar_size)["mAP"]),
+            "finer_neighbour_mAP": finer[-1] if finer else None,
+            "coarser_neighbour_mAP": coarser[0] if coarser else None,
+        }
+    plot_bn_parameters(bn_parameter_means(out), RESULTS / "bn_parameters.png")
+    return {"synthesized": rows, "synthesis_clamped_variances": report.clamped}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs-dir", default=str(REPO / "runs"))
-    p.add_argument("--grids", default="240,224,96",
-                   help="grids to synthesize for PointPillars (default 240,224,96: 0.267, 0.286, 0.667 m)")
+    p.add_argument("--grids", default="224,160,96",
+                   help="grids to synthesize for PointPillars (default 224,160,96: 0.286, "
+                   "0.4 and 0.667 m; two between trained grids, one beyond the coarsest)")
     p.add_argument("--scenes", type=int, default=10)
     p.add_argument("--frames", type=int, default=10)
     args = p.parse_args(argv)

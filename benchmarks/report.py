@@ -125,12 +125,112 @@ def dense_opt_section(d: dict) -> list[str]:
             "(rerun with the final model for the accuracy check).", "", *rows, ""]
 
 
+def _f(x: float | None, fmt: str = ".3f") -> str:
+    return "n/a" if x is None else format(x, fmt)
+
+
+def multires_section(d: dict) -> list[str]:
+    paper = d["paper"]
+    lines = ["## Multi-resolution MURAL against separate models (`benchmarks/multires.py`)", "",
+             _machine_line(d), "", f"Simulated val split, {d['val_frames']} keyframes; mAP "
+             "through the devkit's algorithms.", ""]
+    for arch, t in d["tables"].items():
+        sizes = list(t["mural_mAP"])
+        lines += [f"### {arch} (MURAL run `{t['mural_run']}`)", "",
+                  "| pillar size | baseline mAP | MURAL mAP | MURAL - baseline | paper (PillarNet) |",
+                  "|---|---|---|---|---|"]
+        for i, s in enumerate(sizes):
+            b = t["baseline_mAP"].get(s)
+            diff = t["mural_minus_baseline"].get(s)
+            lines.append(f"| {s} | {_f(b)} | {t['mural_mAP'][s]:.3f} | {_f(diff, '+.3f')} "
+                         f"| {paper['mural_minus_baseline_pillarnet'][i]:+.3f} |")
+        pm = t["param_mib"]
+        lines += ["", f"Parameters: MURAL {pm['mural']:.3f} MiB against {pm['one_baseline']:.3f} "
+                  f"MiB for one baseline ({t['param_ratio_mural_over_one']:.4f} x; "
+                  f"{len(sizes)} separate models: {pm['n_baselines']:.3f} MiB). Paper: "
+                  f"{paper['param_mib_mural_vs_one'][0]} vs 6 x {paper['param_mib_mural_vs_one'][1]} MiB.",
+                  ""]
+        if "normalized_without_rabn" in t:
+            lines += ["| normalized mAP | " + " | ".join(sizes) + " | paper |",
+                      "|---" * (len(sizes) + 2) + "|"]
+            for key in ("normalized_without_rabn", "normalized_with_rabn"):
+                cells = " | ".join(f"{t[key][s]:.0f}" for s in sizes)
+                lines.append(f"| {key.split('_', 1)[1].replace('_', ' ')} | {cells} "
+                             f"| {' / '.join(map(str, paper[key]))} |")
+            lines.append("")
+        if "synthesized" in t:
+            lines += ["Synthesized resolutions (BN parameters from a quadratic in grid area; "
+                      "`benchmarks/results/bn_parameters.png`):", "",
+                      "| pillar size | grid | mAP | finer trained | coarser trained |",
+                      "|---|---|---|---|---|"]
+            for name, r in t["synthesized"].items():
+                lines.append(f"| {name} | {r['grid']} | {r['mAP']:.3f} "
+                             f"| {_f(r['finer_neighbour_mAP'])} | {_f(r['coarser_neighbour_mAP'])} |")
+            lines += ["", f"Variances clamped positive: {t['synthesis_clamped_variances']}.", ""]
+    if d.get("missing"):
+        lines += [f"Not yet trained: {', '.join(d['missing'])} (see benchmarks/train_baselines.py).", ""]
+    return lines
+
+
+def latency_section(d: dict) -> list[str]:
+    lines = ["## Latency prediction and scheduling overhead (`benchmarks/latency.py`)", "",
+             _machine_line(d), "", f"Model: {d['model']} ({d['arch']}); calibration "
+             f"{d['calibration']['samples_per_resolution']} samples per resolution on train "
+             f"frames; {d['val_frames']} val frames per resolution. p95 of |predicted - "
+             "measured| in ms (`benchmarks/results/latency_error_cdf.png`).", "",
+             "| resolution | sparse MURAL | sparse history | e2e MURAL | e2e history "
+             "| median e2e ms | e2e MURAL p95 / median e2e |", "|---|---|---|---|---|---|---|"]
+    for name, r in d["resolutions"].items():
+        e = r["p95_abs_error_ms"]
+        lines.append(f"| {name} | {e['sparse_mural']:.1f} | {e['sparse_history']:.1f} "
+                     f"| {e['e2e_mural']:.1f} | {e['e2e_history']:.1f} | {r['median_e2e_ms']:.0f} "
+                     f"| {r['e2e_mural_p95_over_median_e2e']:.3f} |")
+    lines += ["", "| scheduler variant | median ms per frame | share of finest median e2e |",
+              "|---|---|---|"]
+    for k, v in d["overhead_ms"].items():
+        lines.append(f"| {k} | {v:.2f} | {100 * d['overhead_share_of_finest_median_e2e'][k]:.1f}% |")
+    return [*lines, "", "Paper: DS overhead 3.23 ms for PillarNet on a Jetson Orin.", ""]
+
+
+def deadlines_section(d: dict) -> list[str]:
+    ds = [f"{x:.0f} ms" for x in d["deadlines_ms"]]
+    ref = d["reference"]
+    lines = [f"## Open loop under deadlines, {d['arch']} (`benchmarks/deadlines.py`)", "",
+             f"_Measured {d['created']} on {d['machine'].get('platform', '?')}, "
+             f"{d['machine'].get('torch_threads')} torch threads._", "",
+             f"{d['num_frames']} simulated val keyframes in drive order, one every "
+             f"{1e3 * d['period_s']:.0f} ms of scene time, {d['timing']} timing; a late result "
+             "is discarded and the last on-time one (forecast where forecasting is on) stands "
+             f"in. Reference (100): {ref['method']} with no deadline, mAP {_f(ref['mean_ap'])}.",
+             "", "mAP per deadline:", "", "| method | " + " | ".join(ds) + " |",
+             "|---" * (len(ds) + 1) + "|"]
+    for m in d["methods"]:
+        lines.append(f"| {m['method']} | " + " | ".join(_f(p["mean_ap"]) for p in m["points"]) + " |")
+    lines += ["", "Miss rate (%) and mean end-to-end ms:", "", "| method | " + " | ".join(ds) + " |",
+              "|---" * (len(ds) + 1) + "|"]
+    for m in d["methods"]:
+        lines.append(f"| {m['method']} | " + " | ".join(
+            f"{100 * p['miss_rate']:.0f}% / {_f(p['mean_latency_s'] and 1e3 * p['mean_latency_s'], '.0f')}"
+            for p in m["points"]) + " |")
+    mural = next((m for m in d["methods"] if m["method"] == "mural"), None)
+    if mural:
+        lines += ["", "Resolutions MURAL chose (share of frames):", ""]
+        for p in mural["points"]:
+            sel = ", ".join(f"{k} m {100 * v:.0f}%" for k, v in sorted(p["selection"].items()))
+            lines.append(f"- {1e3 * p['deadline_s']:.0f} ms: {sel}")
+    return [*lines, "", "Figures: `benchmarks/results/deadlines_pp/accuracy_vs_deadline.png`, "
+            "`selection_rates.png`; tables `ablation.md`, `miss_rates.md` beside them.", ""]
+
+
 SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("baselines", "benchmarks/baselines.py", baselines_section),
     ("sim_speed", "benchmarks/sim_speed.py", sim_section),
     ("voxelize", "benchmarks/voxelize.py", voxelize_section),
     ("sparse_conv", "benchmarks/sparse_conv.py", sparse_section),
     ("dense_opt", "benchmarks/dense_opt.py", dense_opt_section),
+    ("multires", "benchmarks/multires.py", multires_section),
+    ("latency", "benchmarks/latency.py", latency_section),
+    ("deadlines_pp", "benchmarks/deadlines.py", deadlines_section),
 ]
 
 

@@ -1,0 +1,158 @@
+"""Open-loop accuracy under deadlines: MURAL against fixed-resolution models and VALO, and the
+paper's ablation (SS, DS, DS-APS, DS-APS-DCO, DS-APS-DCO-FRC), on a simulated val drive.
+
+Every model is calibrated first on train-recipe frames (never the val drive), on this
+machine, cached beside the results (``--out``/latency/); then each method runs the open-loop
+protocol of :mod:`mural.eval.deadline` at every deadline, in measured timing. Each method's
+result is written as soon as it finishes (``--out``/methods/NAME.json) and skipped on a rerun,
+so a stop loses at most one method. Writes ``OUT.json`` (default
+``benchmarks/results/deadlines_pp.json``) and the figures and tables of
+:func:`mural.eval.plots.write_outputs` in ``OUT/``.
+
+Measured timing is this machine's clock: run it on an otherwise idle machine, or the
+latencies (and so the misses) include whatever else ran. The synth models take far longer on
+a 2-core CPU than the paper's on a Jetson, so by default (``--deadlines auto``) the sweep is
+placed on this machine's own scale: five deadlines from just under the coarsest trained
+resolution's median end-to-end time on val frames to just over the finest's, and the frame
+period is the largest deadline (at least the 250 ms default) so that no deadline exceeds it.
+
+    python benchmarks/deadlines.py --mural reference/mural_pp_synth.safetensors \\
+        --fixed runs/pp_0.250/model.safetensors runs/pp_0.320/model.safetensors
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from mural.anytime.calibrate import calibrate
+from mural.anytime.latency import LatencyModel
+from mural.anytime.scheduler import sort_finest_first
+from mural.anytime.timing import apply_resolution, run_timed
+from mural.atomic import atomic_write_json
+from mural.data.sim import iter_frames, load_recipe, recipe_seeds
+from mural.eval.deadline import (
+    DEFAULT_PERIOD,
+    build_methods,
+    check_deadlines,
+    machine_info,
+    model_max_dist,
+    parse_deadlines_ms,
+    reference_map,
+    run_deadline_benchmark,
+)
+from mural.eval.plots import write_outputs
+from mural.models.checkpoint import build_from_checkpoint, sha256_file
+from mural.types import Frame
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "benchmarks" / "results"
+# "mural" is the full runtime, i.e. the ablation's last row: not run twice.
+METHODS = ("mural", "valo", "SS", "DS", "DS-APS", "DS-APS-DCO")
+
+
+def _frames(recipe: str, scenes: int, per_scene: int) -> list[Frame]:
+    r = load_recipe(recipe)
+    return list(iter_frames(r, recipe_seeds(r, scenes), per_scene))
+
+
+def _latency(model: nn.Module, checkpoint: Path, frames: list[Frame], samples: int,
+             folder: Path) -> LatencyModel:
+    # keyed by the weights' hash: a retrained model is recalibrated, not mixed up
+    path = folder / f"{sha256_file(checkpoint.with_suffix('.safetensors'))[:12]}.json"
+    return calibrate(model, None, frames, samples, path, resume=True, plots=False)
+
+
+def auto_deadlines_ms(model: nn.Module, frames: list[Frame], count: int = 5) -> list[float]:
+    """``count`` deadlines (ms, rounded to 10) from 0.9 x the coarsest trained resolution's
+    median end-to-end time on ``frames`` to 1.15 x the finest's."""
+    trained = sort_finest_first([r for r in model.resolutions  # type: ignore[attr-defined]
+                                 if not r.synthesized])
+    medians = []
+    for res in (trained[0], trained[-1]):  # finest first
+        apply_resolution(model, res)
+        run_timed(model, frames[0].cloud)  # warm-up
+        medians.append(statistics.median(run_timed(model, f.cloud).times.total for f in frames))
+    lo, hi = 0.9 * medians[1], 1.15 * medians[0]
+    return [round(100 * (lo + (hi - lo) * i / (count - 1))) * 10.0 for i in range(count)]
+
+
+def _fixed_label(model: nn.Module) -> str:
+    (res,) = [r for r in model.resolutions if not r.synthesized]  # type: ignore[attr-defined]
+    return f"fixed-{res.name}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--mural", type=Path, default=REPO / "reference" / "mural_pp_synth.safetensors",
+                   help="the multi-resolution checkpoint (trained + synthesized slots)")
+    p.add_argument("--fixed", type=Path, nargs="*", default=None,
+                   help="separately trained single-resolution checkpoints (default: "
+                   "runs/pp_0.250, pp_0.320, pp_0.500 where they exist)")
+    p.add_argument("--deadlines", default="auto",
+                   help="ms, start:stop:step (inclusive), or auto (see above)")
+    p.add_argument("--scenes", type=int, default=4, help="val scenes (10 keyframes each)")
+    p.add_argument("--frames", type=int, default=10, help="keyframes per val scene")
+    p.add_argument("--calib-scenes", type=int, default=2)
+    p.add_argument("--calib-samples", type=int, default=40)
+    p.add_argument("--out", type=Path, default=RESULTS / "deadlines_pp",
+                   help="folder for per-method results, latency files, figures and tables")
+    p.add_argument("--methods", nargs="+", default=list(METHODS),
+                   help=f"besides the fixed models (default: {' '.join(METHODS)})")
+    args = p.parse_args(argv)
+    torch.set_num_threads(2)
+    fixed = args.fixed if args.fixed is not None else [
+        c for s in ("0.250", "0.320", "0.500")
+        if (c := REPO / "runs" / f"pp_{s}" / "model.safetensors").exists()
+    ]
+    model = build_from_checkpoint(args.mural)
+    val = _frames("val", args.scenes, args.frames)
+    calib = _frames("train", args.calib_scenes, args.frames)
+    latency = _latency(model, args.mural, calib, args.calib_samples, args.out / "latency")
+    fixed_models = []
+    for ck in fixed:
+        m = build_from_checkpoint(ck)
+        fixed_models.append((_fixed_label(m), m, _latency(m, ck, calib, args.calib_samples,
+                                                          args.out / "latency")))
+    spec = auto_deadlines_ms(model, val[: args.frames]) if args.deadlines == "auto" else args.deadlines
+    deadlines = parse_deadlines_ms(spec)
+    period = max(DEFAULT_PERIOD, max(deadlines))
+    ds = check_deadlines(deadlines, period)
+    print("deadlines (ms):", [round(1e3 * d) for d in ds], f"period {1e3 * period:.0f} ms")
+    names = list(args.methods) + (["fixed"] if fixed_models else [])
+    methods = build_methods(model, latency, names, "measured", fixed_models=fixed_models)
+    done = []
+    for method in methods:
+        path = args.out / "methods" / f"{method.name}.json"
+        if not path.exists():
+            t0 = time.perf_counter()
+            run = run_deadline_benchmark(method, val, ds, period, max_dist=model_max_dist(model))
+            atomic_write_json(path, run.to_dict() | {"wall_s": time.perf_counter() - t0})
+            print(f"{method.name}: {time.perf_counter() - t0:.0f} s", flush=True)
+        done.append(json.loads(path.read_text()))
+    finest = fixed_models[0][1] if fixed_models else model
+    results = {
+        "benchmark": "deadlines", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "machine": machine_info(), "timing": "measured", "period_s": period,
+        "emulate_device_factor": 1.0, "deadlines_ms": [1e3 * d for d in ds],
+        "num_frames": len(val), "arch": model.config.arch,
+        "mural_checkpoint": str(args.mural), "fixed_checkpoints": [str(c) for c in fixed],
+        "reference": reference_map(finest, val, model_max_dist(model)),
+        "methods": done,
+    }  # fmt: skip
+    atomic_write_json(args.out.with_suffix(".json"), results)
+    for path in write_outputs(results, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
