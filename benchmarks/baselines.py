@@ -46,8 +46,14 @@ def machine() -> dict[str, object]:
 
 
 def training_record(run_dir: Path) -> dict[str, float]:
+    """Steps and minutes from the run's log. ``minutes`` sums every step as it ran, whatever
+    else shared the machine; ``minutes_at_median_step`` (steps x the median step) is what the
+    run costs without the slowest steps, which on this shared machine are other jobs' doing."""
     lines = [json.loads(x) for x in (run_dir / "log.jsonl").read_text().splitlines() if x.strip()]
-    return {"steps": len(lines), "minutes": sum(x["seconds"] for x in lines) / 60.0}
+    seconds = [x["seconds"] for x in lines]
+    return {"steps": len(lines), "minutes": sum(seconds) / 60.0,
+            "median_step_s": statistics.median(seconds),
+            "minutes_at_median_step": len(seconds) * statistics.median(seconds) / 60.0}
 
 
 def evaluate_at(model, frames: list[Frame], size: float) -> dict[str, object]:

@@ -87,15 +87,19 @@ def baselines_section(d: dict) -> list[str]:
              _machine_line(d), "",
              f"Val: recipe `{d['val']['recipe']}`, {d['val']['frames']} keyframes. mAP and NDS "
              "through the nuScenes devkit's algorithms (10 classes). Simulated data on a CPU; "
-             "nuScenes numbers would need the dataset and a GPU.", "",
-             "| run | arch | pillar size | mAP | NDS | car AP | median total ms | training min |",
-             "|---|---|---|---|---|---|---|---|"]
+             "nuScenes numbers would need the dataset and a GPU. Training minutes: the sum of "
+             "every step as it ran (inflated by whatever shared the 2 cores) and steps x the "
+             "median step.", "",
+             "| run | arch | pillar size | mAP | NDS | car AP | median total ms | training min "
+             "(sum of steps) | training min (steps x median step) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, r in d["runs"].items():
         own = f"{r['trained_pillar_sizes'][0]:.3f}"
         e = r["eval"][own]
         lines.append(f"| {name} | {r['arch']} | {own} | {e['mAP']:.3f} | {e['NDS']:.3f} "
                      f"| {e['AP']['car']:.3f} | {e['median_total_ms']:.0f} "
-                     f"| {r['training']['minutes']:.0f} |")
+                     f"| {r['training']['minutes']:.0f} "
+                     f"| {_f(r['training'].get('minutes_at_median_step'), '.0f')} |")
     mm = d["runs"].get("pp_0.250")
     if mm and len(mm["eval"]) > 1:
         base = mm["eval"]["0.250"]["mAP"] or float("nan")
