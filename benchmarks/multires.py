@@ -122,9 +122,9 @@ def synthesized_table(mural: Path, out: Path, frames, grids: str,
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs-dir", default=str(REPO / "runs"))
-    p.add_argument("--grids", default="224,160,96",
-                   help="grids to synthesize for PointPillars (default 224,160,96: 0.286, "
-                   "0.4 and 0.667 m; two between trained grids, one beyond the coarsest)")
+    p.add_argument("--grids", default="224,160,104",
+                   help="grids to synthesize for PointPillars (default 224,160,104: 0.286, "
+                   "0.4 and 0.615 m, as shipped: two between trained grids, one beyond the coarsest)")
     p.add_argument("--scenes", type=int, default=10)
     p.add_argument("--frames", type=int, default=10)
     args = p.parse_args(argv)

@@ -205,9 +205,15 @@ def _pick_frame(args: argparse.Namespace):
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
-    from mural.demo import run_demo
+    import dataclasses
 
-    run_demo(Path(args.out))
+    from mural.demo import DemoOptions, run_demo
+
+    model, out = Path(args.model), Path(args.out)
+    opts = DemoOptions.quick(model, out, progress=True) if args.quick else DemoOptions(model, out)
+    given = {"frames": args.frames, "samples": args.samples,
+             "deadlines_ms": tuple(args.deadlines) if args.deadlines else None}
+    run_demo(dataclasses.replace(opts, **{k: v for k, v in given.items() if v is not None}))
 
 
 # ---------------------------------------------------------------- parser
@@ -406,13 +412,29 @@ def build_parser() -> argparse.ArgumentParser:
     frame.add_argument("--out", default="bev.png", help="PNG path (default bev.png)")
     frame.set_defaults(func=cmd_viz_frame)
 
+    from mural.closedloop.cli import add_sim_parser
+
+    add_sim_parser(sub)
+
     demo = sub.add_parser(
         "demo",
         help="the main job on built-in simulated data",
-        description="Simulate a short drive, write BEV pictures and a nuScenes-layout copy, "
-        "and print a summary.",
+        description="With the shipped reference model: simulate a short drive (cached), "
+        "calibrate the latency model on this machine (cached per model), run the open-loop "
+        "deadline sweep (MURAL, each trained resolution fixed, VALO) in measured time, and "
+        "write the table, results.json, figures, a per-frame MURAL trace and a BEV picture.",
     )
+    demo.add_argument("--model", default="reference/mural_pp_synth.safetensors",
+                      help="multi-resolution checkpoint (default "
+                      "reference/mural_pp_synth.safetensors, from benchmarks/ship_models.py)")
     demo.add_argument("--out", default="demo_out", help="output folder (default demo_out)")
+    demo.add_argument("--frames", type=int, default=None, help="keyframes of the drive (default 20)")
+    demo.add_argument("--samples", type=int, default=None,
+                      help="calibration samples per resolution (default 20)")
+    demo.add_argument("--deadlines", type=_floats, default=None,
+                      help="comma-separated deadlines in ms (default: 4 chosen from the calibration)")
+    demo.add_argument("--quick", action="store_true",
+                      help="a small run (3 frames, 3 samples, 2 deadlines), for smoke tests")
     demo.set_defaults(func=cmd_demo)
     return p
 

@@ -1,44 +1,405 @@
-"""``make demo``: the main job on built-in simulated data.
+"""``make demo``: the main job on built-in simulated data with the shipped reference model.
 
-Until the anytime runtime lands, the demo shows the data side end to end: a short simulated
-drive, BEV pictures at three pillar sizes, an export in the nuScenes layout read back through
-the official devkit, and a summary table.
+Steps, each timed and printed:
+
+1. simulate a short drive (recipe ``demo``), export it in the nuScenes layout to
+   ``OUT/nuscenes`` and read it back through the devkit (the benchmark runs on what the devkit
+   reads); a second run only reads it back;
+2. calibrate the latency model on this machine with a few samples, cached in
+   ``OUT/latency/`` under the model's hash (a latency profile belongs to one machine and one
+   set of weights);
+3. the open-loop deadline sweep in measured timing: MURAL, every trained resolution as a fixed
+   model, and VALO, at a few deadlines chosen from the calibration so that the finest fixed
+   model misses at the tightest;
+4. the table, ``results.json``, the figures (accuracy vs deadline, selection rates), a per-frame
+   trace of MURAL at one deadline and a BEV picture of one frame with its detections.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
-from mural.types import GridSpec
+import numpy as np
 
-DEMO_RANGE = (-32.0, -32.0, -3.0, 32.0, 32.0, 3.0)
-DEMO_PILLAR_SIZES = (0.25, 0.32, 0.5)
+from mural.types import Frame
+
+DEFAULT_MODEL = Path("reference/mural_pp_synth.safetensors")
+DEMO_RECIPE = "demo"
+METHODS = ("mural", "fixed", "valo")
+PERIOD = 0.25  # seconds between frames (nuScenes keyframes)
+NUM_DEADLINES = 4
+SCORE_TO_DRAW = 0.3
+NUSCENES_VERSION = "v1.0-synth"
+DRIVE_KEY = "drive_key.json"  # beside the export: what it was simulated from
+
+T = TypeVar("T")
 
 
-def run_demo(out: Path, num_keyframes: int = 6, seed: int = 0) -> None:
+class DemoError(ValueError):
+    """A demo that cannot start (the message says what to do)."""
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    model: Path = DEFAULT_MODEL
+    out: Path = Path("demo_out")
+    frames: int = 20
+    samples: int = 20  # calibration samples per resolution
+    deadlines_ms: tuple[float, ...] | None = None  # None: chosen from the calibration
+    num_deadlines: int = NUM_DEADLINES  # when chosen from the calibration
+    seed: int = 0
+    progress: bool = True
+
+    @staticmethod
+    def quick(model: Path = DEFAULT_MODEL, out: Path = Path("demo_out"),
+              progress: bool = False) -> DemoOptions:
+        """A run small enough for a test: 3 frames, 3 calibration samples, 2 deadlines."""
+        return DemoOptions(model, out, frames=3, samples=3, num_deadlines=2, progress=progress)
+
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise DemoError(f"--frames must be at least 1, got {self.frames}")
+        if self.samples < 3:
+            raise DemoError(f"calibration needs at least 3 samples, got {self.samples}")
+        if self.num_deadlines < 1:
+            raise DemoError(f"at least one deadline is needed, got {self.num_deadlines}")
+
+
+@dataclass
+class DemoReport:
+    """What the demo wrote and how long each step took."""
+
+    out: Path
+    results: dict[str, Any]
+    table: str
+    files: dict[str, Path] = field(default_factory=dict)
+    steps: list[tuple[str, float]] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------- inputs
+
+
+def resolve_model(path: str | Path) -> Path:
+    """The model's weights path, relative to the current directory; a clear error if absent."""
+    p = Path(path).expanduser()
+    if p.suffix != ".safetensors":
+        p = p.with_name(p.name + ".safetensors")
+    if not p.is_file():
+        raise DemoError(
+            f"model {p.resolve()} not found. Build the reference models with "
+            "`python benchmarks/ship_models.py` (from the repository root, after training), "
+            "or pass --model PATH to a multi-resolution checkpoint (.safetensors with its .json)"
+        )
+    return p
+
+
+def drive_frames(num_frames: int, seed: int, folder: Path, progress: bool) -> list[Frame]:
+    """The first ``num_frames`` keyframes of one demo drive: simulated once, exported in the
+    nuScenes layout to ``folder`` and read back through the devkit (a check of the export;
+    the benchmark runs on what the devkit reads). A second call with the same arguments
+    only reads back."""
+    from mural.atomic import atomic_write_json
     from mural.data.nuscenes_export import export_nuscenes
     from mural.data.sim import load_recipe, simulate_scene
-    from mural.data.sources import open_source, summarize
-    from mural.viz import plot_bev_resolutions
+    from mural.data.sources import open_source
 
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    recipe = load_recipe("demo")
-    scene = simulate_scene(recipe, seed, num_keyframes, progress=True)
-    t_sim = time.perf_counter() - t0
-
-    grids = [GridSpec.pillars(DEMO_RANGE, s, stride=8) for s in DEMO_PILLAR_SIZES]
-    pictures = [
-        plot_bev_resolutions(frame, grids, out / f"bev_{i:02d}.png")
-        for i, frame in enumerate(scene.keyframes[:: max(1, num_keyframes // 3)])
-    ]
-
-    export = export_nuscenes([scene], out / "nuscenes", version="v1.0-synth", overwrite=True)
+    recipe = load_recipe(DEMO_RECIPE)
+    scene_seed = recipe.first_seed + seed
+    key = {"recipe": recipe.model_dump(mode="json"), "seed": scene_seed, "frames": num_frames}
+    marker = folder / DRIVE_KEY
+    if not (marker.is_file() and _read_key(marker) == key):
+        marker.unlink(missing_ok=True)  # written last: no marker, no complete export
+        scene = simulate_scene(recipe, scene_seed, num_frames, progress=progress)
+        export_nuscenes([scene], folder, version=NUSCENES_VERSION, overwrite=True)
+        atomic_write_json(marker, key)
     sweeps = recipe.keyframes.sweeps_per_keyframe
-    summary = summarize(open_source(out / "nuscenes", sweeps=sweeps))
-    print(summary.format_table())
-    print(f"\nsimulated {num_keyframes} keyframes ({len(scene.sweeps)} sweeps) in {t_sim:.1f} s")
-    print(f"nuScenes layout: {out / 'nuscenes'} (NuScenes(version={export.version!r}, dataroot=...))")
-    for p in pictures:
-        print(f"picture: {p}")
+    return list(open_source(folder, sweeps=sweeps, version=NUSCENES_VERSION))
+
+
+def _read_key(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def calibrated_latency(model: Any, frames: Sequence[Frame], samples: int, folder: Path,
+                       progress: bool) -> tuple[Any, Path, bool]:  # fmt: skip
+    """(latency model, its file, whether it came from the cache)."""
+    from mural.anytime.calibrate import calibrate
+    from mural.anytime.latency import LatencyFileError, load_latency, model_hash
+
+    path = folder / f"latency_{model_hash(model)[:16]}_{samples}.json"
+    if path.is_file():
+        try:
+            return load_latency(path, model), path, True
+        except LatencyFileError:
+            pass  # damaged or from an older mural: measure again
+    # dense crop widths on 5 samples, not 10: the demo's budget is minutes
+    latency = calibrate(model, None, frames, samples, path, progress=progress, plots=False,
+                        dense_width_samples=min(5, samples))
+    return latency, path, False
+
+
+def auto_deadlines(latency: Any, count: int = NUM_DEADLINES, period: float = PERIOD
+                   ) -> list[float]:  # fmt: skip
+    """``count`` deadlines (s), evenly spaced: from half the finest trained resolution's
+    fastest calibrated run (so the finest fixed model misses there) to 1.2 x its p99 (so it
+    mostly meets it), capped at the frame period."""
+    trained = [e for e in latency.entries if not e.resolution.synthesized] or latency.entries
+    finest = min(trained, key=lambda e: e.resolution.pillar_size)
+    hi = min(period, max(1.2 * finest.e2e_p99, 1e-3))
+    lo = min(0.5 * finest.e2e_min, 0.5 * hi)
+    ds = [lo + (hi - lo) * i / max(1, count - 1) for i in range(count)]
+    # whole 5 ms read better; below 20 ms (a tiny model) that would move them too far
+    q = 0.005 if lo >= 0.02 else 1e-4
+    return [min(period, round(d / q) * q) for d in ds]
+
+
+# ----------------------------------------------------------------------------- the sweep
+
+
+def sweep(model: Any, latency: Any, frames: Sequence[Frame], deadlines: Sequence[float],
+          trace_deadline: float, trace_path: Path, seed: int,
+          progress: bool) -> dict[str, Any]:  # fmt: skip
+    """Every method at every deadline (measured timing), as ``bench_results`` reports it,
+    with a progress bar and a trace of MURAL at ``trace_deadline``."""
+    from tqdm import tqdm
+
+    from mural.eval.deadline import (
+        DeadlineResult,
+        build_methods,
+        check_deadlines,
+        machine_info,
+        model_max_dist,
+        reference_map,
+        run_one_deadline,
+    )
+    from mural.eval.trace import TraceWriter
+
+    ds = check_deadlines(deadlines, PERIOD)
+    max_dist = model_max_dist(model)
+    methods = build_methods(model, latency, METHODS, "measured", seed=seed)
+    runs = []
+    with tqdm(total=len(methods) * len(ds), desc="deadline sweep", unit="run",
+              disable=not progress) as bar, TraceWriter(trace_path) as trace:  # fmt: skip
+        for m in methods:
+            result = DeadlineResult(m.name, "measured", PERIOD, options=_options_of(m))
+            for d in ds:
+                traced = trace if m.name == "mural" and math.isclose(d, trace_deadline) else None
+                result.points.append(run_one_deadline(m, frames, d, seed=seed, max_dist=max_dist,
+                                                      trace=traced))
+                bar.update(1)
+            runs.append(result)
+    return {
+        "benchmark": "deadlines",
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "machine": machine_info(),
+        "timing": "measured",
+        "period_s": PERIOD,
+        "emulate_device_factor": 1.0,
+        "deadlines_ms": [1e3 * d for d in ds],
+        "num_frames": len(frames),
+        "reference": reference_map(model, frames, max_dist),
+        "methods": [r.to_dict() for r in runs],
+    }
+
+
+def _options_of(method: Any) -> dict[str, Any]:
+    from mural.anytime.runtime import RuntimeOptions
+
+    opts = getattr(method, "options", None)
+    return opts.to_dict() if isinstance(opts, RuntimeOptions) else {}
+
+
+def format_table(results: dict[str, Any]) -> str:
+    """Per method and deadline: mAP, NDS, miss rate, mean end-to-end ms, resolutions run."""
+    head = (f"{'method':<12} {'deadline':>8} {'mAP':>7} {'NDS':>7} {'miss':>6} {'e2e ms':>7}  "
+            "resolutions run (share of frames)")
+    lines = [head, "-" * len(head)]
+    for m in results["methods"]:
+        for p in m["points"]:
+            sel = ", ".join(f"{r} {100 * s:.0f}%" for r, s in
+                            sorted(p["selection"].items(), key=lambda kv: float(kv[0])))
+            e2e = p["mean_latency_s"]
+            lines.append(
+                f"{m['method']:<12} {1e3 * p['deadline_s']:>6.0f}ms {_num(p['mean_ap']):>7} "
+                f"{_num(p['nds']):>7} {100 * p['miss_rate']:>5.0f}% "
+                f"{'-' if e2e is None else f'{1e3 * e2e:.0f}':>7}  {sel or '-'}"
+            )
+    ref = results.get("reference") or {}
+    lines.append(f"no deadline, {ref.get('method', 'finest fixed')}: mAP {_num(ref.get('mean_ap'))}"
+                 f", NDS {_num(ref.get('nds'))}")
+    return "\n".join(lines)
+
+
+def _num(x: float | None) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:.4f}"
+
+
+# ----------------------------------------------------------------------------- the picture
+
+
+def busiest_frame(frames: Sequence[Frame]) -> int:
+    """The frame with the most annotated boxes (the most to look at)."""
+    return int(np.argmax([len(f.boxes) for f in frames]))
+
+
+def plot_detections(frame: Frame, model: Any, latency: Any, deadline: float,
+                    path: Path) -> Path:  # fmt: skip
+    """BEV of ``frame`` at the resolution MURAL runs under ``deadline``: ground truth in
+    class colours, detections (score >= SCORE_TO_DRAW) in red."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from mural.anytime.runtime import AnytimeDetector
+    from mural.atomic import atomic_write
+    from mural.viz import bev_counts
+
+    det = AnytimeDetector(model, latency, name="mural")
+    result = det.detect(frame.cloud, deadline, now=frame.timestamp, ego_pose=frame.ego_pose)
+    res = result.resolution or model.resolutions[0]
+    r = res.grid.point_range
+    fig, ax = plt.subplots(figsize=(7.0, 7.0))
+    try:
+        ax.imshow(np.log1p(bev_counts(frame.cloud.points, res.grid)), origin="lower",
+                  extent=(r[0], r[3], r[1], r[4]), cmap="gray_r", interpolation="nearest")
+        _draw(ax, frame.boxes.data, "tab:green", 1.0, "ground truth")
+        d = result.detections
+        keep = d.scores >= SCORE_TO_DRAW
+        _draw(ax, d.boxes[keep], "tab:red", 1.2, f"detections (score >= {SCORE_TO_DRAW})")
+        ax.set_xlim(r[0], r[3])
+        ax.set_ylim(r[1], r[4])
+        ax.plot(0, 0, marker=">", color="tab:blue", markersize=8)
+        kind = "synthesized" if res.synthesized else "trained"
+        met = "met" if result.deadline_met else "missed"
+        ax.set_title(f"{frame.token}: MURAL under {1e3 * deadline:.0f} ms ran {res.name} m "
+                     f"({kind}), {1e3 * result.latency:.0f} ms, {met}\n"
+                     f"{int(keep.sum())} detections, {len(frame.boxes)} ground-truth boxes",
+                     fontsize=9)
+        ax.set_xlabel("x (m, forward)")
+        ax.set_ylabel("y (m, left)")
+        ax.legend(loc="upper right", fontsize=8)
+        atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=110, bbox_inches="tight"))
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _draw(ax: Any, boxes: np.ndarray, color: str, width: float, label: str) -> None:
+    import torch
+
+    from mural.ops.boxes import bev_corners
+
+    if not len(boxes):
+        ax.plot([], [], color=color, label=label)
+        return
+    corners = bev_corners(torch.from_numpy(np.ascontiguousarray(boxes, np.float32))).numpy()
+    for i, (quad, b) in enumerate(zip(corners, boxes, strict=True)):
+        closed = np.vstack([quad, quad[:1]])
+        ax.plot(closed[:, 0], closed[:, 1], color=color, linewidth=width,
+                label=label if i == 0 else None)
+        ax.plot([b[0], b[0] + 0.5 * b[3] * math.cos(b[6])],
+                [b[1], b[1] + 0.5 * b[3] * math.sin(b[6])], color=color, linewidth=width)
+
+
+# ----------------------------------------------------------------------------- the job
+
+
+class _Steps:
+    """Times each step and prints it as it finishes."""
+
+    def __init__(self) -> None:
+        self.done: list[tuple[str, float]] = []
+
+    def run(self, name: str, fn: Callable[[], T]) -> T:
+        t0 = time.perf_counter()
+        out = fn()
+        seconds = time.perf_counter() - t0
+        self.done.append((name, seconds))
+        print(f"[{seconds:6.1f} s] {name}", flush=True)
+        return out
+
+
+def run_demo(opts: DemoOptions) -> DemoReport:
+    """The demo (see the module doc); prints as it goes and returns what it wrote."""
+    from mural.atomic import atomic_write_json, atomic_write_text
+    from mural.data.sources import summarize
+    from mural.eval.plots import write_outputs
+    from mural.models.checkpoint import build_from_checkpoint
+
+    t_start = time.perf_counter()
+    weights = resolve_model(opts.model)
+    out = opts.out
+    out.mkdir(parents=True, exist_ok=True)
+    steps = _Steps()
+    model = steps.run(f"load {weights}", lambda: build_from_checkpoint(weights))
+    _describe_model(model)
+    frames = steps.run(
+        f"drive: {opts.frames} keyframes (recipe {DEMO_RECIPE}), nuScenes layout, read back",
+        lambda: drive_frames(opts.frames, opts.seed, out / "nuscenes", opts.progress))
+    print(summarize(frames).format_table())
+    latency, lat_path, cached = steps.run(
+        f"calibrate: {opts.samples} samples x {len(model.resolutions)} resolutions",
+        lambda: calibrated_latency(model, frames, opts.samples, out / "latency", opts.progress))
+    if cached:
+        print(f"           (cached: {lat_path})")
+    deadlines = ([d * 1e-3 for d in opts.deadlines_ms] if opts.deadlines_ms
+                 else auto_deadlines(latency, opts.num_deadlines))
+    trace_deadline = deadlines[len(deadlines) // 2]
+    print(f"deadlines: {', '.join(f'{1e3 * d:.0f}' for d in deadlines)} ms "
+          f"(frame period {1e3 * PERIOD:.0f} ms)")
+    trace_path = out / f"trace_mural_{1e3 * trace_deadline:.0f}ms.jsonl"
+    results = steps.run(
+        f"deadline sweep: {', '.join(METHODS)} x {len(deadlines)} deadlines x {len(frames)} frames",
+        lambda: sweep(model, latency, frames, deadlines, trace_deadline, trace_path, opts.seed,
+                      opts.progress))
+    index = busiest_frame(frames)
+    bev = steps.run("BEV picture", lambda: plot_detections(
+        frames[index], model, latency, trace_deadline, out / "bev_detections.png"))
+    figures = steps.run("figures", lambda: write_outputs(results, out))
+    table = format_table(results)
+    results["demo"] = {"model": str(weights), "latency": str(lat_path), "latency_cached": cached,
+                       "trace_deadline_ms": 1e3 * trace_deadline,
+                       "steps_s": {n: round(s, 2) for n, s in steps.done},
+                       "total_s": round(time.perf_counter() - t_start, 2)}
+    files = {"results": atomic_write_json(out / "results.json", results),
+             "table": atomic_write_text(out / "table.txt", table + "\n"),
+             "trace": trace_path, "bev": bev, "latency": lat_path,
+             "nuscenes": out / "nuscenes"}
+    files |= {p.stem: p for p in figures}
+    print()
+    print(table)
+    _check_tightest(results)
+    print()
+    for name, path in files.items():
+        print(f"{name:>22}: {path}")
+    print(f"\ndemo done in {time.perf_counter() - t_start:.1f} s")
+    return DemoReport(out, results, table, files, steps.done)
+
+
+def _describe_model(model: Any) -> None:
+    sizes = ", ".join(f"{r.name}{'*' if r.synthesized else ''}" for r in model.resolutions)
+    print(f"           {model.config.name} ({model.config.arch}); pillar sizes {sizes} m "
+          "(* synthesized)")
+
+
+def _check_tightest(results: dict[str, Any]) -> None:
+    """Say so when the sweep does not show what it is for: the finest fixed model late at the
+    tightest deadline."""
+    fixed = [m for m in results["methods"] if m["method"].startswith("fixed-")]
+    if not fixed:
+        return
+    finest = min(fixed, key=lambda m: float(m["method"].split("-", 1)[1]))
+    first = min(finest["points"], key=lambda p: p["deadline_s"])
+    if first["miss_rate"] == 0:
+        print(f"note: {finest['method']} met every frame even at "
+              f"{1e3 * first['deadline_s']:.0f} ms; pass tighter --deadlines to see it miss")

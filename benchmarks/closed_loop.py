@@ -1,0 +1,118 @@
+"""Closed-loop driving: every scenario x method x seed (MURAL, "Closed-loop evaluation").
+
+Runs dense_urban, truck, merge and jaywalker, each over ``--seeds`` seeds, for MURAL, three
+fixed resolutions of the same checkpoint and two oracles (true boxes after 50 ms and 400 ms:
+the scenarios' sanity rows; the slow oracle shows the hazards punish latency), with emulated
+timing (deterministic per seed; the latency profile scaled so that the finest resolution's p99
+takes ``--finest-latency-ms``, as the paper emulated an Orin). One JSON per run under
+``--work``/runs (finished runs are skipped: a killed benchmark resumes where it stopped), a
+tqdm bar over runs; then:
+
+- benchmarks/results/closed_loop.json: the two tables' numbers per method, the checks against
+  the targets, the setup and machine, a timestamp;
+- benchmarks/results/closed_loop.md: the tables (dense urban and hazards side by side);
+- benchmarks/results/closed_loop_strip.png: one MURAL hazard run (BEV, detections, the chosen
+  resolution and deadline per frame); closed_loop_latency.png: latency per method.
+
+    .venv/bin/python benchmarks/closed_loop.py --checkpoint runs/mural_pp/model.safetensors \\
+        --latency runs/mural_pp/latency.json [--seeds 10] [--methods mural,fixed:0.25,...]
+
+Cost: every run casts 20 sweeps per simulated second and calls the detector every job
+(emulated latency costs no sim time but the forward pass costs wall time); the per-run wall
+time is in each run's JSON (``metrics.wall_s``, ``metrics.detector_wall_s``).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from mural.atomic import atomic_write  # noqa: E402
+from mural.closedloop.report import method_order, write_report  # noqa: E402
+from mural.closedloop.runner import load_sim_setup, run_many  # noqa: E402
+from mural.closedloop.scenarios import SCENARIOS  # noqa: E402
+from mural.eval.deadline import machine_info  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def default_methods(model: Any) -> list[str]:
+    """MURAL, the checkpoint's trained resolutions as fixed baselines, two oracles."""
+    sizes = sorted(r.pillar_size for r in model.resolutions if not r.synthesized)
+    return ["mural", *[f"fixed:{s:g}" for s in sizes], "oracle:50", "oracle:400"]
+
+
+def plot_latency(records: list[dict[str, Any]], path: Path) -> Path:
+    """Mean latency per method and scenario kind, with the deadline at 8 m/s marked."""
+    from matplotlib.figure import Figure
+
+    methods = method_order([r["metrics"]["method"] for r in records])
+    fig = Figure(figsize=(7, 3.5))
+    ax = fig.add_subplot()
+    width = 0.38
+    for j, kind in enumerate(("dense", "hazard")):
+        vals = []
+        for m in methods:
+            lat = [f["latency_ms"] for r in records if r["metrics"]["method"] == m
+                   and r["metrics"]["kind"] == kind for f in r["trace"]["frames"]]
+            vals.append(float(np.mean(lat)) if lat else 0.0)
+        ax.bar(np.arange(len(methods)) + (j - 0.5) * width, vals, width, label=kind)
+    ax.axhline(150.0, color="k", linestyle="--", linewidth=0.8, label="deadline at 8 m/s")
+    ax.set_xticks(np.arange(len(methods)), methods, fontsize=8)
+    ax.set(ylabel="mean latency (ms)", title="Closed loop: detection latency per method")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=100))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="multi-resolution model .safetensors")
+    ap.add_argument("--latency", required=True, help="its latency JSON (`mural calibrate`)")
+    ap.add_argument("--methods", default=None, help="comma-separated (default: mural, each "
+                    "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS))
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--finest-latency-ms", type=float, default=250.0)
+    ap.add_argument("--work", default=str(RESULTS / "closed_loop_runs"),
+                    help="folder of per-run JSONs (resumable)")
+    ap.add_argument("--out", default=str(RESULTS))
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(1)
+    setup = load_sim_setup(args.checkpoint, args.latency, "emulated", None,
+                           args.finest_latency_ms)
+    methods = args.methods.split(",") if args.methods else default_methods(setup.model)
+    scenarios = [s for s in args.scenarios.split(",") if s]
+    t0 = time.perf_counter()
+    records = run_many(setup, scenarios, methods, range(args.seeds), args.work)
+    pictured = [r for r in records if r["trace"]["snapshots"]]
+    strip = next((r for r in pictured if r["metrics"]["method"] == "mural"
+                  and r["metrics"]["kind"] == "hazard"), pictured[0] if pictured else None)
+    extra = {"benchmark": "closed_loop", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+             "machine": machine_info(), "setup": setup.describe(), "methods_run": methods,
+             "scenarios": scenarios, "seeds": args.seeds,
+             "wall_s_this_invocation": time.perf_counter() - t0,
+             "wall_s_per_run": {m: float(np.mean([r["metrics"]["wall_s"] for r in records
+                                                  if r["metrics"]["method"] == m]))
+                                for m in methods}}
+    out = Path(args.out)
+    paths = write_report(records, out, extra, strip)
+    paths["latency"] = plot_latency(records, out / "closed_loop_latency.png")
+    print(paths["markdown"].read_text())
+    print("wrote " + ", ".join(str(p) for p in paths.values()))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,436 @@
+"""Build the shipped reference models in ``reference/`` from finished training runs.
+
+For each shipped model the newest finished run it is built from (``RUN/model.safetensors``,
+made by ``benchmarks/train_baselines.py``) is copied, with BatchNorm slots synthesized
+(:mod:`mural.anytime.synthesis`) where the model allows it: for a resolution-aware model with
+three or more trained pillar sizes, one between each pair of neighbouring trained sizes
+(their geometric mean) and one coarser than the coarsest (x 1.28), each snapped to a grid that
+is a whole multiple of the network stride. PointPillars 0.25 / 0.32 / 0.5 m gets 0.286, 0.400
+and 0.615 m (grids 224, 160, 104).
+
+Writes ``OUT/NAME.{safetensors,json}`` per model (at most 10 MB each, else it stops and says
+so), ``OUT/MANIFEST.json`` (files, hashes, sizes, resolutions, the training recipe and its
+wall time) and ``OUT/README.md`` generated from the manifest. A missing run is skipped with a
+message; the MURAL PointPillars model is required.
+
+    python benchmarks/ship_models.py [--runs runs/] [--out reference/]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import math
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mural.anytime.synthesis import synthesize
+from mural.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+from mural.models.checkpoint import (
+    CheckpointMeta,
+    ResolutionMeta,
+    checkpoint_paths,
+    load_checkpoint,
+    load_meta,
+    sha256_file,
+)
+from mural.models.config import ModelConfig
+
+REPO = Path(__file__).resolve().parents[1]
+MAX_BYTES = 10_000_000  # per weights file: the models are committed to git
+#: Ratio of the synthesized slot coarser than the coarsest trained one.
+COARSE_FACTOR = 1.28
+MANIFEST_VERSION = 1
+
+
+class ShipError(RuntimeError):
+    """A reference model that cannot be built (the message names the run and why)."""
+
+
+@dataclass(frozen=True)
+class Shipped:
+    """One shipped model: its file stem, the runs it may come from (first found wins)."""
+
+    name: str
+    runs: tuple[str, ...]
+    required: bool = False
+    description: str = ""
+
+
+SHIPPED: tuple[Shipped, ...] = (
+    Shipped("mural_pp_synth", ("mural_pp", "mural_pp_ft"), True,
+            "MURAL PointPillars: one set of weights for 0.25 / 0.32 / 0.5 m pillars "
+            "(resolution-aware BatchNorm), plus synthesized resolutions"),
+    Shipped("pillarnet_synth", ("mural_pn", "pn_0.250"), False,
+            "PillarNet (sparse 2-D pillar backbone), MURAL multi-resolution when mural_pn "
+            "exists, else the fixed 0.25 m baseline"),
+    Shipped("centerpoint_synth", ("cp_0.250",), False,
+            "CenterPoint (voxel-based, sparse 3-D backbone) at 0.25 m; BatchNorm synthesis "
+            "does not apply to voxel models"),
+)
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A run's recipe as ``train_baselines.RUNS`` gives it."""
+
+    config: str | None
+    sizes: list[float] | None
+    shared_bn: bool | None
+    epochs: int | None = None  # None: the config's
+    init_from: str | None = None  # the run whose weights started this one
+
+
+def train_recipes() -> dict[str, Recipe]:
+    """``train_baselines.RUNS`` (loaded by path: benchmarks/ is not a package), as
+    :class:`Recipe` whether an entry is a ``Run`` or a (config, sizes, shared_bn) tuple."""
+    path = Path(__file__).with_name("train_baselines.py")
+    spec = importlib.util.spec_from_file_location("train_baselines", path)
+    if spec is None or spec.loader is None:
+        raise ShipError(f"{path}: cannot load the training recipes")
+    module = sys.modules.get("train_baselines") or importlib.util.module_from_spec(spec)
+    if "train_baselines" not in sys.modules:
+        sys.modules["train_baselines"] = module  # its dataclasses look their module up
+        spec.loader.exec_module(module)
+    out = {}
+    for name, run in module.RUNS.items():
+        if isinstance(run, tuple):
+            out[name] = Recipe(*run)
+        else:
+            out[name] = Recipe(run.config, list(run.sizes), bool(run.shared_bn),
+                               getattr(run, "epochs", None), getattr(run, "init_from", None))
+    return out
+
+
+# ----------------------------------------------------------------------------- grids
+
+
+def _snap(config: ModelConfig, target: float, allowed: range, held: set[int]) -> int | None:
+    """The stride-multiple grid in ``allowed`` whose pillar size is nearest ``target``."""
+    stride, extent = config.total_stride, config.point_range[3] - config.point_range[0]
+    base = int(extent / target) // stride * stride
+    options = [g for g in (base - stride, base, base + stride, base + 2 * stride)
+               if g in allowed and g not in held and g >= stride]  # fmt: skip
+    return min(options, key=lambda g: abs(extent / g - target)) if options else None
+
+
+def synthesis_grids(config: ModelConfig, trained: list[ResolutionMeta],
+                    held: list[ResolutionMeta]) -> list[int]:  # fmt: skip
+    """Grid sides to synthesize: between each pair of neighbouring trained sizes and one
+    coarser than the coarsest (see the module doc)."""
+    by_size = sorted(trained, key=lambda r: r.pillar_size)  # finest first
+    sizes = [r.pillar_size for r in by_size]
+    grids = [int(r.grid[0]) for r in by_size]
+    taken = {int(r.grid[0]) for r in held}
+    out: list[int] = []
+    for i in range(len(by_size) - 1):
+        between = range(grids[i + 1] + 1, grids[i])  # strictly between the neighbours
+        g = _snap(config, math.sqrt(sizes[i] * sizes[i + 1]), between, taken)
+        if g is not None:
+            out.append(g)
+            taken.add(g)
+    g = _snap(config, sizes[-1] * COARSE_FACTOR, range(1, grids[-1]), taken)
+    if g is not None:
+        out.append(g)
+    return out
+
+
+def can_synthesize(meta: CheckpointMeta) -> str | None:
+    """None when BN synthesis applies to this checkpoint, else why not."""
+    trained = [r for r in meta.resolutions if not r.synthesized]
+    if meta.arch == "centerpoint":
+        return "voxel model (synthesis does not transfer to sparse 3-D convolutions)"
+    if not meta.resolution_aware_bn:
+        return "shared BatchNorm (no per-resolution slots to fit)"
+    if len(trained) < 3:
+        return f"{len(trained)} trained resolution(s); synthesis needs three"
+    return None
+
+
+# ----------------------------------------------------------------------------- recipe
+
+
+@dataclass
+class TrainingLog:
+    steps: int
+    train_seconds: float  # the steps' own times (resumed runs: pauses excluded)
+    elapsed_seconds: float  # first to last logged step, pauses included
+
+
+def read_training_log(path: Path) -> TrainingLog:
+    """Steps and wall time of a run's ``log.jsonl``; a step logged twice (a resumed run
+    repeats the steps after its last checkpoint) counts once, its last record."""
+    if not path.is_file():
+        raise ShipError(f"{path}: training log not found")
+    by_step: dict[int, dict[str, Any]] = {}
+    lines = path.read_text().splitlines()
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+            by_step[int(rec["step"])] = rec
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+            if n < len(lines):  # only the last line may be torn (a run killed mid-write)
+                raise ShipError(f"{path}: line {n} is not a step record") from None
+    if not by_step:
+        raise ShipError(f"{path}: no step records")
+    recs = [by_step[s] for s in sorted(by_step)]
+    times = [float(r["time"]) for r in recs if "time" in r]
+    return TrainingLog(
+        steps=max(by_step),
+        train_seconds=float(sum(float(r.get("seconds", 0.0)) for r in recs)),
+        elapsed_seconds=(max(times) - min(times)) if times else 0.0,
+    )
+
+
+def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
+              recipes: dict[str, Recipe]) -> dict[str, Any]:  # fmt: skip
+    log = read_training_log(run_dir / "log.jsonl")
+    recipe = recipes.get(run, Recipe(None, None, None))
+    run_config = _read_json(run_dir / "run_config.json")
+    data = run_config.get("data", {})
+    train = run_config.get("train", {})
+    trained = [r.pillar_size for r in meta.resolutions if not r.synthesized]
+    out = {
+        "run": run,
+        "config": recipe.config,
+        "resolutions": recipe.sizes if recipe.sizes is not None else trained,
+        "shared_bn": (recipe.shared_bn if recipe.shared_bn is not None
+                      else not meta.resolution_aware_bn),
+        "init_from": recipe.init_from,
+        "steps": int(meta.step or log.steps),
+        "epochs": train.get("epochs"),
+        "batch_size": train.get("batch_size"),
+        "data": {k: data.get(k) for k in ("recipe", "seeds", "keyframes_per_scene", "sweeps")},
+        "train_seconds": round(log.train_seconds, 1),
+        "elapsed_seconds": round(log.elapsed_seconds, 1),
+        "command": f"python benchmarks/train_baselines.py --runs "
+                   f"{recipe.init_from + ' ' if recipe.init_from else ''}{run}",
+    }
+    init_log = run_dir.parent / str(recipe.init_from) / "log.jsonl"
+    if recipe.init_from and init_log.is_file():
+        # a fine-tuned model's cost includes the run it started from
+        out["init_train_seconds"] = round(read_training_log(init_log).train_seconds, 1)
+    return out
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise ShipError(f"{path}: not found")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ShipError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise ShipError(f"{path}: expected a JSON object")
+    return data
+
+
+# ----------------------------------------------------------------------------- building
+
+
+@dataclass
+class Entry:
+    """One model of the manifest."""
+
+    name: str
+    file: str
+    meta_file: str
+    sha256: str
+    size_bytes: int
+    arch: str
+    description: str
+    resolutions: list[dict[str, Any]]
+    synthesis: str  # what was synthesized, or why nothing was
+    recipe: dict[str, Any]
+    created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+
+
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when inside it (the README is committed)."""
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
+def find_run(runs: Path, spec: Shipped) -> tuple[str, Path] | None:
+    for name in spec.runs:
+        if (runs / name / "model.safetensors").is_file():
+            return name, runs / name
+    return None
+
+
+def _stage(src: Path, staging: Path, grids: list[int]) -> Path:
+    """The checkpoint in ``staging``: synthesized at ``grids``, or copied as it is."""
+    out = staging / "model"
+    if grids:
+        synthesize(src, grids, out)
+    else:
+        for a, b in zip(checkpoint_paths(src), checkpoint_paths(out), strict=True):
+            shutil.copyfile(a, b)
+    load_checkpoint(out)  # the hash in its JSON matches the weights
+    return out
+
+
+def check_size(path: Path, what: str, limit: int = MAX_BYTES) -> int:
+    """The size of ``path`` in bytes; :class:`ShipError` naming ``what`` if over ``limit``."""
+    size = path.stat().st_size
+    if size > limit:
+        raise ShipError(
+            f"{what}: weights of {size / 1e6:.2f} MB, over the {limit / 1e6:g} MB limit for a "
+            "model committed to git; nothing written for it (ship a smaller config)"
+        )
+    return size
+
+
+def build_one(spec: Shipped, run: str, run_dir: Path, out: Path,
+              recipes: dict[str, Recipe], limit: int = MAX_BYTES) -> Entry:  # fmt: skip
+    src = run_dir / "model.safetensors"
+    config, _, meta = load_checkpoint(src)
+    why_not = can_synthesize(meta)
+    grids = [] if why_not else synthesis_grids(
+        config, [r for r in meta.resolutions if not r.synthesized], meta.resolutions)
+    if spec.required and (why_not or len(grids) < 3):
+        raise ShipError(f"{src}: {spec.name} needs at least 3 synthesized resolutions; "
+                        f"{why_not or f'only {len(grids)} valid grids found'}")
+    with tempfile.TemporaryDirectory(dir=out, prefix=".staging-") as tmp:
+        staged = _stage(src, Path(tmp), grids)
+        weights, meta_json = checkpoint_paths(staged)
+        size = check_size(weights, f"{spec.name} (from {src})", limit)
+        final_w, final_m = checkpoint_paths(out / spec.name)
+        atomic_write_bytes(final_w, weights.read_bytes())
+        atomic_write_bytes(final_m, meta_json.read_bytes())
+    shipped = load_meta(final_w)
+    return Entry(
+        name=spec.name, file=final_w.name, meta_file=final_m.name, sha256=sha256_file(final_w),
+        size_bytes=size, arch=shipped.arch, description=spec.description,
+        resolutions=[_resolution(r) for r in shipped.resolutions],
+        synthesis=(f"synthesized grids {grids}" if grids else
+                   f"none: {why_not or 'no free grid between or beyond the trained ones'}"),
+        recipe=recipe_of(run, run_dir, meta, recipes),
+    )
+
+
+def _resolution(r: ResolutionMeta) -> dict[str, Any]:
+    return {"pillar_size": round(r.pillar_size, 6), "grid": list(r.grid),
+            "kind": "synthesized" if r.synthesized else "trained"}
+
+
+# ----------------------------------------------------------------------------- outputs
+
+
+def manifest(entries: list[Entry], skipped: list[str]) -> dict[str, Any]:
+    return {
+        "manifest_version": MANIFEST_VERSION,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "rebuild": "python benchmarks/ship_models.py --runs runs --out reference",
+        "max_bytes": MAX_BYTES,
+        "models": [asdict(e) for e in entries],
+        "skipped": skipped,
+    }
+
+
+def readme(man: dict[str, Any]) -> str:
+    lines = [
+        "# Reference models",
+        "",
+        "Generated by `benchmarks/ship_models.py` from `MANIFEST.json`; do not edit by hand.",
+        "Weights are safetensors with a JSON beside them (config, resolution slots, hash);",
+        "load one with `mural.models.checkpoint.build_from_checkpoint(PATH)` or pass it to",
+        "`mural demo --model PATH`. Trained on the built-in simulator on a 2-core CPU.",
+        "",
+        f"Rebuild (after the training runs): `{man['rebuild']}`",
+        "",
+    ]
+    for m in man["models"]:
+        r = m["recipe"]
+        hours = r["train_seconds"] / 3600
+        lines += [
+            f"## {m['name']}", "", m["description"] + ".", "",
+            f"- file: `{m['file']}` ({m['size_bytes'] / 1e6:.2f} MB, "
+            f"sha256 `{m['sha256'][:16]}...`)",
+            f"- arch: {m['arch']}; run `{r['run']}`, config `{r['config']}`",
+            f"- trained: pillar sizes {r['resolutions']} together, "
+            f"{'shared' if r['shared_bn'] else 'resolution-aware'} BatchNorm, {r['steps']} steps "
+            f"({r['epochs']} epochs, batch {r['batch_size']}), {hours:.2f} h of training "
+            f"({r['elapsed_seconds'] / 3600:.2f} h wall clock)",
+            f"- data: simulator recipe `{r['data'].get('recipe')}`, "
+            f"seeds {r['data'].get('seeds')}, "
+            f"{r['data'].get('keyframes_per_scene')} keyframes per scene",
+            f"- BatchNorm synthesis: {m['synthesis']}",
+            *([f"- started from the final weights of run `{r['init_from']}`"
+               + (f" ({r['init_train_seconds'] / 3600:.2f} h of training)"
+                  if "init_train_seconds" in r else "")] if r.get("init_from") else []),
+            f"- retrain: `{r['command']}`",
+            "",
+            "| pillar size (m) | grid | slot |",
+            "|---:|---|---|",
+        ]
+        lines += [f"| {x['pillar_size']:.3f} | {x['grid'][0]} x {x['grid'][1]} | {x['kind']} |"
+                  for x in m["resolutions"]]
+        lines.append("")
+    if man["skipped"]:
+        lines += ["## Not built", ""] + [f"- {s}" for s in man["skipped"]] + [""]
+    return "\n".join(lines)
+
+
+def ship(runs: Path, out: Path, limit: int = MAX_BYTES,
+         specs: tuple[Shipped, ...] = SHIPPED) -> dict[str, Any]:  # fmt: skip
+    """Build every model whose run exists; write the manifest and README; return the manifest."""
+    if not runs.is_dir():
+        raise ShipError(f"{runs}: no runs folder (train first: "
+                        "python benchmarks/train_baselines.py)")
+    out.mkdir(parents=True, exist_ok=True)
+    recipes = train_recipes()
+    entries: list[Entry] = []
+    skipped: list[str] = []
+    for spec in specs:
+        found = find_run(runs, spec)
+        if found is None:
+            msg = (f"{spec.name}: no finished run among {', '.join(spec.runs)} in {_shown(runs)} "
+                   f"(no model.safetensors); skipped")
+            if spec.required:
+                how = " or ".join(f"--runs {r}" for r in spec.runs)
+                raise ShipError(msg.replace("; skipped", "; train one with python "
+                                            f"benchmarks/train_baselines.py {how}"))
+            print(msg, flush=True)
+            skipped.append(msg)
+            continue
+        run, run_dir = found
+        entry = build_one(spec, run, run_dir, out, recipes, limit)
+        print(f"{spec.name}: from {_shown(run_dir)} ({entry.size_bytes / 1e6:.2f} MB; "
+              f"{entry.synthesis})", flush=True)
+        entries.append(entry)
+    man = manifest(entries, skipped)
+    atomic_write_json(out / "MANIFEST.json", man)
+    atomic_write_text(out / "README.md", readme(man))
+    print(f"wrote {out / 'MANIFEST.json'} and {out / 'README.md'}", flush=True)
+    return man
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", default=str(REPO / "runs"),
+                   help="folder of run folders (default runs/)")
+    p.add_argument("--out", default=str(REPO / "reference"),
+                   help="output folder (default reference/)")
+    args = p.parse_args(argv)
+    try:
+        ship(Path(args.runs), Path(args.out))
+    except (ShipError, ValueError) as err:
+        print(f"ship_models: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

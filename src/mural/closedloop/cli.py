@@ -1,0 +1,118 @@
+"""``mural sim``: closed-loop driving runs and their report.
+
+The lead wires it into :mod:`mural.cli` with one line in ``build_parser``:
+``add_sim_parser(sub)`` (from ``mural.closedloop.cli``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mural.closedloop.methods import DEFAULT_SCORE
+from mural.closedloop.scenarios import HAZARD_SCENARIOS, SCENARIOS
+
+DESCRIPTION = """\
+Closed-loop driving in the built-in simulator (MURAL, "Closed-loop evaluation"). The ego
+(kinematic bicycle) follows the scenario's route; the LiDAR sweeps (20 Hz) come from the world
+as it is at each instant and are merged into 10-sweep keyframes as in training; a detection
+job runs on the newest keyframe whenever the detector is idle, with the deadline
+d = BASE - SLOPE * v ms (v in m/s; the paper's 250 - 12.5 v), and its result reaches the
+tracker (constant-velocity Kalman filter, Hungarian association) only after its latency; the
+planner stops for predicted conflicts in the ego corridor, slows near pedestrians at its edge
+and accelerates otherwise. Collisions come from the true geometry.
+
+Timing: emulated (default; deterministic per seed) takes each job's latency from the latency
+profile (`mural calibrate`) scaled to a slower device, by --device-factor or so that the finest
+resolution's p99 takes --finest-latency-ms (as the paper emulated an Orin); measured uses this
+machine's clock.
+
+Scenarios: dense_urban (completion time, false-positive rate), truck, merge, jaywalker
+(hazards at about 8 m/s: collisions). Methods: mural, fixed:SIZE (e.g. fixed:0.25, the
+checkpoint at one pillar size), oracle or oracle:MS (true boxes of what the sweep saw, after
+MS milliseconds). One JSON per run under OUT/runs (finished runs are skipped, so a killed
+command resumes); then OUT/closed_loop.json, closed_loop.md (tables) and closed_loop_strip.png.
+"""
+
+
+def _methods(text: str) -> list[str]:
+    out = [m.strip() for m in text.split(",") if m.strip()]
+    if not out:
+        raise argparse.ArgumentTypeError("expected comma-separated methods, e.g. mural,fixed:0.25")
+    return out
+
+
+def _scenarios(text: str) -> list[str]:
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    expanded: list[str] = []
+    for n in names:
+        expanded += list(HAZARD_SCENARIOS) if n == "hazards" else [n]
+    bad = [n for n in expanded if n not in SCENARIOS]
+    if bad or not expanded:
+        raise argparse.ArgumentTypeError(
+            f"unknown scenario(s) {bad or text!r}; choose from {', '.join(SCENARIOS)} or hazards")
+    return expanded
+
+
+def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``sim`` to a ``mural`` subparsers object; returns the new parser."""
+    p = subparsers.add_parser(
+        "sim", help="closed-loop driving: MURAL vs fixed resolutions in the simulator",
+        description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", type=_scenarios, required=True,
+                   help=f"comma-separated: {', '.join(SCENARIOS)}, or hazards (all three)")
+    p.add_argument("--method", type=_methods, default=["mural"],
+                   help="comma-separated: mural, fixed:SIZE, oracle[:MS] (default mural)")
+    p.add_argument("--runs", type=int, default=10, help="seeds per scenario (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--checkpoint", default=None, help="model .safetensors (not for oracle)")
+    p.add_argument("--latency", default=None, help="latency JSON from `mural calibrate`")
+    p.add_argument("--timing", choices=("emulated", "measured"), default="emulated",
+                   help="latency from the profile (deterministic) or this machine's clock")
+    p.add_argument("--device-factor", type=float, default=None,
+                   help="emulated: scale every latency by this (overrides --finest-latency-ms)")
+    p.add_argument("--finest-latency-ms", type=float, default=250.0,
+                   help="emulated: scale so the finest resolution's p99 takes this (default 250)")
+    p.add_argument("--deadline", default="250,12.5",
+                   help="BASE,SLOPE of d = BASE - SLOPE * v in ms (default 250,12.5)")
+    p.add_argument("--score-threshold", type=float, default=DEFAULT_SCORE,
+                   help=f"detections below this score are dropped (default {DEFAULT_SCORE})")
+    p.add_argument("--force-latency", action="store_true",
+                   help="use a latency file measured on other weights of the same model")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_sim)
+    return p
+
+
+def _deadline(text: str):  # noqa: ANN202 - DeadlineMap, imported lazily
+    from mural.closedloop.loop import DeadlineMap
+
+    try:
+        base, slope = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ValueError(f"--deadline {text!r}: expected BASE,SLOPE in ms, e.g. 250,12.5") from None
+    return DeadlineMap(base, slope)
+
+
+def cmd_sim(args: argparse.Namespace) -> None:
+    from dataclasses import replace
+
+    from mural.closedloop.loop import DEFAULT_LOOP
+    from mural.closedloop.report import write_report
+    from mural.closedloop.runner import load_sim_setup, run_many
+
+    if args.runs < 1:
+        raise ValueError(f"--runs must be at least 1, got {args.runs}")
+    if args.checkpoint is None and any(not m.startswith("oracle") for m in args.method):
+        raise ValueError("--checkpoint is needed for methods other than oracle")
+    setup = load_sim_setup(args.checkpoint, args.latency, args.timing, args.device_factor,
+                           args.finest_latency_ms, args.score_threshold, args.force_latency)
+    config = replace(DEFAULT_LOOP, deadline=_deadline(args.deadline))
+    seeds = list(range(args.seed, args.seed + args.runs))
+    records = run_many(setup, args.scenario, args.method, seeds, args.out, config,
+                       progress=not args.no_progress)
+    strip = next((r for r in records if r["trace"]["snapshots"]), None)
+    paths = write_report(records, Path(args.out), {"setup": setup.describe()}, strip)
+    print(Path(paths["markdown"]).read_text())
+    print("wrote " + ", ".join(str(p) for p in paths.values()))

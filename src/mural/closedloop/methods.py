@@ -1,0 +1,180 @@
+"""What the loop runs as its detector: the MURAL runtime, a fixed resolution, or an oracle.
+
+One call is one detection job on one keyframe; the job's latency (emulated from the latency
+profile, or measured) is how long the loop waits before the result reaches the tracker.
+Method names: ``mural`` (dynamic scheduler over every resolution of the checkpoint, trained
+and synthesized, with the dense-CNN crop; its forecaster is off because the tracker predicts),
+``fixed:SIZE`` (the checkpoint at one pillar size), ``oracle`` or ``oracle:MS`` (true boxes of
+the objects the newest sweep hit with at least ``min_points`` returns, after ``MS``
+milliseconds, default 50).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from mural.closedloop.sensing import Keyframe
+
+DEFAULT_ORACLE_MS = 50.0
+# the synth PointPillars at 0.25 m: 40 % of its detections at 0.3 in dense_urban are false,
+# 13 % at 0.4 (the paper's finest model: 13.6 %)
+DEFAULT_SCORE = 0.4
+
+
+class MethodError(ValueError):
+    """A method name or its inputs that cannot be used."""
+
+
+@dataclass
+class DetectionJob:
+    keyframe: Keyframe  # .cloud: the merged sweeps in the ego frame (merged on first use)
+    deadline: float  # seconds
+    gt_boxes: np.ndarray  # (M, 9) ego frame, every target in range (for the oracle)
+    gt_names: list[str]
+    gt_points: np.ndarray  # (M,) returns of the newest sweep on each
+
+    @property
+    def time(self) -> float:
+        return self.keyframe.time
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self.keyframe.pose
+
+
+@dataclass
+class JobOutcome:
+    boxes: np.ndarray  # (K, 9) ego frame at the job's time
+    names: list[str]
+    scores: np.ndarray  # (K,)
+    latency: float  # seconds from the job's start to its result
+    resolution: str  # pillar size name, or the method's label
+    deadline_met: bool
+    reason: str = ""
+
+
+class ClosedLoopMethod(Protocol):
+    name: str
+
+    def reset(self, seed: int) -> None: ...
+
+    def run(self, job: DetectionJob) -> JobOutcome: ...
+
+
+@dataclass
+class RuntimeMethod:
+    """An :class:`~mural.anytime.runtime.AnytimeDetector` (MURAL or a fixed resolution)."""
+
+    detector: Any
+    name: str
+    score_threshold: float = DEFAULT_SCORE
+
+    def reset(self, seed: int) -> None:
+        self.detector.reset(seed=seed)
+
+    def run(self, job: DetectionJob) -> JobOutcome:
+        r = self.detector.detect(job.keyframe.cloud, job.deadline, now=job.time, ego_pose=job.pose)
+        d = r.detections
+        keep = d.scores >= self.score_threshold
+        names = [d.class_names[int(i)] for i in d.labels[keep]]
+        res = r.resolution.name if r.resolution is not None else "none"
+        # a frame the model did not run on (empty cloud) still costs no time: result at once
+        return JobOutcome(d.boxes[keep].astype(np.float64), names, d.scores[keep], float(r.latency),
+                          res, bool(r.deadline_met), r.reason)
+
+
+@dataclass
+class Oracle:
+    """True boxes of what the newest sweep saw, after a fixed latency (see the module doc)."""
+
+    latency: float = DEFAULT_ORACLE_MS / 1e3
+    min_points: int = 5
+    position_sigma: float = 0.0  # m of gaussian noise on the centres
+    name: str = "oracle"
+    seed: int = 0
+    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+
+    def __post_init__(self) -> None:
+        if not (self.latency >= 0 and math.isfinite(self.latency)):
+            raise MethodError(f"oracle latency must be >= 0 seconds, got {self.latency}")
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng([seed, 99])
+
+    def run(self, job: DetectionJob) -> JobOutcome:
+        seen = np.asarray(job.gt_points) >= self.min_points
+        boxes = np.asarray(job.gt_boxes, np.float64)[seen].copy()
+        if self.position_sigma > 0 and len(boxes):
+            boxes[:, :2] += self.rng.normal(0.0, self.position_sigma, (len(boxes), 2))
+        names = [n for n, s in zip(job.gt_names, seen, strict=True) if s]
+        return JobOutcome(boxes, names, np.ones(len(boxes)), self.latency, self.name,
+                          self.latency <= job.deadline)
+
+
+def parse_oracle(spec: str) -> Oracle:
+    """``oracle`` or ``oracle:MS``."""
+    _, _, ms = spec.partition(":")
+    try:
+        latency = float(ms) / 1e3 if ms else DEFAULT_ORACLE_MS / 1e3
+    except ValueError:
+        raise MethodError(f"method {spec!r}: expected oracle or oracle:MS (milliseconds)") from None
+    return Oracle(latency, name=spec if ms else "oracle")
+
+
+def device_factor_for(latency: Any, finest_ms: float, model: Any = None,
+                      cloud: Any = None) -> float:
+    """The emulate_device_factor that makes the finest resolution take ``finest_ms`` (the
+    paper's emulated Orin: about 250 ms at the finest size): its predicted time on ``cloud``
+    (a typical keyframe) with ``model``, or else its calibrated end-to-end p99 (which the
+    calibration's heaviest, repeated clouds set, so typical frames come out faster)."""
+    if not finest_ms > 0:
+        raise MethodError(f"finest latency must be positive ms, got {finest_ms}")
+    finest = min(latency.entries, key=lambda e: e.resolution.pillar_size)
+    seconds = finest.e2e_p99
+    if model is not None and cloud is not None:
+        from mural.anytime.predictors import MuralPredictor
+        from mural.anytime.runtime import make_emulator, prepare_cloud
+
+        prep = prepare_cloud(cloud, model.config.point_range)
+        if prep.cloud is not None:
+            seconds = MuralPredictor(latency, make_emulator(model)).predict(
+                prep.cloud, finest.resolution).total
+    return finest_ms / 1e3 / seconds
+
+
+def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: str = "emulated",
+                 device_factor: float = 1.0, seed: int = 0,
+                 score_threshold: float = DEFAULT_SCORE) -> ClosedLoopMethod:
+    """A method by name (see the module doc); detectors need ``model`` and ``latency``."""
+    if spec == "oracle" or spec.startswith("oracle:"):
+        return parse_oracle(spec)
+    if model is None:
+        raise MethodError(f"method {spec!r} needs a checkpoint (--checkpoint)")
+    if latency is None and (timing == "emulated" or spec == "mural"):
+        raise MethodError(f"method {spec!r} with {timing} timing needs a latency file "
+                          "(--latency, from `mural calibrate`)")
+    from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
+
+    if spec == "mural":
+        opts = RuntimeOptions(forecasting=False, timing=timing, seed=seed,
+                              emulate_device_factor=device_factor)
+        return RuntimeMethod(AnytimeDetector(model, latency, opts, name="mural"), "mural",
+                             score_threshold)
+    if spec.startswith("fixed:"):
+        from mural.baselines.fixed import fixed_detector
+        from mural.models.multires import ResolutionError
+
+        try:
+            size = float(spec.partition(":")[2])
+            det = fixed_detector(model, size, latency, timing=timing, seed=seed,
+                                 emulate_device_factor=device_factor, name=spec)
+        except (ValueError, ResolutionError) as err:
+            names = ", ".join(r.name for r in model.resolutions)
+            raise MethodError(f"method {spec!r}: {err} (the checkpoint runs {names})") from None
+        return RuntimeMethod(det, spec, score_threshold)
+    raise MethodError(f"unknown method {spec!r}; use mural, fixed:SIZE (e.g. fixed:0.25), "
+                      "oracle or oracle:MS")

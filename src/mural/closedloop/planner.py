@@ -1,0 +1,115 @@
+"""Speed planning along the route: stop for predicted conflicts in the ego corridor, slow near
+vulnerable road users at its edge, accelerate to the target speed otherwise.
+
+Every confirmed track is predicted at constant velocity over ``horizon`` seconds. A predicted
+box that overlaps the corridor (the ego's width plus ``corridor_margin`` on each side, along
+the route) ahead of the ego is a conflict: the ego must stop ``stop_gap`` metres before the
+nearest one. A pedestrian or cyclist predicted within ``caution_margin`` of the corridor ahead
+limits the speed to ``caution_speed`` (one standing at the kerb may step out). Speed limits are
+turned into allowed speeds with the comfortable deceleration; above the allowed speed for a
+stop, the ego brakes with the constant deceleration that stops it there, harder than comfort
+when the conflict is close, up to ``max_decel`` (the emergency brake).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mural.closedloop.route import Route
+from mural.closedloop.tracker import TrackView
+from mural.closedloop.vehicle import DEFAULT_PARAMS, VehicleParams, VehicleState, centre
+
+VULNERABLE = ("pedestrian", "bicycle", "motorcycle")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    comfort_accel: float = 1.5  # m/s^2
+    comfort_decel: float = 3.0
+    max_decel: float = 7.0  # emergency brake
+    corridor_margin: float = 0.4  # m beyond the ego's half width
+    caution_margin: float = 3.4  # m beyond the corridor where vulnerable users cause caution
+    caution_speed: float = 3.0  # m/s
+    caution_distance: float = 25.0  # m ahead
+    horizon: float = 3.0  # s of constant-velocity prediction
+    step: float = 0.1  # s between predicted samples
+    stop_gap: float = 2.0  # m between the front bumper and a conflict when stopped
+    lookahead: float = 45.0  # m: conflicts farther ahead are ignored
+    time_constant: float = 0.5  # s: speed tracking
+
+    def __post_init__(self) -> None:
+        for name in ("comfort_accel", "comfort_decel", "max_decel", "horizon", "step",
+                     "time_constant"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"PlannerConfig.{name} must be positive, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class SpeedCommand:
+    accel: float  # m/s^2
+    v_allowed: float  # m/s
+    reason: str  # "cruise", "caution", "stop"
+    conflict_gap: float | None = None  # m from the front bumper to the nearest conflict
+
+
+@dataclass(frozen=True)
+class _Extents:
+    s: np.ndarray  # (T, S) arc length of each predicted centre
+    d: np.ndarray  # (T, S) lateral offset
+    half_s: np.ndarray  # (T,) half extent along the route
+    half_d: np.ndarray  # (T,) half extent across it
+
+
+def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Extents:
+    taus = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
+    xy0 = np.array([[t.x, t.y] for t in tracks])
+    vel = np.array([[t.vx, t.vy] for t in tracks])
+    pts = xy0[:, None, :] + vel[:, None, :] * taus[None, :, None]
+    s, d = route.frenet(pts)
+    heading = np.array([route.heading_at(float(v)) for v in s[:, 0]])
+    rel = np.array([t.yaw for t in tracks]) - heading
+    ln, wd = np.array([t.length for t in tracks]), np.array([t.width for t in tracks])
+    half_s = 0.5 * (ln * np.abs(np.cos(rel)) + wd * np.abs(np.sin(rel)))
+    half_d = 0.5 * (ln * np.abs(np.sin(rel)) + wd * np.abs(np.cos(rel)))
+    return _Extents(s, d, half_s, half_d)
+
+
+def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed: float,
+         cfg: PlannerConfig = PlannerConfig(), params: VehicleParams = DEFAULT_PARAMS) -> SpeedCommand:
+    """The acceleration command for this instant (see the module doc)."""
+    cx, cy = centre(ego, params)
+    s_ego = float(route.frenet(np.array([cx, cy]))[0])
+    front = s_ego + params.length / 2
+    v_allowed, reason, gap_min = target_speed, "cruise", None
+    if tracks:
+        ext = _predict(tracks, route, cfg)
+        near_end = ext.s - ext.half_s[:, None]  # (T, S) nearest point along the route
+        ahead = (ext.s + ext.half_s[:, None] > s_ego) & (near_end - front < cfg.lookahead)
+        lateral = np.abs(ext.d) - ext.half_d[:, None]
+        corridor = params.width / 2 + cfg.corridor_margin
+        conflict = ahead & (lateral <= corridor)
+        if conflict.any():
+            gap_min = float(np.min(np.where(conflict, near_end - front, np.inf)))
+            free = max(0.0, gap_min - cfg.stop_gap)
+            v_stop = math.sqrt(2 * cfg.comfort_decel * free)
+            if v_stop < v_allowed:
+                v_allowed, reason = v_stop, "stop"
+        vru = np.array([t.name in VULNERABLE for t in tracks])
+        caution = ahead & vru[:, None] & (lateral <= corridor + cfg.caution_margin)
+        caution &= near_end - front <= cfg.caution_distance
+        if caution.any():
+            gap = max(0.0, float(np.min(np.where(caution, near_end - front, np.inf))))
+            v_c = math.sqrt(cfg.caution_speed**2 + 2 * cfg.comfort_decel * gap)
+            if v_c < v_allowed:
+                v_allowed, reason = v_c, "caution"
+    accel = (v_allowed - ego.v) / cfg.time_constant
+    accel = float(np.clip(accel, -cfg.comfort_decel, cfg.comfort_accel))
+    if gap_min is not None and reason == "stop" and ego.v >= v_allowed:
+        # the constant deceleration that stops stop_gap short of the conflict (harder than
+        # comfort when the conflict is close; the comfort profile otherwise)
+        free = gap_min - cfg.stop_gap
+        accel = -cfg.max_decel if free <= 0.1 else -min(ego.v**2 / (2 * free), cfg.max_decel)
+    return SpeedCommand(max(accel, -cfg.max_decel), v_allowed, reason, gap_min)

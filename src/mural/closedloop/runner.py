@@ -1,0 +1,158 @@
+"""Many runs: scenario x method x seed, one JSON per run in a folder, finished runs skipped.
+
+A run's JSON holds its metrics, its trace (frames, ego samples; snapshots for pictures only
+for the first seed, to keep the folder small), the loop settings and the machine. Methods are
+built once (the model is shared) and reset with the run's seed before each run.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from mural.atomic import atomic_write_json
+from mural.closedloop.loop import DEFAULT_LOOP, LoopConfig, run_closed_loop
+from mural.closedloop.methods import (
+    DEFAULT_SCORE,
+    ClosedLoopMethod,
+    build_method,
+    device_factor_for,
+)
+from mural.closedloop.scenarios import build_scenario
+
+RECORD_VERSION = 1
+
+
+@dataclass
+class SimSetup:
+    """The detector side of a run: a checkpoint and its latency profile (or none: oracle)."""
+
+    model: Any = None
+    latency: Any = None
+    timing: str = "emulated"
+    device_factor: float = 1.0
+    score_threshold: float = DEFAULT_SCORE
+    checkpoint: str | None = None
+
+    def method(self, spec: str, seed: int = 0) -> ClosedLoopMethod:
+        return build_method(spec, self.model, self.latency, timing=self.timing,
+                            device_factor=self.device_factor, seed=seed,
+                            score_threshold=self.score_threshold)
+
+    def describe(self) -> dict[str, Any]:
+        return {"checkpoint": self.checkpoint, "timing": self.timing,
+                "device_factor": self.device_factor, "score_threshold": self.score_threshold,
+                "latency_device": getattr(self.latency, "device", None)}
+
+
+def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | None,
+                   timing: str = "emulated", device_factor: float | None = None,
+                   finest_ms: float | None = 250.0, score_threshold: float = DEFAULT_SCORE,
+                   force_latency: bool = False) -> SimSetup:
+    """The model and latency profile; the device factor is given, or set so that the finest
+    resolution's end-to-end p99 takes ``finest_ms`` (emulated timing only)."""
+    if checkpoint is None:
+        return SimSetup(timing=timing, score_threshold=score_threshold)
+    import torch
+
+    from mural.anytime.latency import load_latency
+    from mural.models.checkpoint import build_from_checkpoint
+
+    torch.set_num_threads(1)  # the model is small; one thread is fastest on shared cores
+    model = build_from_checkpoint(checkpoint)
+    latency = load_latency(latency_path, model, force=force_latency) if latency_path else None
+    factor = 1.0
+    if device_factor is not None:
+        factor = float(device_factor)
+    elif finest_ms is not None and latency is not None and timing == "emulated":
+        factor = device_factor_for(latency, finest_ms, model, reference_cloud())
+    return SimSetup(model, latency, timing, factor, score_threshold, str(checkpoint))
+
+
+def reference_cloud() -> Any:
+    """A typical keyframe: dense_urban seed 0, the ego standing at its start (10 sweeps)."""
+    from mural.closedloop.sensing import Sensing
+    from mural.closedloop.vehicle import sensor_pose
+
+    sc = build_scenario("dense_urban", 0)
+    sensing = Sensing(sc.world, seed=0)
+    for j in range(10):
+        sensing.sweep(0.05 * j, sensor_pose(sc.start))
+    return sensing.keyframe().cloud
+
+
+def run_file(out_dir: str | Path, scenario: str, method: str, seed: int) -> Path:
+    safe = re.sub(r"[^A-Za-z0-9_.-]", "_", method)
+    return Path(out_dir) / "runs" / f"{scenario}__{safe}__{seed:03d}.json"
+
+
+def load_record(path: Path) -> dict[str, Any] | None:
+    """A finished run's record, or None (missing, unreadable, older version)."""
+    try:
+        rec = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return rec if isinstance(rec, dict) and rec.get("version") == RECORD_VERSION else None
+
+
+def run_record(setup: SimSetup, scenario: str, method: ClosedLoopMethod, seed: int,
+               config: LoopConfig) -> dict[str, Any]:
+    metrics, trace = run_closed_loop(build_scenario(scenario, seed), method, config)
+    from mural.eval.deadline import machine_info
+
+    return {"version": RECORD_VERSION, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "setup": setup.describe(), "loop": _loop_dict(config), "machine": machine_info(),
+            "metrics": metrics.to_dict(), "trace": trace.to_dict()}
+
+
+def _loop_dict(config: LoopConfig) -> dict[str, Any]:
+    return json.loads(json.dumps(asdict(config), default=str))
+
+
+def run_many(setup: SimSetup, scenarios: Sequence[str], methods: Sequence[str],
+             seeds: Sequence[int], out_dir: str | Path, config: LoopConfig = DEFAULT_LOOP,
+             progress: bool = True, snapshot_every: int = 8) -> list[dict[str, Any]]:
+    """Every (scenario, method, seed); finished runs are read back, not run again."""
+    for s in scenarios:
+        build_scenario(s, 0)  # fail on a bad name before any work
+    built = {m: setup.method(m) for m in methods}
+    jobs = [(s, m, seed) for s in scenarios for m in methods for seed in seeds]
+    records: list[dict[str, Any]] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc="closed loop", unit="run")
+    first = min(seeds) if seeds else 0
+    for s, m, seed in jobs:
+        path = run_file(out_dir, s, m, seed)
+        rec = load_record(path)
+        if rec is None:
+            cfg = config if seed != first else _with_snapshots(config, snapshot_every)
+            rec = run_record(setup, s, built[m], seed, cfg)
+            atomic_write_json(path, rec)
+        records.append(rec)
+        if bar is not None:
+            mt = rec["metrics"]
+            bar.set_postfix_str(f"{s} {m} seed {seed}: {mt['wall_s']:.0f} s wall")
+            bar.update()
+    if bar is not None:
+        bar.close()
+    return records
+
+
+def _with_snapshots(config: LoopConfig, every: int) -> LoopConfig:
+    from dataclasses import replace
+
+    return replace(config, snapshot_every=every)
+
+
+def read_records(out_dir: str | Path) -> list[dict[str, Any]]:
+    """Every finished run under ``out_dir/runs``."""
+    recs = [load_record(p) for p in sorted((Path(out_dir) / "runs").glob("*.json"))]
+    return [r for r in recs if r is not None]

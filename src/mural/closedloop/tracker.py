@@ -1,0 +1,155 @@
+"""Multi-object tracking: a constant-velocity Kalman filter per track, Hungarian association.
+
+Detections arrive in the world frame with the time of the sweep they were made from (not the
+time the result arrived), so a late result updates the filter at the instant it describes and
+the track is then predicted forward to now. State (x, y, vx, vy); a detection measures (x, y)
+and, when the detector estimates velocity, (vx, vy) too. A track is confirmed after
+``min_hits`` updates and dropped when not updated for ``max_age`` seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    gate: float = 3.0  # metres: farthest a detection may be from a track's prediction
+    min_hits: int = 2
+    max_age: float = 0.8  # seconds without an update
+    accel_sigma: float = 3.0  # m/s^2: process noise (white acceleration)
+    pos_sigma: float = 0.3  # m: measurement noise of a position
+    vel_sigma: float = 1.0  # m/s: measurement noise of a detector's velocity
+    init_vel_sigma: float = 3.0  # m/s: prior on velocity without a measured one
+    use_velocity: bool = True  # use the detector's velocity estimate
+
+    def __post_init__(self) -> None:
+        if self.min_hits < 1 or not self.gate > 0 or not self.max_age > 0:
+            raise ValueError(f"TrackerConfig: min_hits >= 1, gate > 0 and max_age > 0; got {self}")
+
+
+@dataclass
+class Observation:
+    """World-frame detections of one frame: boxes (K, 9), class names, scores, time."""
+
+    boxes: np.ndarray
+    names: list[str]
+    scores: np.ndarray
+    time: float
+
+
+@dataclass
+class Track:
+    uid: int
+    x: np.ndarray  # (4,) x, y, vx, vy
+    p: np.ndarray  # (4, 4)
+    t: float  # time of the state
+    size: np.ndarray  # (3,) l, w, h
+    yaw: float
+    name: str
+    hits: int = 1
+    last_update: float = 0.0
+
+    def predicted(self, t: float) -> np.ndarray:
+        """(4,) state at ``t`` without changing the track."""
+        dt = t - self.t
+        return np.array([self.x[0] + dt * self.x[2], self.x[1] + dt * self.x[3], self.x[2],
+                         self.x[3]])
+
+
+@dataclass
+class TrackView:
+    """What the planner sees of a confirmed track at one time (world frame)."""
+
+    uid: int
+    x: float
+    y: float
+    vx: float
+    vy: float
+    length: float
+    width: float
+    yaw: float
+    name: str
+
+
+def _transition(dt: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    f = np.eye(4)
+    f[0, 2] = f[1, 3] = dt
+    g = np.array([[dt * dt / 2, 0], [0, dt * dt / 2], [dt, 0], [0, dt]])
+    return f, accel_sigma**2 * g @ g.T
+
+
+@dataclass
+class Tracker:
+    config: TrackerConfig = field(default_factory=TrackerConfig)
+    tracks: list[Track] = field(default_factory=list)
+    next_uid: int = 0
+
+    def _predict(self, track: Track, t: float) -> None:
+        dt = t - track.t
+        if dt <= 0:
+            return  # an observation older than the state: no backward prediction
+        f, q = _transition(dt, self.config.accel_sigma)
+        track.x = f @ track.x
+        track.p = f @ track.p @ f.T + q
+        track.t = t
+
+    def _measure(self, box: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        c = self.config
+        if c.use_velocity and np.isfinite(box[7:9]).all():
+            return box[[0, 1, 7, 8]], np.eye(4), np.diag([c.pos_sigma**2] * 2 + [c.vel_sigma**2] * 2)
+        return box[:2], np.eye(4)[:2], np.diag([c.pos_sigma**2] * 2)
+
+    def _update(self, track: Track, box: np.ndarray, name: str, t: float) -> None:
+        z, h, r = self._measure(box)
+        s = h @ track.p @ h.T + r
+        k = track.p @ h.T @ np.linalg.inv(s)
+        track.x = track.x + k @ (z - h @ track.x)
+        track.p = (np.eye(4) - k @ h) @ track.p
+        track.size = 0.7 * track.size + 0.3 * box[3:6]
+        track.yaw, track.name = float(box[6]), name
+        track.hits += 1
+        track.last_update = t
+
+    def _new(self, box: np.ndarray, name: str, t: float) -> None:
+        c = self.config
+        vel = box[7:9] if c.use_velocity and np.isfinite(box[7:9]).all() else np.zeros(2)
+        vs = c.vel_sigma if c.use_velocity else c.init_vel_sigma
+        p = np.diag([c.pos_sigma**2] * 2 + [vs**2] * 2)
+        self.tracks.append(Track(self.next_uid, np.array([box[0], box[1], *vel], float), p, t,
+                                 box[3:6].astype(float), float(box[6]), name, 1, t))
+        self.next_uid += 1
+
+    def update(self, obs: Observation) -> None:
+        """Predict every track to the observation's time, associate, update, spawn, prune."""
+        t = obs.time
+        for tr in self.tracks:
+            self._predict(tr, t)
+        boxes = np.asarray(obs.boxes, np.float64).reshape(-1, 9)
+        matched_det: set[int] = set()
+        if self.tracks and len(boxes):
+            pos = np.array([tr.predicted(t)[:2] for tr in self.tracks])
+            cost = np.hypot(*(pos[:, None, :] - boxes[None, :, :2]).transpose(2, 0, 1))
+            rows, cols = linear_sum_assignment(np.where(cost <= self.config.gate, cost, 1e6))
+            for r, c in zip(rows, cols, strict=True):
+                if cost[r, c] <= self.config.gate:
+                    self._update(self.tracks[r], boxes[c], obs.names[c], t)
+                    matched_det.add(int(c))
+        for j in range(len(boxes)):
+            if j not in matched_det:
+                self._new(boxes[j], obs.names[j], t)
+        self.tracks = [tr for tr in self.tracks if t - tr.last_update <= self.config.max_age]
+
+    def confirmed(self, t: float) -> list[TrackView]:
+        """Confirmed, live tracks predicted to ``t``."""
+        out = []
+        for tr in self.tracks:
+            if tr.hits < self.config.min_hits or t - tr.last_update > self.config.max_age:
+                continue
+            s = tr.predicted(t)
+            out.append(TrackView(tr.uid, float(s[0]), float(s[1]), float(s[2]), float(s[3]),
+                                 float(tr.size[0]), float(tr.size[1]), tr.yaw, tr.name))
+        return out

@@ -1,0 +1,370 @@
+"""Closed-loop driving: vehicle, tracker, planner, collisions, deadlines, latency, determinism,
+the latency-sensitivity of the hazards, the CLI and the report."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from _shared import one_thread  # noqa: F401 - autouse fixture
+
+from mural.closedloop.cli import add_sim_parser
+from mural.closedloop.collision import overlapping
+from mural.closedloop.loop import DEFAULT_LOOP, DeadlineMap, run_closed_loop
+from mural.closedloop.methods import (
+    MethodError,
+    Oracle,
+    build_method,
+    device_factor_for,
+    parse_oracle,
+)
+from mural.closedloop.motion import Scripted
+from mural.closedloop.planner import plan
+from mural.closedloop.report import summarize, write_report
+from mural.closedloop.route import Route
+from mural.closedloop.scenarios import EGO_Y, Scenario, ScenarioError, build_scenario
+from mural.closedloop.sensing import Sensing
+from mural.closedloop.tracker import Observation, Tracker, TrackerConfig, TrackView
+from mural.closedloop.vehicle import (
+    DEFAULT_PARAMS,
+    VehicleState,
+    centre,
+    from_centre,
+    sensor_pose,
+    step,
+)
+from mural.data.sim.world import CLASS_MEAN_SIZE, Motion, RoadLayout, World, make_target
+
+# ---------------------------------------------------------------- helpers
+
+
+def blocked_lane(obstacle_x: float = 40.0, speed: float = 8.0, time_limit: float = 6.0,
+                 seed: int = 0, appear_gap: float | None = None) -> Scenario:
+    """A straight street with one stopped car in the ego's lane ``obstacle_x`` ahead; with
+    ``appear_gap`` it waits 10 m to the right and jumps into the lane (in 50 ms) when the ego
+    comes within that many metres."""
+    road = RoadLayout(-60.0, 160.0, 6.0, 4.0, 3.5, 1)
+    motion: object = Motion(obstacle_x, EGO_Y, 0.0)
+    scripted = []
+    if appear_gap is not None:
+        motion = Scripted((obstacle_x, EGO_Y - 10.0), 0.0, np.array([0.0, 0.05]),
+                          np.array([[0.0, 0.0], [0.0, 10.0]]), trigger_gap=appear_gap)
+        scripted = [motion]
+    car = make_target(0, "car", CLASS_MEAN_SIZE["car"], motion, "stopped")  # type: ignore[arg-type]
+    return Scenario("blocked", "hazard", seed, World(road, [car]),
+                    Route.straight(0.0, EGO_Y, 0.0, 100.0), from_centre(0.0, EGO_Y, 0.0, speed),
+                    speed, time_limit, (0,), scripted)  # type: ignore[arg-type]
+
+
+def first_time(trace, reason: str) -> float:  # noqa: ANN001
+    return next(e[0] for e, c in zip(trace.ego, trace.commands, strict=True) if c == reason)
+
+
+# ---------------------------------------------------------------- vehicle
+
+
+def test_bicycle_straight_line_and_stop_at_zero() -> None:
+    s = VehicleState(0.0, 0.0, 0.3, 5.0)
+    for _ in range(100):
+        s = step(s, 0.0, 0.0, 0.01)
+    assert math.isclose(s.x, 5.0 * math.cos(0.3), abs_tol=1e-9)
+    assert math.isclose(s.y, 5.0 * math.sin(0.3), abs_tol=1e-9)
+    # braking to a stop covers v^2 / 2a and never reverses
+    s = VehicleState(0.0, 0.0, 0.0, 4.0)
+    for _ in range(300):
+        s = step(s, -2.0, 0.0, 0.01)
+    assert s.v == 0.0 and math.isclose(s.x, 4.0**2 / (2 * 2.0), rel_tol=1e-9)
+
+
+def test_bicycle_constant_steer_drives_a_circle() -> None:
+    delta = 0.2
+    radius = DEFAULT_PARAMS.wheelbase / math.tan(delta)
+    s = VehicleState(0.0, 0.0, 0.0, 6.0)
+    dists = []
+    for _ in range(2000):
+        s = step(s, 0.0, delta, 0.01)
+        dists.append(math.hypot(s.x, s.y - radius))  # the circle's centre is to the left
+    assert np.allclose(dists, radius, atol=1e-9)
+    travelled = 6.0 * 20.0
+    assert math.isclose((s.yaw - travelled / radius + math.pi) % (2 * math.pi) - math.pi, 0.0,
+                        abs_tol=1e-9)
+
+
+def test_sensor_pose_is_at_the_footprint_centre() -> None:
+    s = from_centre(10.0, -2.0, 0.5, 3.0)
+    assert np.allclose(centre(s), (10.0, -2.0))
+    pose = sensor_pose(s)
+    assert np.allclose(pose[:3, 3], (10.0, -2.0, DEFAULT_PARAMS.sensor_height))
+
+
+# ---------------------------------------------------------------- tracker
+
+
+def test_tracker_keeps_one_track_and_predicts() -> None:
+    rng = np.random.default_rng(0)
+    tr = Tracker(TrackerConfig(use_velocity=False))
+    v = np.array([3.0, 1.0])
+    for k in range(25):
+        t = 0.1 * k
+        xy = np.array([5.0, -2.0]) + v * t + rng.normal(0, 0.1, 2)
+        box = np.array([[*xy, 0.0, 4.5, 1.9, 1.7, 0.3, np.nan, np.nan]])
+        tr.update(Observation(box, ["car"], np.ones(1), t))
+    assert len(tr.tracks) == 1
+    (view,) = tr.confirmed(3.0)  # 0.6 s after the last update
+    truth = np.array([5.0, -2.0]) + v * 3.0
+    assert np.hypot(view.x - truth[0], view.y - truth[1]) < 0.4
+    assert np.allclose((view.vx, view.vy), v, atol=0.3)
+
+
+def test_tracker_confirms_after_min_hits_and_drops_stale_tracks() -> None:
+    tr = Tracker(TrackerConfig(min_hits=2, max_age=0.5))
+    box = np.array([[0.0, 0.0, 0.0, 0.7, 0.7, 1.7, 0.0, 0.0, 0.0]])
+    tr.update(Observation(box, ["pedestrian"], np.ones(1), 0.0))
+    assert tr.confirmed(0.0) == []
+    tr.update(Observation(box, ["pedestrian"], np.ones(1), 0.1))
+    assert len(tr.confirmed(0.1)) == 1
+    tr.update(Observation(np.zeros((0, 9)), [], np.zeros(0), 0.7))
+    assert tr.tracks == []
+
+
+# ---------------------------------------------------------------- planner
+
+
+def _car(x: float, y: float, vx: float = 0.0, vy: float = 0.0) -> TrackView:
+    return TrackView(0, x, y, vx, vy, 4.6, 1.9, 0.0, "car")
+
+
+def test_planner_stops_for_the_corridor_not_beside_it() -> None:
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    ego = from_centre(0.0, EGO_Y, 0.0, 8.0)
+    ahead = plan(ego, route, [_car(15.0, EGO_Y)], 8.0)
+    assert ahead.reason == "stop" and ahead.accel < 0
+    beside = plan(ego, route, [_car(15.0, EGO_Y + 3.5)], 8.0)  # the oncoming lane
+    assert beside.reason == "cruise" and beside.accel == 0.0
+    slow = dataclasses.replace(ego, v=4.0)
+    assert plan(slow, route, [_car(25.0, EGO_Y + 3.5)], 8.0).accel > 0
+    # one that will cross into the corridor is a conflict before it gets there
+    crossing = plan(ego, route, [_car(14.0, EGO_Y - 6.0, vy=4.0)], 8.0)
+    assert plan(ego, route, [_car(14.0, EGO_Y - 6.0)], 8.0).reason == "cruise"
+    assert crossing.reason == "stop"
+
+
+def test_planner_brakes_harder_the_closer_the_conflict() -> None:
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    ego = from_centre(0.0, EGO_Y, 0.0, 8.0)
+    near = plan(ego, route, [_car(12.0, EGO_Y)], 8.0)
+    far = plan(ego, route, [_car(16.0, EGO_Y)], 8.0)
+    distant = plan(ego, route, [_car(40.0, EGO_Y)], 8.0)  # comfort braking later is enough
+    assert near.accel < -4.0 < far.accel < 0 and distant.accel == 0.0
+
+
+# ---------------------------------------------------------------- geometry, deadlines
+
+
+def test_overlap_from_true_geometry() -> None:
+    ego = np.array([0.0, 0.0, 4.6, 1.9, 0.0])
+    boxes = np.array([[3.0, 0.0, 2.0, 2.0, 0.0],  # overlaps the front
+                      [0.0, 2.5, 4.6, 1.9, 0.0],  # beside, 0.6 m gap
+                      [3.5, 1.6, 1.0, 1.0, math.pi / 4]])  # corner to corner, just apart
+    assert overlapping(ego, boxes).tolist() == [True, False, False]
+
+
+def test_deadline_mapping() -> None:
+    d = DeadlineMap()
+    assert math.isclose(d.seconds(0.0), 0.250)
+    assert math.isclose(d.seconds(8.0), 0.150)
+    assert math.isclose(d.seconds(13.0), 0.0875)
+    assert math.isclose(d.seconds(100.0), 0.050)  # the floor
+    assert math.isclose(DeadlineMap(200.0, 10.0).seconds(5.0), 0.150)
+    with pytest.raises(ValueError, match="base"):
+        DeadlineMap(-1.0)
+
+
+# ---------------------------------------------------------------- scenarios, sensing
+
+
+def test_scripted_actor_waits_for_its_trigger() -> None:
+    m = Scripted((10.0, -5.0), math.pi / 2, np.array([0.0, 2.0]), np.array([[0, 0], [0, 4.0]]),
+                 trigger_gap=5.0)
+    m.update(1.0, 4.0)
+    assert not m.triggered and m.state_at(1.0).y == -5.0
+    m.update(1.5, 5.0)
+    assert m.t_trigger == 1.5
+    s = m.state_at(2.5)
+    assert math.isclose(s.y, -3.0) and math.isclose(s.vy, 2.0)
+    assert m.state_at(10.0).y == -1.0 and m.state_at(10.0).vy == 0.0
+
+
+def test_scenarios_are_seeded_and_names_checked() -> None:
+    a, b = build_scenario("truck", 3), build_scenario("truck", 3)
+    assert [o.box_at(0.0).tolist() for o in a.world.targets] == \
+        [o.box_at(0.0).tolist() for o in b.world.targets]
+    assert a.hazards and a.kind == "hazard" and build_scenario("dense_urban", 0).kind == "dense"
+    with pytest.raises(ScenarioError, match="dense_urban"):
+        build_scenario("nope", 0)
+
+
+def test_keyframe_merges_sweeps_with_time_lag() -> None:
+    sc = blocked_lane()
+    sensing = Sensing(sc.world, sweeps=3)
+    ego = sc.start
+    for k in range(4):
+        sensing.sweep(0.05 * k, sensor_pose(ego))
+        ego = step(ego, 0.0, 0.0, 0.05)
+    kf = sensing.keyframe()
+    lags = np.unique(kf.cloud.points[:, 4])
+    assert kf.num_sweeps == 3 and np.allclose(lags, [0.0, 0.05, 0.1])
+    # the stopped car is where it is in every sweep once moved into the newest ego frame
+    p = kf.cloud.points
+    car = p[(np.abs(p[:, 1]) < 1.5) & (p[:, 0] > 20) & (p[:, 2] > -1.2)]  # not the ground
+    front = [car[np.isclose(car[:, 4], lag)][:, 0].min() for lag in lags]
+    assert np.ptp(front) < 0.15
+
+
+# ---------------------------------------------------------------- the loop
+
+
+def test_blind_detector_collides_and_oracle_stops() -> None:
+    blind, _ = run_closed_loop(blocked_lane(), Oracle(0.05, min_points=10**9))
+    assert blind.collided and blind.collision_kind == "car" and blind.hazard_collision
+    expected = (40.0 - CLASS_MEAN_SIZE["car"][0] / 2 - DEFAULT_PARAMS.length / 2) / 8.0
+    assert abs(blind.collision_time - expected) < 0.05
+    seen, trace = run_closed_loop(blocked_lane(time_limit=6.0), parse_oracle("oracle:50"))
+    assert not seen.collided and trace.ego[-1][4] == 0.0  # stopped
+    assert seen.frames > 0 and math.isclose(seen.mean_latency_ms, 50.0)
+
+
+def test_result_reaches_the_planner_only_after_its_latency() -> None:
+    def scenario() -> Scenario:
+        return blocked_lane(obstacle_x=30.0, time_limit=3.5, appear_gap=16.0)
+
+    _, fast = run_closed_loop(scenario(), parse_oracle("oracle:50"))
+    _, slow = run_closed_loop(scenario(), parse_oracle("oracle:300"))
+    # the car appears at t = 1.75 s, close enough to need braking at once; two hits confirm a
+    # track: the slow detector's first one arrives 300 ms after its sweep, the second a job later
+    appear = (30.0 - 16.0) / 8.0
+    assert appear < first_time(fast, "stop") <= appear + 0.25
+    assert first_time(slow, "stop") >= appear + 0.6
+    done = [f.t_done - f.t_start for f in slow.frames]
+    assert np.allclose(done, 0.3)
+    assert all(b.t_start >= a.t_done - 1e-9 for a, b in zip(slow.frames[:-1], slow.frames[1:], strict=True))
+
+
+def test_runs_are_deterministic_for_a_seed() -> None:
+    noisy = dataclasses.replace(parse_oracle("oracle:80"), position_sigma=0.3)
+    a, ta = run_closed_loop(blocked_lane(seed=4), noisy)
+    b, tb = run_closed_loop(blocked_lane(seed=4), noisy)
+    da, db = a.to_dict(), b.to_dict()
+    for d in (da, db):
+        d.pop("wall_s"), d.pop("detector_wall_s")
+    assert da == db and ta.ego == tb.ego
+
+
+def test_runtime_method_is_deterministic_in_emulated_mode(tmp_path) -> None:  # noqa: ANN001
+    from test_runtime import build_tiny
+
+    model, latency = build_tiny(tmp_path)
+    # the tiny model's profile charges 2 us per point: 0.1 x that keeps jobs under 100 ms
+    config = dataclasses.replace(DEFAULT_LOOP, deadline=DeadlineMap(60.0, 2.0))
+    out = []
+    for _ in range(2):
+        method = build_method("mural", model, latency, device_factor=0.1, seed=1)
+        m, tr = run_closed_loop(blocked_lane(time_limit=0.6, seed=2), method, config)
+        out.append((m.resolution_share, m.mean_latency_ms, m.detections, [f.latency_ms for f in tr.frames]))
+    assert out[0] == out[1] and out[0][1] > 0
+    assert len(out[0][0]) >= 1
+    # the device factor makes the finest resolution take the target on a given cloud
+    from test_runtime import random_cloud
+
+    from mural.baselines.fixed import fixed_detector
+
+    cloud = random_cloud(5000, 3)
+    factor = device_factor_for(latency, 80.0, model, cloud)
+    det = fixed_detector(model, None, latency, timing="emulated", noise_sigma=0.0,
+                         emulate_device_factor=factor)
+    assert det.detect(cloud, 1.0, now=0.0).latency == pytest.approx(0.080, rel=1e-6)
+    # measured timing: this machine's clock, no latency file needed for a fixed resolution
+    measured = build_method("fixed:0.25", model, None, timing="measured")
+    m, tr = run_closed_loop(blocked_lane(time_limit=1.5), measured, config)
+    assert m.frames >= 1 and all(f.latency_ms > 0 for f in tr.frames)
+    with pytest.raises(MethodError, match="latency file"):
+        build_method("mural", model, None)
+    with pytest.raises(MethodError, match="fixed:SIZE"):
+        build_method("fixed", model, latency)
+    with pytest.raises(MethodError, match="0.777"):
+        build_method("fixed:0.777", model, latency)
+
+
+def test_jaywalker_needs_a_fast_reaction() -> None:
+    fast, _ = run_closed_loop(dataclasses.replace(build_scenario("jaywalker", 0), time_limit=7.5),
+                              parse_oracle("oracle:50"))
+    slow, _ = run_closed_loop(dataclasses.replace(build_scenario("jaywalker", 0), time_limit=7.5),
+                              parse_oracle("oracle:400"))
+    assert not fast.collided and fast.hazard_triggered
+    assert slow.collided and slow.collision_kind == "pedestrian" and slow.hazard_collision
+
+
+# ---------------------------------------------------------------- CLI and report
+
+
+def test_cli_parser_and_help(capsys: pytest.CaptureFixture[str]) -> None:
+    p = argparse.ArgumentParser(prog="mural")
+    add_sim_parser(p.add_subparsers(dest="command"))
+    args = p.parse_args(["sim", "--scenario", "hazards", "--method", "mural,fixed:0.25",
+                         "--out", "x"])
+    assert args.scenario == ["truck", "merge", "jaywalker"]
+    assert args.method == ["mural", "fixed:0.25"] and args.runs == 10
+    with pytest.raises(SystemExit) as exc:
+        p.parse_args(["sim", "--help"])
+    assert exc.value.code == 0
+    assert "250 - 12.5 v" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        p.parse_args(["sim", "--scenario", "moon", "--out", "x"])
+
+
+def test_cli_runs_oracle_and_resumes(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001
+    from mural.closedloop import scenarios
+
+    scenarios.SCENARIOS["blocked"] = lambda seed: blocked_lane(time_limit=2.0, seed=seed)
+    try:
+        p = argparse.ArgumentParser(prog="mural")
+        add_sim_parser(p.add_subparsers(dest="command"))
+        argv = ["sim", "--scenario", "blocked", "--method", "oracle", "--runs", "1",
+                "--out", str(tmp_path), "--no-progress"]
+        args = p.parse_args(argv)
+        args.func(args)
+        run = next((tmp_path / "runs").glob("*.json"))
+        stamp = run.stat().st_mtime_ns
+        args.func(p.parse_args(argv))  # finished runs are read back, not run again
+        assert run.stat().st_mtime_ns == stamp
+    finally:
+        del scenarios.SCENARIOS["blocked"]
+    assert "| oracle |" in capsys.readouterr().out
+    assert (tmp_path / "closed_loop_strip.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def _record(scenario: Scenario, method, snapshot_every: int = 0) -> dict:  # noqa: ANN001
+    cfg = dataclasses.replace(DEFAULT_LOOP, snapshot_every=snapshot_every)
+    m, tr = run_closed_loop(scenario, method, cfg)
+    return {"metrics": m.to_dict(), "trace": tr.to_dict()}
+
+
+def test_report_writes_tables_json_and_strip(tmp_path) -> None:  # noqa: ANN001
+    fast = _record(blocked_lane(time_limit=4.0), parse_oracle("oracle:50"), snapshot_every=3)
+    blind = _record(blocked_lane(time_limit=6.0), Oracle(0.05, min_points=10**9, name="blind"))
+    dense = _record(dataclasses.replace(blocked_lane(obstacle_x=300.0, time_limit=3.0),
+                                        kind="dense"), parse_oracle("oracle:50"))
+    paths = write_report([fast, blind, dense], tmp_path, strip=fast)
+    summary = json.loads(paths["json"].read_text())
+    rows = summary["methods"]
+    assert rows["blind"]["hazard"]["collisions"] == 1 and rows["oracle:50"]["hazard"]["collisions"] == 0
+    assert rows["oracle:50"]["hazard"]["stalls"] == 1  # it stopped for the car, time ran out
+    assert rows["oracle:50"]["dense"]["median_time_s"] == pytest.approx(3.0)  # a stall counts at its limit
+    md = paths["markdown"].read_text()
+    assert "| blind |" in md and "1/1" in md and "Median time" in md
+    assert paths["strip"].read_bytes()[:4] == b"\x89PNG"
+    assert summarize([fast])["methods"]["oracle:50"]["mean_latency_ms"] == pytest.approx(50.0)
