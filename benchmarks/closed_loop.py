@@ -24,18 +24,14 @@ time is in each run's JSON (``metrics.wall_s``, ``metrics.detector_wall_s``).
 
 from __future__ import annotations
 
-import os
+import argparse
+import time
+from pathlib import Path
+from typing import Any
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+import numpy as np
 
-import argparse  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-from typing import Any  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from mural.atomic import atomic_write  # noqa: E402
+from mural.atomic import atomic_write
 from mural.closedloop.report import method_order, write_report  # noqa: E402
 from mural.closedloop.runner import load_sim_setup, run_many  # noqa: E402
 from mural.closedloop.scenarios import SCENARIOS  # noqa: E402

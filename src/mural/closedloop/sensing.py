@@ -5,7 +5,7 @@ world's meshes at time ``t`` from the ego's pose. Static objects sit in one mesh
 once per run; objects that move (including scripted actors) are rebuilt every sweep, with
 their few-box mesh beyond ``lod_distance``, as :meth:`World.cast_scene` does. The last
 ``sweeps`` sweeps are merged into the newest sweep's ego frame with ``time_lag = t_key -
-t_sweep`` by the simulator's own keyframe code (``scene._merge``), since the models were
+t_sweep`` by the simulator's own keyframe code (``scene.merge_sweeps``), since the models were
 trained on 10-sweep keyframes built that way.
 """
 
@@ -20,7 +20,7 @@ import numpy as np
 from mural.data.records import Sweep
 from mural.data.sim.lidar import CastScene, Lidar, MeshLayer, Scan
 from mural.data.sim.recipe import SensorConfig
-from mural.data.sim.scene import _merge, _world_to_ego
+from mural.data.sim.scene import boxes_world_to_ego, merge_sweeps
 from mural.data.sim.world import SceneObject, World, mesh_layer
 from mural.types import PointCloud
 
@@ -89,7 +89,7 @@ class Keyframe:
     @cached_property
     def cloud(self) -> PointCloud:
         """Merged on first use (an oracle never needs it: merging costs more than a sweep)."""
-        merged = _merge(self.sweeps, self.pose, self.time)
+        merged = merge_sweeps(self.sweeps, self.pose, self.time)
         return PointCloud(np.ascontiguousarray(merged))
 
 
@@ -141,7 +141,7 @@ def boxes_world(world: World, t: float, index: np.ndarray) -> np.ndarray:
 
 def boxes_to_ego(boxes: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """World boxes (M, 9) into the ego frame of ``pose`` (velocities rotated too)."""
-    return _world_to_ego(np.asarray(boxes, np.float64).reshape(-1, 9), pose)
+    return boxes_world_to_ego(np.asarray(boxes, np.float64).reshape(-1, 9), pose)
 
 
 def boxes_to_world(boxes: np.ndarray, pose: np.ndarray) -> np.ndarray:

@@ -437,7 +437,7 @@ def generate_world(recipe: Recipe, seed: int, duration: float) -> tuple[World, E
 # ---------------------------------------------------------------- keyframes
 
 
-def _merge(sweeps: list[Sweep], key_pose: np.ndarray, key_time: float) -> np.ndarray:
+def merge_sweeps(sweeps: list[Sweep], key_pose: np.ndarray, key_time: float) -> np.ndarray:
     """Sweeps moved into the keyframe's ego frame: x, y, z, intensity, time_lag."""
     inv = invert_pose(key_pose)
     out = np.empty((sum(len(sw.points) for sw in sweeps), 5), dtype=np.float32)
@@ -455,7 +455,8 @@ def _merge(sweeps: list[Sweep], key_pose: np.ndarray, key_time: float) -> np.nda
     return out
 
 
-def _world_to_ego(world: np.ndarray, pose: np.ndarray) -> np.ndarray:
+def boxes_world_to_ego(world: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(N, 9) world boxes in the ego frame of ``pose``: centres, yaw and velocity rotated."""
     inv = invert_pose(pose)
     out = world.copy()
     out[:, :3] = transform_points(inv, world[:, :3])
@@ -465,7 +466,7 @@ def _world_to_ego(world: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 
 def _boxes_in_ego(objs: list[SceneObject], t: float, pose: np.ndarray) -> np.ndarray:
-    return _world_to_ego(np.array([o.box_at(t) for o in objs]).reshape(-1, 9), pose)
+    return boxes_world_to_ego(np.array([o.box_at(t) for o in objs]).reshape(-1, 9), pose)
 
 
 def _visibility(lidar: Lidar, scan: Scan, boxes: np.ndarray, index: np.ndarray) -> np.ndarray:
@@ -524,14 +525,14 @@ def make_keyframe(world: World, lidar: Lidar, history: list[Sweep], scan: Scan, 
     """Merge ``history`` (oldest first, the keyframe's own sweep last) and annotate."""
     key = history[-1]
     t, pose = key.timestamp, key.ego_pose
-    merged = _merge(history, pose, t)
+    merged = merge_sweeps(history, pose, t)
     targets = [(i, o) for i, o in enumerate(world.objects) if o.is_target]
     world_boxes = np.array([o.box_at(t) for _, o in targets]).reshape(-1, 9)
     gap = world_boxes[:, :2] - pose[:2, 3]
     near = np.nonzero(np.hypot(gap[:, 0], gap[:, 1]) <= lidar.sensor.max_range)[0]
     objs = [targets[k][1] for k in near]
     # Counted against the boxes as stored (float32), so a recount of the Frame agrees exactly.
-    boxes = _world_to_ego(world_boxes[near], pose).astype(np.float32)
+    boxes = boxes_world_to_ego(world_boxes[near], pose).astype(np.float32)
     return Frame(
         token=f"{scene}_{index:04d}",
         scene=scene,
