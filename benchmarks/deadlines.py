@@ -107,8 +107,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="folder for per-method results, latency files, figures and tables")
     p.add_argument("--methods", nargs="+", default=list(METHODS),
                    help=f"besides the fixed models (default: {' '.join(METHODS)})")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (default: torch's own; on a machine shared with another "
+                   "job, 1, or the job and the benchmark slow each other down many times over)")
     args = p.parse_args(argv)
-    torch.set_num_threads(2)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     fixed = args.fixed if args.fixed is not None else [
         c for s in ("0.250", "0.320", "0.500")
         if (c := REPO / "runs" / f"pp_{s}" / "model.safetensors").exists()
