@@ -226,6 +226,22 @@ def deadlines_section(d: dict) -> list[str]:
             "`selection_rates.png`; tables `ablation.md`, `miss_rates.md` beside them.", ""]
 
 
+def closed_loop_section(d: dict) -> list[str]:
+    # The tables are rendered by the benchmark itself (mural.closedloop.report) from the same
+    # records as closed_loop.json; repeated here so RESULTS.md is the one page to read.
+    tables = (RESULTS / "closed_loop.md").read_text().strip().splitlines()
+    body = [line for line in tables if not line.startswith("# ")]
+    body = [("###" + line[2:]) if line.startswith("## ") else line for line in body]
+    return ["## Closed-loop driving (`benchmarks/closed_loop.py`)", "",
+            f"_Measured {d['created']}; {d['seeds']} seed(s) per scenario, methods "
+            f"{', '.join(d['methods_run'])}; emulated detection latency._", "",
+            "`fixed:SIZE` is the shipped MURAL model held at one trained pillar size (not a "
+            "separately trained model). Simulated worlds, detectors trained on simulated data; "
+            "a real vehicle or AWSIM/Autoware as in the paper would need those.", "", *body, "",
+            "Picture strip of one run: `benchmarks/results/closed_loop_strip.png`; latency per "
+            "method: `closed_loop_latency.png`.", ""]
+
+
 SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("baselines", "benchmarks/baselines.py", baselines_section),
     ("sim_speed", "benchmarks/sim_speed.py", sim_section),
@@ -235,6 +251,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("multires", "benchmarks/multires.py", multires_section),
     ("latency", "benchmarks/latency.py", latency_section),
     ("deadlines_pp", "benchmarks/deadlines.py", deadlines_section),
+    ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
 ]
 
 
