@@ -12,7 +12,7 @@ Writes ``benchmarks/results/multires.json`` and ``benchmarks/results/bn_paramete
 - parameter memory of MURAL against N separate models, from the real state dicts;
 - the BN-parameter figure (channel means per layer against grid area).
 
-    python benchmarks/multires.py [--grids 240,224,96]
+    python benchmarks/multires.py [--grids 224,160,104]
 """
 
 from __future__ import annotations
