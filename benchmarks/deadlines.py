@@ -3,9 +3,11 @@ paper's ablation (SS, DS, DS-APS, DS-APS-DCO, DS-APS-DCO-FRC), on a simulated va
 
 Every model is calibrated first on train-recipe frames (never the val drive), on this
 machine, cached beside the results (``--out``/latency/); then each method runs the open-loop
-protocol of :mod:`mural.eval.deadline` at every deadline, in measured timing. Each method's
-result is written as soon as it finishes (``--out``/methods/NAME.json) and skipped on a rerun,
-so a stop loses at most one method. Writes ``OUT.json`` (default
+protocol of :mod:`mural.eval.deadline` at every deadline, in measured timing. The
+methods run interleaved frame by frame, so that in measured timing they all see the same
+machine load (run one after another, minutes apart, they would not); each deadline's points
+are written as soon as it finishes (``--out``/points/) and skipped on a rerun, so a stop
+loses at most one deadline. Writes ``OUT.json`` (default
 ``benchmarks/results/deadlines_pp.json``) and the figures and tables of
 :func:`mural.eval.plots.write_outputs` in ``OUT/``.
 
@@ -42,11 +44,12 @@ from mural.eval.deadline import (
     DEFAULT_PERIOD,
     build_methods,
     check_deadlines,
+    empty_result,
     machine_info,
     model_max_dist,
     parse_deadlines_ms,
     reference_map,
-    run_deadline_benchmark,
+    run_deadline_benchmarks,
 )
 from mural.eval.plots import write_outputs
 from mural.models.checkpoint import build_from_checkpoint, sha256_file
@@ -68,6 +71,32 @@ def _latency(model: nn.Module, checkpoint: Path, frames: list[Frame], samples: i
     # keyed by the weights' hash: a retrained model is recalibrated, not mixed up
     path = folder / f"{sha256_file(checkpoint.with_suffix('.safetensors'))[:12]}.json"
     return calibrate(model, None, frames, samples, path, resume=True, plots=False)
+
+
+def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: float,
+          max_dist: float, folder: Path) -> list[dict]:
+    """Every method at every deadline, interleaved frame by frame so that all of them see the
+    same machine load; each deadline's points are saved as it finishes and skipped on a
+    rerun (with the same methods)."""
+    names = [m.name for m in methods]
+    path = {d: folder / f"{1e3 * d:.0f}ms.json" for d in deadlines}
+
+    def save(d: float, points: list) -> None:
+        atomic_write_json(path[d], {"methods": names, "points": [p.to_dict() for p in points]})
+        print(f"{1e3 * d:.0f} ms done", flush=True)
+
+    def saved(d: float) -> bool:
+        return path[d].exists() and json.loads(path[d].read_text())["methods"] == names
+
+    todo = [d for d in deadlines if not saved(d)]
+    if todo:
+        run_deadline_benchmarks(methods, frames, todo, period, max_dist=max_dist, on_deadline=save)
+    out = []
+    for i, m in enumerate(methods):
+        head = empty_result(m, period).to_dict()
+        head["points"] = [json.loads(path[d].read_text())["points"][i] for d in deadlines]
+        out.append(head)
+    return out
 
 
 def auto_deadlines_ms(model: nn.Module, frames: list[Frame], count: int = 5) -> list[float]:
@@ -133,15 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     print("deadlines (ms):", [round(1e3 * d) for d in ds], f"period {1e3 * period:.0f} ms")
     names = list(args.methods) + (["fixed"] if fixed_models else [])
     methods = build_methods(model, latency, names, "measured", fixed_models=fixed_models)
-    done = []
-    for method in methods:
-        path = args.out / "methods" / f"{method.name}.json"
-        if not path.exists():
-            t0 = time.perf_counter()
-            run = run_deadline_benchmark(method, val, ds, period, max_dist=model_max_dist(model))
-            atomic_write_json(path, run.to_dict() | {"wall_s": time.perf_counter() - t0})
-            print(f"{method.name}: {time.perf_counter() - t0:.0f} s", flush=True)
-        done.append(json.loads(path.read_text()))
+    done = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points")
     finest = fixed_models[0][1] if fixed_models else model
     results = {
         "benchmark": "deadlines", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -14,9 +14,11 @@ from mural.anytime.runtime import AnytimeDetector, Result, RuntimeOptions
 from mural.eval.deadline import (
     BenchSetup,
     bench_results,
+    build_methods,
     check_deadlines,
     parse_deadlines_ms,
     run_deadline_benchmark,
+    run_deadline_benchmarks,
     run_protocol,
 )
 from mural.eval.plots import ablation_table, miss_rate_table, write_outputs
@@ -143,6 +145,29 @@ def test_benchmark_metrics_and_outputs(tiny: tuple[Detector, LatencyModel],
         assert p.exists() and p.stat().st_size > 0
     assert paths[0].read_bytes()[:4] == b"\x89PNG"
     assert "| SS |" in ablation_table(results) and "| valo |" in miss_rate_table(results)
+
+
+def test_interleaved_methods_get_what_each_would_alone(tiny: tuple[Detector, LatencyModel]) -> None:
+    """Interleaving frame by frame (one load for all, in measured timing) changes nothing
+    else: in emulated timing each method's points equal its run on its own, though all of
+    them share one model whose resolution they switch."""
+    model, lat = tiny
+    frames = make_frames()
+    deadlines = [max(e.e2e_p99 for e in lat.entries) * f for f in (0.4, 2.0)]
+    period = max(0.25, deadlines[1])
+
+    def methods() -> list:
+        return build_methods(model, lat, ["mural", "fixed", "valo"], "emulated", seed=3)
+
+    together = run_deadline_benchmarks(methods(), frames, deadlines, period, seed=3,
+                                       max_dist=16.0)
+    alone = [run_deadline_benchmark(m, frames, deadlines, period, seed=3, max_dist=16.0)
+             for m in methods()]
+    assert len(together) == 5  # mural, three fixed, valo
+    for a, b in zip(together, alone, strict=True):
+        assert a.to_dict() == b.to_dict()
+    # the tight deadline makes MURAL choose differently from the loose one (not a no-op test)
+    assert together[0].points[0].selection != together[0].points[1].selection
 
 
 def test_trace_has_one_line_per_frame(tiny: tuple[Detector, LatencyModel],

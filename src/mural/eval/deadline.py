@@ -132,6 +132,41 @@ class ProtocolRun:
     used: list[str]  # "own" or "standin"
 
 
+class _Protocol:
+    """One method's pass over the frames under one deadline, a frame at a time."""
+
+    def __init__(self, method: Method, deadline: float, seed: int,
+                 trace: TraceWriter | None) -> None:  # fmt: skip
+        method.reset(seed=seed)
+        self.method, self.deadline, self.trace = method, deadline, trace
+        self.names = _class_names(method)
+        self.run = ProtocolRun([], [], [])
+        self.buffer: Detections | None = None
+        self.scene: str | None = None
+
+    def step(self, frame: Frame) -> None:
+        method = self.method
+        if frame.scene != self.scene:
+            method.reset()
+            self.buffer, self.scene = None, frame.scene
+        result = method.detect(frame.cloud, self.deadline, now=frame.timestamp,
+                               ego_pose=frame.ego_pose)
+        if result.deadline_met:
+            out, used = result.detections, "own"
+            self.buffer = out
+        elif method.forecasting and result.standin is not None:
+            out, used = result.standin, "standin"
+        else:
+            out = self.buffer if self.buffer is not None else Detections.empty(self.names)
+            used = "standin"
+        self.run.results.append(result)
+        self.run.outputs.append(out)
+        self.run.used.append(used)
+        if self.trace is not None:
+            self.trace.write(trace_record(frame.token, frame.scene, frame.timestamp, method.name,
+                                          result, used, len(out)))
+
+
 def run_protocol(
     method: Method,
     frames: Sequence[Frame],
@@ -141,45 +176,29 @@ def run_protocol(
     trace: TraceWriter | None = None,
 ) -> ProtocolRun:
     """The frames under one deadline, late results replaced; see the module doc."""
-    method.reset(seed=seed)
-    names = _class_names(method)
-    run = ProtocolRun([], [], [])
-    buffer: Detections | None = None
-    scene: str | None = None
-    for frame in frames:
-        if frame.scene != scene:
-            method.reset()
-            buffer, scene = None, frame.scene
-        result = method.detect(frame.cloud, deadline, now=frame.timestamp,
-                               ego_pose=frame.ego_pose)
-        if result.deadline_met:
-            out, used = result.detections, "own"
-            buffer = out
-        elif method.forecasting and result.standin is not None:
-            out, used = result.standin, "standin"
-        else:
-            out = buffer if buffer is not None else Detections.empty(names)
-            used = "standin"
-        run.results.append(result)
-        run.outputs.append(out)
-        run.used.append(used)
-        if trace is not None:
-            trace.write(trace_record(frame.token, frame.scene, frame.timestamp, method.name,
-                                     result, used, len(out)))
-    return run
+    return run_protocols([method], frames, deadline, seed=seed, trace=trace)[0]
 
 
-def run_one_deadline(
-    method: Method,
+def run_protocols(
+    methods: Sequence[Method],
     frames: Sequence[Frame],
     deadline: float,
     *,
     seed: int = 0,
-    max_dist: float | None = None,
     trace: TraceWriter | None = None,
-) -> DeadlinePoint:
-    """Metrics of :func:`run_protocol` at one deadline."""
-    run = run_protocol(method, frames, deadline, seed=seed, trace=trace)
+) -> list[ProtocolRun]:
+    """Several methods interleaved frame by frame (the order rotating from frame to frame),
+    so that in measured timing they all see the same machine load; each keeps its own state,
+    so the result per method is what :func:`run_protocol` alone would give it."""
+    runs = [_Protocol(m, deadline, seed, trace) for m in methods]
+    for i, frame in enumerate(frames):
+        for k in range(len(runs)):
+            runs[(i + k) % len(runs)].step(frame)
+    return [r.run for r in runs]
+
+
+def _point(method: Method, frames: Sequence[Frame], deadline: float, run: ProtocolRun,
+           max_dist: float | None) -> DeadlinePoint:  # fmt: skip
     names = _class_names(method)
     metrics = evaluate(list(frames), run.outputs, class_names=names, max_dist=max_dist)
     n = len(frames)
@@ -200,6 +219,29 @@ def run_one_deadline(
     )
 
 
+def run_one_deadline(
+    method: Method,
+    frames: Sequence[Frame],
+    deadline: float,
+    *,
+    seed: int = 0,
+    max_dist: float | None = None,
+    trace: TraceWriter | None = None,
+) -> DeadlinePoint:
+    """Metrics of :func:`run_protocol` at one deadline."""
+    run = run_protocol(method, frames, deadline, seed=seed, trace=trace)
+    return _point(method, frames, deadline, run, max_dist)
+
+
+def empty_result(method: Method, period: float) -> DeadlineResult:
+    """A result for ``method`` with no points yet: its name, timing and options."""
+    opts = getattr(method, "options", None)
+    inner = getattr(method, "inner", None)
+    timing = (opts or getattr(inner, "options", RuntimeOptions())).timing
+    return DeadlineResult(method.name, timing, period,
+                          options=opts.to_dict() if isinstance(opts, RuntimeOptions) else {})
+
+
 def run_deadline_benchmark(
     method: Method,
     frames: Sequence[Frame],
@@ -212,18 +254,35 @@ def run_deadline_benchmark(
 ) -> DeadlineResult:
     """``method`` (its timing, measured or emulated, and latency model are set where it is
     built) on ``frames`` under each deadline (seconds)."""
+    return run_deadline_benchmarks([method], frames, deadlines, period, seed=seed,
+                                   max_dist=max_dist, trace=trace)[0]
+
+
+def run_deadline_benchmarks(
+    methods: Sequence[Method],
+    frames: Sequence[Frame],
+    deadlines: Sequence[float],
+    period: float = DEFAULT_PERIOD,
+    *,
+    seed: int = 0,
+    max_dist: float | None = None,
+    trace: TraceWriter | None = None,
+    on_deadline: Callable[[float, list[DeadlinePoint]], None] | None = None,
+) -> list[DeadlineResult]:
+    """Every method under each deadline, interleaved frame by frame (:func:`run_protocols`);
+    ``on_deadline(deadline, points)`` is called as each deadline finishes (to checkpoint)."""
     if not frames:
         raise ValueError("run_deadline_benchmark: no frames")
     ds = check_deadlines(deadlines, period)
-    opts = getattr(method, "options", None)
-    inner = getattr(method, "inner", None)
-    timing = (opts or getattr(inner, "options", RuntimeOptions())).timing
-    result = DeadlineResult(method.name, timing, period,
-                            options=opts.to_dict() if isinstance(opts, RuntimeOptions) else {})
+    results = [empty_result(m, period) for m in methods]
     for d in ds:
-        result.points.append(run_one_deadline(method, frames, d, seed=seed, max_dist=max_dist,
-                                              trace=trace))
-    return result
+        runs = run_protocols(methods, frames, d, seed=seed, trace=trace)
+        points = [_point(m, frames, d, r, max_dist) for m, r in zip(methods, runs, strict=True)]
+        for res, point in zip(results, points, strict=True):
+            res.points.append(point)
+        if on_deadline is not None:
+            on_deadline(d, points)
+    return results
 
 
 # --------------------------------------------------------------------------- the CLI's calls
@@ -347,8 +406,8 @@ def bench_results(
     ds = check_deadlines(deadlines, period)
     objs = build_methods(setup.model, setup.latency, methods, timing, options, fixed_models,
                          emulate_device_factor, seed)
-    runs = [run_deadline_benchmark(m, setup.frames, ds, period, seed=seed,
-                                   max_dist=setup.max_dist) for m in objs]
+    runs = run_deadline_benchmarks(objs, setup.frames, ds, period, seed=seed,
+                                   max_dist=setup.max_dist)
     return {
         "benchmark": "deadlines",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
