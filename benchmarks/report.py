@@ -14,6 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from mural.atomic import atomic_write_text
+from mural.eval.plots import ablation_table
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -222,6 +223,8 @@ def deadlines_section(d: dict) -> list[str]:
         for p in mural["points"]:
             sel = ", ".join(f"{k} m {100 * v:.0f}%" for k, v in sorted(p["selection"].items()))
             lines.append(f"- {1e3 * p['deadline_s']:.0f} ms: {sel}")
+    lines += ["", "Ablation (paper: SS, DS, DS-APS, DS-APS-DCO, DS-APS-DCO-FRC):", "",
+              ablation_table(d).strip()]
     return [*lines, "", "Figures: `benchmarks/results/deadlines_pp/accuracy_vs_deadline.png`, "
             "`selection_rates.png`; tables `ablation.md`, `miss_rates.md` beside them.", ""]
 

@@ -186,3 +186,17 @@ def test_trace_has_one_line_per_frame(tiny: tuple[Detector, LatencyModel],
         assert ln["deadline_ms"] == pytest.approx(100.0)
         assert set(ln["measured"]) == {"pfe_ms", "sparse_ms", "dense_ms", "post_ms", "total_ms"}
     assert sum(not ln["met"] for ln in lines) == out.points[0].num_missed
+
+
+def test_ablation_table_finds_the_full_runtime_by_its_options() -> None:
+    from mural.anytime.runtime import ABLATION
+
+    point = {"deadline_s": 0.1, "mean_ap": 0.2}
+    results = {"deadlines_ms": [100.0], "reference": {"mean_ap": 0.4}, "methods": [
+        {"method": "mural", "options": ABLATION["DS-APS-DCO-FRC"].to_dict(), "points": [point]},
+        {"method": "fixed-0.250", "options": {**ABLATION["SS"].to_dict(), "scheduler": "dynamic"},
+         "points": [point]},
+    ]}
+    table = ablation_table(results)
+    assert "| DS-APS-DCO-FRC | 50.0 |" in table
+    assert "| SS |" not in table  # a fixed model is not the static-scheduler variant

@@ -109,10 +109,28 @@ def pick_three(deadlines_ms: Sequence[float]) -> list[float]:
     return [ds[0], ds[len(ds) // 2], ds[-1]]
 
 
+_ABLATED = ("scheduler", "use_synthesized", "dense_opt", "forecasting", "predictor")
+
+
+def _variant_run(results: dict[str, Any], variant: str) -> dict[str, Any] | None:
+    """The method run under ``variant``'s name, else one whose options are the variant's
+    (the full runtime, run as "mural", is the last row)."""
+    want = ABLATION[variant].to_dict()
+    for m in results["methods"]:
+        if m["method"] == variant:
+            return m
+    for m in results["methods"]:
+        opts = m.get("options") or {}
+        if opts and all(opts.get(k) == want[k] for k in _ABLATED):
+            return m
+    return None
+
+
 def ablation_table(results: dict[str, Any], deadlines_ms: Sequence[float] | None = None) -> str:
     """Markdown: normalised mAP (%) of the ablation variants at three deadlines."""
-    runs = {m["method"]: m for m in results["methods"]}
-    variants = [v for v in ABLATION if v in runs]
+    runs = {v: _variant_run(results, v) for v in ABLATION}
+    runs = {v: r for v, r in runs.items() if r is not None}
+    variants = list(runs)
     if not variants:
         return "No ablation variants (SS, DS, DS-APS, DS-APS-DCO, DS-APS-DCO-FRC) were run.\n"
     chosen = list(deadlines_ms) if deadlines_ms else pick_three(results["deadlines_ms"])
