@@ -169,34 +169,38 @@ def sweep(model: Any, latency: Any, frames: Sequence[Frame], deadlines: Sequence
           trace_deadline: float, trace_path: Path, seed: int,
           progress: bool) -> dict[str, Any]:  # fmt: skip
     """Every method at every deadline (measured timing), as ``bench_results`` reports it,
-    with a progress bar and a trace of MURAL at ``trace_deadline``."""
+    the methods interleaved frame by frame so they share the machine's load, with a
+    progress bar and a trace of MURAL at ``trace_deadline``."""
     from tqdm import tqdm
 
     from mural.eval.deadline import (
-        DeadlineResult,
         build_methods,
         check_deadlines,
+        empty_result,
         machine_info,
         model_max_dist,
+        point_of,
         reference_map,
-        run_one_deadline,
+        run_protocols,
     )
-    from mural.eval.trace import TraceWriter
+    from mural.eval.trace import TraceWriter, trace_record
 
     ds = check_deadlines(deadlines, PERIOD)
     max_dist = model_max_dist(model)
     methods = build_methods(model, latency, METHODS, "measured", seed=seed)
-    runs = []
-    with tqdm(total=len(methods) * len(ds), desc="deadline sweep", unit="run",
+    runs = [empty_result(m, PERIOD) for m in methods]
+    with tqdm(total=len(ds), desc="deadline sweep", unit="deadline",
               disable=not progress) as bar, TraceWriter(trace_path) as trace:  # fmt: skip
-        for m in methods:
-            result = DeadlineResult(m.name, "measured", PERIOD, options=_options_of(m))
-            for d in ds:
-                traced = trace if m.name == "mural" and math.isclose(d, trace_deadline) else None
-                result.points.append(run_one_deadline(m, frames, d, seed=seed, max_dist=max_dist,
-                                                      trace=traced))
-                bar.update(1)
-            runs.append(result)
+        for d in ds:
+            protocols = run_protocols(methods, frames, d, seed=seed)
+            for m, run, result in zip(methods, protocols, runs, strict=True):
+                result.points.append(point_of(m, frames, d, run, max_dist))
+                if m.name == "mural" and math.isclose(d, trace_deadline):
+                    for f, r, used, out in zip(frames, run.results, run.used, run.outputs,
+                                               strict=True):
+                        trace.write(trace_record(f.token, f.scene, f.timestamp, m.name, r,
+                                                 used, len(out)))
+            bar.update(1)
     return {
         "benchmark": "deadlines",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -209,13 +213,6 @@ def sweep(model: Any, latency: Any, frames: Sequence[Frame], deadlines: Sequence
         "reference": reference_map(model, frames, max_dist),
         "methods": [r.to_dict() for r in runs],
     }
-
-
-def _options_of(method: Any) -> dict[str, Any]:
-    from mural.anytime.runtime import RuntimeOptions
-
-    opts = getattr(method, "options", None)
-    return opts.to_dict() if isinstance(opts, RuntimeOptions) else {}
 
 
 def format_table(results: dict[str, Any]) -> str:

@@ -197,8 +197,9 @@ def run_protocols(
     return [r.run for r in runs]
 
 
-def _point(method: Method, frames: Sequence[Frame], deadline: float, run: ProtocolRun,
-           max_dist: float | None) -> DeadlinePoint:  # fmt: skip
+def point_of(method: Method, frames: Sequence[Frame], deadline: float, run: ProtocolRun,
+             max_dist: float | None) -> DeadlinePoint:  # fmt: skip
+    """The metrics of one method's :class:`ProtocolRun` at one deadline."""
     names = _class_names(method)
     metrics = evaluate(list(frames), run.outputs, class_names=names, max_dist=max_dist)
     n = len(frames)
@@ -217,20 +218,6 @@ def _point(method: Method, frames: Sequence[Frame], deadline: float, run: Protoc
         p99_latency_s=float(np.percentile(lat, 99)) if len(lat) else math.nan,
         mean_forecasts=forecasts / n,
     )
-
-
-def run_one_deadline(
-    method: Method,
-    frames: Sequence[Frame],
-    deadline: float,
-    *,
-    seed: int = 0,
-    max_dist: float | None = None,
-    trace: TraceWriter | None = None,
-) -> DeadlinePoint:
-    """Metrics of :func:`run_protocol` at one deadline."""
-    run = run_protocol(method, frames, deadline, seed=seed, trace=trace)
-    return _point(method, frames, deadline, run, max_dist)
 
 
 def empty_result(method: Method, period: float) -> DeadlineResult:
@@ -277,7 +264,7 @@ def run_deadline_benchmarks(
     results = [empty_result(m, period) for m in methods]
     for d in ds:
         runs = run_protocols(methods, frames, d, seed=seed, trace=trace)
-        points = [_point(m, frames, d, r, max_dist) for m, r in zip(methods, runs, strict=True)]
+        points = [point_of(m, frames, d, r, max_dist) for m, r in zip(methods, runs, strict=True)]
         for res, point in zip(results, points, strict=True):
             res.points.append(point)
         if on_deadline is not None:
