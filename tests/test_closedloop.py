@@ -265,7 +265,7 @@ def test_runs_are_deterministic_for_a_seed() -> None:
 
 
 def test_runtime_method_is_deterministic_in_emulated_mode(tmp_path) -> None:  # noqa: ANN001
-    from test_runtime import build_tiny
+    from _tiny_runtime import build_tiny
 
     model, latency = build_tiny(tmp_path)
     # the tiny model's profile charges 2 us per point: 0.1 x that keeps jobs under 100 ms
@@ -278,7 +278,7 @@ def test_runtime_method_is_deterministic_in_emulated_mode(tmp_path) -> None:  # 
     assert out[0] == out[1] and out[0][1] > 0
     assert len(out[0][0]) >= 1
     # the device factor makes the finest resolution take the target on a given cloud
-    from test_runtime import random_cloud
+    from _tiny_runtime import random_cloud
 
     from mural.baselines.fixed import fixed_detector
 

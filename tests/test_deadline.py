@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_runtime import build_tiny
+from _tiny_runtime import build_tiny
 
 from mural.anytime.latency import LatencyModel
 from mural.anytime.runtime import AnytimeDetector, Result, RuntimeOptions

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_runtime import RANGE, build_tiny, random_cloud
+from _tiny_runtime import RANGE, build_tiny, random_cloud
 
 from mural.anytime.latency import LatencyModel
 from mural.baselines.valo import DEFAULT_TILES, Valo, tile_index, tile_prefixes
