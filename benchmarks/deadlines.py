@@ -28,7 +28,6 @@ import argparse
 import json
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -45,10 +44,10 @@ from mural.eval.deadline import (
     build_methods,
     check_deadlines,
     empty_result,
-    machine_info,
     model_max_dist,
     parse_deadlines_ms,
     reference_map,
+    results_document,
     run_deadline_benchmarks,
 )
 from mural.eval.plots import write_outputs
@@ -164,15 +163,11 @@ def main(argv: list[str] | None = None) -> int:
     methods = build_methods(model, latency, names, "measured", fixed_models=fixed_models)
     done = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points")
     finest = fixed_models[0][1] if fixed_models else model
-    results = {
-        "benchmark": "deadlines", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "machine": machine_info(), "timing": "measured", "period_s": period,
-        "emulate_device_factor": 1.0, "deadlines_ms": [1e3 * d for d in ds],
-        "num_frames": len(val), "arch": model.config.arch,
-        "mural_checkpoint": str(args.mural), "fixed_checkpoints": [str(c) for c in fixed],
-        "reference": reference_map(finest, val, model_max_dist(model)),
-        "methods": done,
-    }  # fmt: skip
+    results = results_document(
+        done, ds, val, "measured", period, reference_map(finest, val, model_max_dist(model)),
+        arch=model.config.arch, mural_checkpoint=str(args.mural),
+        fixed_checkpoints=[str(c) for c in fixed],
+    )
     atomic_write_json(args.out.with_suffix(".json"), results)
     for path in write_outputs(results, args.out):
         print(f"wrote {path}")

@@ -19,7 +19,6 @@ message; the MURAL PointPillars model is required.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import shutil
@@ -30,7 +29,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mural.anytime.synthesis import synthesize
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from train_baselines import RUNS, Run  # noqa: E402
+
+from mural.anytime.synthesis import synthesize  # noqa: E402
 from mural.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 from mural.models.checkpoint import (
     CheckpointMeta,
@@ -74,38 +76,6 @@ SHIPPED: tuple[Shipped, ...] = (
             "CenterPoint (voxel-based, sparse 3-D backbone) at 0.25 m; BatchNorm synthesis "
             "does not apply to voxel models"),
 )
-
-
-@dataclass(frozen=True)
-class Recipe:
-    """A run's recipe as ``train_baselines.RUNS`` gives it."""
-
-    config: str | None
-    sizes: list[float] | None
-    shared_bn: bool | None
-    epochs: int | None = None  # None: the config's
-    init_from: str | None = None  # the run whose weights started this one
-
-
-def train_recipes() -> dict[str, Recipe]:
-    """``train_baselines.RUNS`` (loaded by path: benchmarks/ is not a package), as
-    :class:`Recipe` whether an entry is a ``Run`` or a (config, sizes, shared_bn) tuple."""
-    path = Path(__file__).with_name("train_baselines.py")
-    spec = importlib.util.spec_from_file_location("train_baselines", path)
-    if spec is None or spec.loader is None:
-        raise ShipError(f"{path}: cannot load the training recipes")
-    module = sys.modules.get("train_baselines") or importlib.util.module_from_spec(spec)
-    if "train_baselines" not in sys.modules:
-        sys.modules["train_baselines"] = module  # its dataclasses look their module up
-        spec.loader.exec_module(module)
-    out = {}
-    for name, run in module.RUNS.items():
-        if isinstance(run, tuple):
-            out[name] = Recipe(*run)
-        else:
-            out[name] = Recipe(run.config, list(run.sizes), bool(run.shared_bn),
-                               getattr(run, "epochs", None), getattr(run, "init_from", None))
-    return out
 
 
 # ----------------------------------------------------------------------------- grids
@@ -191,20 +161,20 @@ def read_training_log(path: Path) -> TrainingLog:
 
 
 def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
-              recipes: dict[str, Recipe]) -> dict[str, Any]:  # fmt: skip
+              recipes: dict[str, Run]) -> dict[str, Any]:  # fmt: skip
     log = read_training_log(run_dir / "log.jsonl")
-    recipe = recipes.get(run, Recipe(None, None, None))
+    recipe = recipes.get(run)
+    init_from = recipe.init_from if recipe else None
     run_config = _read_json(run_dir / "run_config.json")
     data = run_config.get("data", {})
     train = run_config.get("train", {})
     trained = [r.pillar_size for r in meta.resolutions if not r.synthesized]
     out = {
         "run": run,
-        "config": recipe.config,
-        "resolutions": recipe.sizes if recipe.sizes is not None else trained,
-        "shared_bn": (recipe.shared_bn if recipe.shared_bn is not None
-                      else not meta.resolution_aware_bn),
-        "init_from": recipe.init_from,
+        "config": recipe.config if recipe else None,
+        "resolutions": recipe.sizes if recipe else trained,
+        "shared_bn": recipe.shared_bn if recipe else not meta.resolution_aware_bn,
+        "init_from": init_from,
         "steps": int(meta.step or log.steps),
         "epochs": train.get("epochs"),
         "batch_size": train.get("batch_size"),
@@ -212,10 +182,10 @@ def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
         "train_seconds": round(log.train_seconds, 1),
         "elapsed_seconds": round(log.elapsed_seconds, 1),
         "command": f"python benchmarks/train_baselines.py --runs "
-                   f"{recipe.init_from + ' ' if recipe.init_from else ''}{run}",
+                   f"{init_from + ' ' if init_from else ''}{run}",
     }
-    init_log = run_dir.parent / str(recipe.init_from) / "log.jsonl"
-    if recipe.init_from and init_log.is_file():
+    init_log = run_dir.parent / str(init_from) / "log.jsonl"
+    if init_from and init_log.is_file():
         # a fine-tuned model's cost includes the run it started from
         out["init_train_seconds"] = round(read_training_log(init_log).train_seconds, 1)
     return out
@@ -292,7 +262,7 @@ def check_size(path: Path, what: str, limit: int = MAX_BYTES) -> int:
 
 
 def build_one(spec: Shipped, run: str, run_dir: Path, out: Path,
-              recipes: dict[str, Recipe], limit: int = MAX_BYTES) -> Entry:  # fmt: skip
+              recipes: dict[str, Run], limit: int = MAX_BYTES) -> Entry:  # fmt: skip
     src = run_dir / "model.safetensors"
     config, _, meta = load_checkpoint(src)
     why_not = can_synthesize(meta)
@@ -389,7 +359,7 @@ def ship(runs: Path, out: Path, limit: int = MAX_BYTES,
         raise ShipError(f"{runs}: no runs folder (train first: "
                         "python benchmarks/train_baselines.py)")
     out.mkdir(parents=True, exist_ok=True)
-    recipes = train_recipes()
+    recipes = RUNS
     entries: list[Entry] = []
     skipped: list[str] = []
     for spec in specs:

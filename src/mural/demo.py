@@ -177,10 +177,10 @@ def sweep(model: Any, latency: Any, frames: Sequence[Frame], deadlines: Sequence
         build_methods,
         check_deadlines,
         empty_result,
-        machine_info,
         model_max_dist,
         point_of,
         reference_map,
+        results_document,
         run_protocols,
     )
     from mural.eval.trace import TraceWriter, trace_record
@@ -201,18 +201,8 @@ def sweep(model: Any, latency: Any, frames: Sequence[Frame], deadlines: Sequence
                         trace.write(trace_record(f.token, f.scene, f.timestamp, m.name, r,
                                                  used, len(out)))
             bar.update(1)
-    return {
-        "benchmark": "deadlines",
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "machine": machine_info(),
-        "timing": "measured",
-        "period_s": PERIOD,
-        "emulate_device_factor": 1.0,
-        "deadlines_ms": [1e3 * d for d in ds],
-        "num_frames": len(frames),
-        "reference": reference_map(model, frames, max_dist),
-        "methods": [r.to_dict() for r in runs],
-    }
+    return results_document([r.to_dict() for r in runs], ds, frames, "measured", PERIOD,
+                            reference_map(model, frames, max_dist))
 
 
 def format_table(results: dict[str, Any]) -> str:

@@ -395,6 +395,16 @@ def bench_results(
                          emulate_device_factor, seed)
     runs = run_deadline_benchmarks(objs, setup.frames, ds, period, seed=seed,
                                    max_dist=setup.max_dist)
+    return results_document([r.to_dict() for r in runs], ds, setup.frames, timing, period,
+                            reference_map(setup.model, setup.frames, setup.max_dist),
+                            emulate_device_factor)
+
+
+def results_document(methods: list[dict[str, Any]], deadlines: Sequence[float],
+                     frames: Sequence[Frame], timing: str, period: float,
+                     reference: dict[str, Any], emulate_device_factor: float = 1.0,
+                     **extra: Any) -> dict[str, Any]:  # fmt: skip
+    """The results JSON that the plots and tables read (``methods``: DeadlineResult dicts)."""
     return {
         "benchmark": "deadlines",
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -402,10 +412,11 @@ def bench_results(
         "timing": timing,
         "period_s": period,
         "emulate_device_factor": emulate_device_factor,
-        "deadlines_ms": [1e3 * d for d in ds],
-        "num_frames": len(setup.frames),
-        "reference": reference_map(setup.model, setup.frames, setup.max_dist),
-        "methods": [r.to_dict() for r in runs],
+        "deadlines_ms": [1e3 * d for d in deadlines],
+        "num_frames": len(frames),
+        **extra,
+        "reference": reference,
+        "methods": methods,
     }
 
 
