@@ -58,6 +58,8 @@ RUNS: dict[str, Run] = {
     # cores: the finest baseline's weights, BatchNorm copied into every slot, then two
     # epochs of multi-resolution training (so 10 epochs at 0.25 m, 2 at 0.32 and 0.5 m).
     "mural_pp_ft": Run(PP, ALL, epochs=2, init_from="pp_0.250"),
+    # Its shared-BN ablation: the same start and schedule, one BatchNorm for all sizes.
+    "mural_pp_sharedbn_ft": Run(PP, ALL, shared_bn=True, epochs=2, init_from="pp_0.250"),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
@@ -68,7 +70,11 @@ RUNS: dict[str, Run] = {
     "pn_0.500": Run(PN, [0.5]),
     "mural_pn": Run(PN, ALL),
     "mural_pn_sharedbn": Run(PN, ALL, shared_bn=True),
+    "mural_pn_ft": Run(PN, ALL, epochs=2, init_from="pn_0.250"),
     "cp_0.250": Run(CP, [0.25]),
+    # CenterPoint, multi-resolution by the same fine-tuning recipe (voxel models get no
+    # synthesized resolutions: the paper found BN synthesis does not transfer to them).
+    "mural_cp_ft": Run(CP, ALL, epochs=2, init_from="cp_0.250"),
 }
 
 

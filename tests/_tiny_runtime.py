@@ -68,7 +68,8 @@ def _deterministic_entry(e: ResolutionLatency) -> ResolutionLatency:
     widths = {w: dense * w / full for w in e.dense_p99_by_width}
     return dataclasses.replace(e, pfe=pfe, layers=layers, sparse_other=other, stage_p99=stage,
                                e2e_p99=stage.total, e2e_min=0.5 * stage.total,
-                               dense_p99_by_width=widths)
+                               dense_p99_by_width=widths,
+                               dco_dense_p99=0.8 * dense, dco_post_p99=2 * post)
 
 
 def deterministic_latency(latency: LatencyModel) -> LatencyModel:

@@ -78,3 +78,36 @@ def test_grid_off_the_stride_is_refused() -> None:
     bad = GridSpec.from_grid(cfg.point_range, model.total_stride * 10 + 4)
     with pytest.raises(GridError, match="multiple of the network stride"):
         model.set_grid(bad)
+
+
+@pytest.mark.parametrize("channels", [[32], [16, 32]])
+def test_pillar_feature_net_eval_fusion_matches_plain_layers(channels: list[int]) -> None:
+    """In eval the PFE folds BatchNorm into the matmul and moves the last ReLU after the max;
+    its output must equal Linear -> BatchNorm -> ReLU -> max run layer by layer, for the
+    active slot of a resolution-aware norm too."""
+    from mural.models.encoders import PillarFeatureNet
+    from mural.models.norm import make_resolution_aware, set_resolution
+    from mural.ops.voxelize import decorate, scatter_to_cells, voxelize
+
+    torch.manual_seed(0)
+    cfg = load_run_config(SYNTH[0]).model
+    pfe = make_resolution_aware(PillarFeatureNet(5, channels), 2)
+    for m in pfe.modules():  # non-trivial statistics in every slot
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.running_mean.uniform_(-1, 1)
+            m.running_var.uniform_(0.5, 2)
+            m.weight.data.uniform_(-1, 1)
+            m.bias.data.uniform_(-1, 1)
+    set_resolution(pfe, 1)
+    pfe.eval()
+    vox = voxelize([_points(4000, np.random.default_rng(1), cfg.point_range)], cfg.grid_for(0.5))
+    with torch.no_grad():
+        fused = pfe(vox)
+        feats = decorate(vox, pfe.decoration)
+        x = feats.features
+        for linear, norm in zip(pfe.linears, pfe.norms, strict=True):
+            x = torch.relu(norm(linear(x)))
+            pooled = scatter_to_cells(x, feats.cell, vox.num_cells, "max")
+            x = torch.cat([x, pooled.index_select(0, feats.cell)], dim=1)
+    assert fused.shape == pooled.shape
+    torch.testing.assert_close(fused, pooled, rtol=1e-4, atol=1e-5)

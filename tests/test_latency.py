@@ -117,6 +117,8 @@ def test_calibration_writes_json_fits_and_samples_only_in_its_folder(
     assert entry["dense_p99_by_width_ms"] and all(k.isdigit() for k in entry["dense_p99_by_width_ms"])
     assert all(k.endswith("_ms") for k in entry if "p99" in k or "min" in k)
     assert data["lookup_table"] is None  # pillar model
+    # the dense-CNN optimisation's path is timed on every sample and fitted
+    assert entry["dco_dense_p99_ms"] > 0 and entry["dco_post_p99_ms"] > 0
 
 
 def test_round_trip_predicts_the_same(calibrated: tuple[Detector, Path], tmp_path: Path) -> None:
@@ -144,9 +146,9 @@ def test_resume_measures_only_what_is_missing(
     measured: list[tuple[int, str]] = []
     real = calib._measure
 
-    def counting(model, cloud, res, index, widths):  # type: ignore[no-untyped-def]
+    def counting(model, cloud, res, index, widths, dco):  # type: ignore[no-untyped-def]
         measured.append((index, res.name))
-        return real(model, cloud, res, index, widths)
+        return real(model, cloud, res, index, widths, dco)
 
     monkeypatch.setattr(calib, "_measure", counting)
     lat = calibrate(model, None, frames(), num_samples=8, out_path=tmp_path / "lat.json",

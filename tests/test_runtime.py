@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,7 +16,6 @@ from mural.anytime.runtime import (
     AnytimeDetector,
     RuntimeOptions,
     RuntimeOptionsError,
-    dense_at_width,
     scale_latency,
 )
 from mural.anytime.scheduler import DeadlineError
@@ -201,10 +201,29 @@ def test_ablation_is_five_options() -> None:
     assert ABLATION["DS-APS-DCO-FRC"].forecasting and not ABLATION["DS-APS-DCO"].forecasting
 
 
-def test_dense_at_width_interpolates(tiny: tuple[Detector, LatencyModel]) -> None:
+def test_dense_time_interpolates(tiny: tuple[Detector, LatencyModel]) -> None:
     _, lat = tiny
     e = lat.entries[0]
     full = e.resolution.grid.shape[0] // 8
-    assert dense_at_width(e, full, full) == pytest.approx(e.dense_p99)
+    assert e.dense_time(full, full) == pytest.approx(e.dense_p99)
     w = min(e.dense_p99_by_width)
-    assert dense_at_width(e, w, full) == pytest.approx(e.dense_p99_by_width[w])
+    assert e.dense_time(w, full) == pytest.approx(e.dense_p99_by_width[w])
+
+
+def test_dco_times_replace_plain_ones_only_when_calibrated(tiny: tuple[Detector, LatencyModel]) -> None:
+    """The DCO path moves the attribute convs from dense into post: with its calibration
+    the dense prediction shrinks by its share and post is its own p99; without, both stay."""
+    _, lat = tiny
+    e = lat.entries[0]
+    full = e.resolution.grid.shape[0] // 8
+    plain = dataclasses.replace(e, dco_dense_p99=None, dco_post_p99=None)
+    assert plain.dense_time(full, full, dco=True) == pytest.approx(plain.dense_p99)
+    assert plain.post_time(dco=True) == pytest.approx(plain.post_p99)
+    dco = dataclasses.replace(e, dco_dense_p99=0.5 * e.dense_p99, dco_post_p99=3 * e.post_p99)
+    w = min(e.dense_p99_by_width)
+    assert dco.dense_time(w, full, dco=True) == pytest.approx(0.5 * e.dense_p99_by_width[w])
+    assert dco.post_time(dco=True) == pytest.approx(3 * e.post_p99)
+    assert dco.post_time() == pytest.approx(e.post_p99)
+    back = type(e).from_json(dco.to_json())
+    assert back.dco_dense_p99 == pytest.approx(dco.dco_dense_p99)
+    assert back.dco_post_p99 == pytest.approx(dco.dco_post_p99)

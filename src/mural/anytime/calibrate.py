@@ -5,7 +5,8 @@ load varied (1 to 3 jittered copies of the cloud concatenated, the xy range crop
 fraction of the model's), and that same cloud is run at every resolution, recording stage
 times and each sparse conv's active counts and time. From those: the PFE quadratic in points,
 a quadratic per sparse layer in its input count, the stage p99s, the end-to-end p99 and
-minimum, the dense p99 per cropped BEV width (on the first few samples), and for voxel models
+minimum, the dense p99 per cropped BEV width (on the first few samples), the dense and post
+p99 on the dense-CNN optimisation's path (attribute convs at heatmap peaks), and for voxel models
 the lookup table (rows = samples, columns = resolutions).
 
 Outputs, all in ``out_path``'s folder: the JSON; ``STEM.samples.jsonl`` with the raw samples,
@@ -26,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mural.anytime.dense_opt import dense_stage, post_stage
 from mural.anytime.latency import (
     MIN_FIT_SAMPLES,
     FitError,
@@ -82,6 +84,7 @@ class Sample:
     times: StageTimes
     layers: tuple[LayerTiming, ...]
     dense_by_width: dict[int, float] = field(default_factory=dict)  # BEV columns -> s
+    dco: tuple[float, float] | None = None  # (dense, post) s on the dense-CNN optimisation's path
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -91,6 +94,7 @@ class Sample:
             **self.times.as_ms(),
             "layers": [[t.name, t.num_in, t.num_out, 1e3 * t.seconds] for t in self.layers],
             "dense_by_width_ms": {str(w): 1e3 * s for w, s in self.dense_by_width.items()},
+            "dco_ms": None if self.dco is None else [1e3 * t for t in self.dco],
         }
 
     @staticmethod
@@ -102,6 +106,8 @@ class Sample:
             StageTimes(**{s: float(d[f"{s}_ms"]) * 1e-3 for s in STAGES}),
             tuple(LayerTiming(str(n), int(a), int(b), float(t) * 1e-3) for n, a, b, t in d["layers"]),
             {int(w): float(t) * 1e-3 for w, t in d.get("dense_by_width_ms", {}).items()},
+            None if d.get("dco_ms") is None else (float(d["dco_ms"][0]) * 1e-3,
+                                                  float(d["dco_ms"][1]) * 1e-3),
         )
 
 
@@ -170,15 +176,32 @@ def _time_dense_widths(model: nn.Module, bev: torch.Tensor, widths: Sequence[int
     return out
 
 
+@torch.no_grad()
+def _time_dco(model: nn.Module, bev: torch.Tensor) -> tuple[float, float]:
+    """Dense and post seconds on the dense-CNN optimisation's path at the full width (the
+    runtime's DCO moves the attribute convs from the dense stage into post)."""
+    sync = synchronizer(bev.device)
+    sync()
+    t0 = time.perf_counter()
+    out = dense_stage(model, bev, crop=False, sparse_attributes=True)  # type: ignore[arg-type]
+    sync()
+    t1 = time.perf_counter()
+    post_stage(model, out)  # type: ignore[arg-type]
+    sync()
+    return t1 - t0, time.perf_counter() - t1
+
+
 def _measure(
-    model: nn.Module, cloud: PointCloud, res: Resolution, index: int, dense_widths: int
+    model: nn.Module, cloud: PointCloud, res: Resolution, index: int, dense_widths: int,
+    dco: bool,
 ) -> Sample:
-    run = run_timed(model, cloud, per_layer=True, keep_bev=dense_widths > 0)
+    run = run_timed(model, cloud, per_layer=True, keep_bev=dense_widths > 0 or dco)
     widths: dict[int, float] = {}
-    if run.bev is not None:
+    if run.bev is not None and dense_widths > 0:
         picks = _dense_widths(model, run.bev.shape[-1], dense_widths)
         widths = _time_dense_widths(model, run.bev, picks)
-    return Sample(index, res.name, cloud.num_points, run.times, run.layers, widths)
+    dco_times = _time_dco(model, run.bev) if dco and run.bev is not None else None
+    return Sample(index, res.name, cloud.num_points, run.times, run.layers, widths, dco_times)
 
 
 # --------------------------------------------------------------------------- resume file
@@ -244,13 +267,15 @@ def calibrate(
     warmup: int = 2,
     dense_widths: int = 4,
     dense_width_samples: int = 10,
+    dco: bool = True,
     plots: bool = True,
     variation: LoadVariation = LoadVariation(),
 ) -> LatencyModel:
     """Measure ``model`` at every resolution and write the latency model to ``out_path``.
 
     ``resolutions`` default to :func:`model_resolutions`. ``dense_widths`` crop widths are
-    timed on the first ``dense_width_samples`` samples. The model is left in eval mode at
+    timed on the first ``dense_width_samples`` samples; with ``dco`` every sample also times
+    the dense-CNN optimisation's dense and post stages. The model is left in eval mode at
     its first resolution.
     """
     from tqdm import tqdm
@@ -289,7 +314,7 @@ def calibrate(
                 cloud = sample_cloud(frames, i, num_samples, config.point_range, seed, variation)
             assert cloud is not None
             apply_resolution(model, r)
-            s = _measure(model, cloud, r, i, dense_widths if i < dense_width_samples else 0)
+            s = _measure(model, cloud, r, i, dense_widths if i < dense_width_samples else 0, dco)
             f.write(json.dumps(s.to_json()) + "\n")
             f.flush()
             samples.append(s)
@@ -366,7 +391,16 @@ def _fit_resolution(res: Resolution, samples: Sequence[Sample]) -> ResolutionLat
         num_samples=len(samples),
         dense_p99_by_width={w: percentile(ts, 99) for w, ts in sorted(widths.items(), reverse=True)},
         sparse_other=other,
+        **_dco_p99(samples),
     )
+
+
+def _dco_p99(samples: Sequence[Sample]) -> dict[str, float]:
+    timed = [s.dco for s in samples if s.dco is not None]
+    if len(timed) < MIN_FIT_SAMPLES:
+        return {}  # calibrated without the DCO path (or an older samples file)
+    return {"dco_dense_p99": percentile([t[0] for t in timed], 99),
+            "dco_post_p99": percentile([t[1] for t in timed], 99)}
 
 
 def _layer_fits(res: Resolution, samples: Sequence[Sample]) -> list[tuple[str, Quadratic]]:

@@ -148,6 +148,10 @@ class ResolutionLatency:
     # The sparse stage beyond its convs (tensor setup, BN, ReLU, to_dense: ~15% here), in the
     # first layer's input count; None without a sparse CNN.
     sparse_other: Quadratic | None = None
+    # Dense and post p99 on the dense-CNN optimisation's path (full width, attribute convs
+    # at heatmap peaks, which moves them from dense into post); None when not calibrated.
+    dco_dense_p99: float | None = None
+    dco_post_p99: float | None = None
 
     @property
     def dense_p99(self) -> float:
@@ -156,6 +160,28 @@ class ResolutionLatency:
     @property
     def post_p99(self) -> float:
         return self.stage_p99.post
+
+    @property
+    def has_dco(self) -> bool:
+        return self.dco_dense_p99 is not None and self.dco_post_p99 is not None
+
+    def dense_time(self, width: int, full_width: int, dco: bool = False) -> float:
+        """Predicted dense seconds on ``width`` BEV columns: the calibrated per-width p99s,
+        linearly interpolated, the full map's p99 at ``full_width``. With ``dco`` (and a DCO
+        calibration), scaled by the DCO path's share of the full dense time: the attribute
+        convs it skips scale with the width like the rest."""
+        table = {w: t for w, t in self.dense_p99_by_width.items() if 0 < w < full_width}
+        table[full_width] = self.dense_p99
+        ws = np.array(sorted(table), dtype=np.float64)
+        ts = np.array([table[int(w)] for w in ws])
+        t = float(np.interp(min(width, full_width), ws, ts))
+        if dco and self.dco_dense_p99 is not None and self.dense_p99 > 0:
+            t *= self.dco_dense_p99 / self.dense_p99
+        return t
+
+    def post_time(self, dco: bool = False) -> float:
+        """Predicted post seconds (the DCO path's, with attribute convs, when asked and known)."""
+        return self.dco_post_p99 if dco and self.dco_post_p99 is not None else self.post_p99
 
     def sparse_time(self, counts: Sequence[LayerCounts]) -> float:
         """Sum of the per-layer quadratics at ``counts`` (one per layer, matched by name)."""
@@ -187,6 +213,8 @@ class ResolutionLatency:
             "dense_p99_by_width_ms": {str(w): 1e3 * t for w, t in self.dense_p99_by_width.items()},
             "e2e_p99_ms": 1e3 * self.e2e_p99,
             "e2e_min_ms": 1e3 * self.e2e_min,
+            "dco_dense_p99_ms": _ms_or_none(self.dco_dense_p99),
+            "dco_post_p99_ms": _ms_or_none(self.dco_post_p99),
         }
 
     @staticmethod
@@ -205,7 +233,17 @@ class ResolutionLatency:
                 int(w): float(t) * 1e-3 for w, t in d.get("dense_p99_by_width_ms", {}).items()
             },
             sparse_other=Quadratic.from_json(d["sparse_other"]) if d.get("sparse_other") else None,
+            dco_dense_p99=_s_or_none(d.get("dco_dense_p99_ms")),
+            dco_post_p99=_s_or_none(d.get("dco_post_p99_ms")),
         )
+
+
+def _ms_or_none(seconds: float | None) -> float | None:
+    return None if seconds is None else 1e3 * seconds
+
+
+def _s_or_none(ms: object) -> float | None:
+    return None if ms is None else float(ms) * 1e-3  # type: ignore[arg-type]
 
 
 def resolution_to_json(r: Resolution) -> dict[str, Any]:

@@ -46,7 +46,7 @@ from mural.anytime.dense_opt import (
 )
 from mural.anytime.emulate import EmulatorError, MaxPoolEmulator
 from mural.anytime.forecast import Forecaster
-from mural.anytime.latency import LatencyModel, Quadratic, ResolutionLatency
+from mural.anytime.latency import LatencyModel, Quadratic
 from mural.anytime.predictors import MuralPredictor, Predictor, build_predictor
 from mural.anytime.region_drop import plan_region_drop
 from mural.anytime.scheduler import (
@@ -141,16 +141,6 @@ class Result:
 # --------------------------------------------------------------------------- latency helpers
 
 
-def dense_at_width(entry: ResolutionLatency, width: int, full_width: int) -> float:
-    """Predicted dense seconds on ``width`` BEV columns: the calibrated per-width p99s,
-    linearly interpolated, the full map's p99 at ``full_width``."""
-    table = {w: t for w, t in entry.dense_p99_by_width.items() if 0 < w < full_width}
-    table[full_width] = entry.dense_p99
-    ws = np.array(sorted(table), dtype=np.float64)
-    ts = np.array([table[int(w)] for w in ws])
-    return float(np.interp(min(width, full_width), ws, ts))
-
-
 def bev_width(model: nn.Module, resolution: Resolution) -> int:
     return resolution.grid.shape[0] // int(model.sparse_stride)  # type: ignore[attr-defined]
 
@@ -181,8 +171,8 @@ class CropAwarePredictor:
         p = self.base.predict(cloud, resolution)
         entry = self.latency.entry(resolution)
         width = predicted_crop(self.model, cloud, resolution, self.margin).width
-        dense = dense_at_width(entry, width, bev_width(self.model, resolution))
-        return dataclasses.replace(p, dense=min(p.dense, dense))
+        dense = entry.dense_time(width, bev_width(self.model, resolution), dco=True)
+        return dataclasses.replace(p, dense=min(p.dense, dense), post=entry.post_time(dco=True))
 
     def observe(self, measured, counts, resolution, cloud=None) -> None:  # type: ignore[no-untyped-def]
         self.base.observe(measured, counts, resolution, cloud)
@@ -209,6 +199,8 @@ def scale_latency(latency: LatencyModel, factor: float) -> LatencyModel:
             stage_p99=st(e.stage_p99), e2e_p99=factor * e.e2e_p99, e2e_min=factor * e.e2e_min,
             dense_p99_by_width={w: factor * t for w, t in e.dense_p99_by_width.items()},
             sparse_other=q(e.sparse_other),
+            dco_dense_p99=None if e.dco_dense_p99 is None else factor * e.dco_dense_p99,
+            dco_post_p99=None if e.dco_post_p99 is None else factor * e.dco_post_p99,
         )
         for e in latency.entries
     ]
@@ -236,8 +228,10 @@ class EmulatedTiming:
     """Stage times from the latency profile: MURAL's prediction for the cloud, resolution and
     crop that ran, times a seeded lognormal factor per stage."""
 
-    def __init__(self, latency: LatencyModel, model: nn.Module, sigma: float, seed: int) -> None:
+    def __init__(self, latency: LatencyModel, model: nn.Module, sigma: float, seed: int,
+                 dco: bool = False) -> None:
         self.latency = latency
+        self.dco = dco  # the dense-CNN optimisation runs: its dense and post times
         self.model = model
         self.truth = MuralPredictor(latency, make_emulator(model))
         self.sigma = sigma
@@ -258,8 +252,8 @@ class EmulatedTiming:
 
     def back(self, res: Resolution, width: int, full: int, noise: np.ndarray) -> tuple[float, float]:
         entry = self.latency.entry(res)
-        return (float(dense_at_width(entry, width, full) * noise[2]),
-                float(entry.post_p99 * noise[3]))
+        return (float(entry.dense_time(width, full, self.dco) * noise[2]),
+                float(entry.post_time(self.dco) * noise[3]))
 
 
 # --------------------------------------------------------------------------- input checks
@@ -365,7 +359,8 @@ class AnytimeDetector:
             self.latency = restrict_latency(scale_latency(latency, options.emulate_device_factor),
                                             self.resolutions)
         self.clock: Clock = _FrozenClock() if emulated else clock
-        self.emulation = (EmulatedTiming(self.latency, model, options.noise_sigma, options.seed)
+        self.emulation = (EmulatedTiming(self.latency, model, options.noise_sigma, options.seed,
+                                         dco=options.dense_opt)
                           if emulated and self.latency is not None else None)
         self.scheduler = self._build_scheduler()
         self.forecaster = (forecaster or Forecaster()) if options.forecasting else None
@@ -537,12 +532,11 @@ class AnytimeDetector:
                        left: float) -> CropPlan | None:
         if not self.options.region_drop or self.latency is None:
             return None
-        entry = self.latency.entry(res)
+        entry, dco = self.latency.entry(res), self.options.dense_opt
         full = int(bev.shape[-1])
-        occupied = (predicted_crop(self.model, cloud, res, self.options.margin_cells)
-                    if self.options.dense_opt else None)
+        occupied = predicted_crop(self.model, cloud, res, self.options.margin_cells) if dco else None
         plan = plan_region_drop(
-            full, max(0.0, left), lambda w: dense_at_width(entry, w, full) + entry.post_p99,
+            full, max(0.0, left), lambda w: entry.dense_time(w, full, dco) + entry.post_time(dco),
             crop_alignment(self.model), occupied=occupied,  # type: ignore[arg-type]
         )
         return plan.window(full) if plan.drop_per_side > 0 else None

@@ -34,7 +34,6 @@ from mural.anytime.runtime import (
     Result,
     RuntimeOptions,
     bev_width,
-    dense_at_width,
     predicted_crop,
     prepare_cloud,
 )
@@ -95,7 +94,7 @@ class TileHistoryPredictor:
         width = predicted_crop(self.model, cloud, self.resolution, self.margin).width \
             if self.dense_opt else full
         return StageTimes(e.pfe(n), e.sparse_time_from_inputs(inputs),
-                          dense_at_width(e, width, full), e.post_p99)
+                          e.dense_time(width, full, self.dense_opt), e.post_time(self.dense_opt))
 
     def observe(self, counts: Sequence[LayerCounts], num_points: int) -> None:
         if not counts:

@@ -11,6 +11,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from mural.models.norm import ResolutionAwareBatchNorm
 from mural.ops.voxelize import Decoration, Voxelization, decorate, scatter_to_cells
 
 #: PointPillars/PillarNet per-point inputs: x, y, z, intensity, time_lag, offsets to the
@@ -47,12 +48,47 @@ class PillarFeatureNet(nn.Module):
         x = feats.features
         last = len(self.linears) - 1
         for i, (linear, norm) in enumerate(zip(self.linears, self.norms, strict=True)):
-            x = torch.relu(norm(linear(x)))
+            if self.training:
+                x = torch.relu(norm(linear(x)))
+            else:
+                x = _linear_bn_eval(linear, norm, x)
+                if i < last:
+                    x = torch.relu_(x)
             pooled = scatter_to_cells(x, feats.cell, vox.num_cells, "max")
             if i == last:
-                return pooled
+                # In eval the last ReLU runs after the max (ReLU is monotone, so both orders
+                # agree): one row per cell instead of one per point.
+                return pooled if self.training else torch.relu_(pooled)
             x = torch.cat([x, pooled.index_select(0, feats.cell)], dim=1)
         raise AssertionError("unreachable")
+
+
+def _active_batch_norm(norm: nn.Module) -> nn.BatchNorm1d:
+    if isinstance(norm, ResolutionAwareBatchNorm):
+        norm = norm.slots[norm.index]
+    if not isinstance(norm, nn.BatchNorm1d) or norm.running_mean is None or norm.running_var is None:
+        raise TypeError(f"PillarFeatureNet expects BatchNorm1d with running statistics, got {norm}")
+    return norm
+
+
+def _linear_bn_eval(linear: nn.Linear, norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``norm(linear(x))`` in eval mode as one matmul: the BatchNorm's affine map is folded
+    into the weights (per call, so the active resolution slot is always the one used).
+
+    The PFE runs on every point (~300k per 10-sweep frame); the separate BatchNorm pass cost
+    about as much as the matmul itself on a CPU.
+    """
+    bn = _active_batch_norm(norm)
+    scale = torch.rsqrt(bn.running_var + bn.eps)
+    if bn.weight is not None:
+        scale = scale * bn.weight
+    shift = -bn.running_mean * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias
+    weight = linear.weight * scale.unsqueeze(1)
+    if linear.bias is not None:
+        shift = shift + linear.bias * scale
+    return torch.addmm(shift, x, weight.t())
 
 
 class MeanVFE(nn.Module):
