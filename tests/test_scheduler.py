@@ -100,6 +100,17 @@ def test_picks_the_finest_that_fits() -> None:
     assert s.choose(CLOUD, 0.090).resolution.name == "0.250"  # <= fits exactly
 
 
+def test_a_margin_asks_for_headroom() -> None:
+    """With a 20% margin, 60 ms predicted needs 72 ms left: 70 ms now takes the next one."""
+    s = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock(), margin=0.2)
+    d = s.choose(CLOUD, 0.070)
+    assert d.resolution.name == "0.500" and not d.fallback
+    assert "20% margin" in d.reason
+    assert s.choose(CLOUD, 0.072).resolution.name == "0.400"
+    with pytest.raises(ValueError, match="margin"):
+        DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock(), margin=-0.1)
+
+
 def test_remaining_time_is_reread_after_each_prediction() -> None:
     # 0.400 would fit a 70 ms deadline, but each prediction costs 6 ms of the budget: after
     # two predictions 58 ms remain, so 0.400 (60 ms) no longer fits and 0.500 is chosen.

@@ -84,6 +84,12 @@ class RuntimeOptions:
     emulate_device_factor: float = 1.0  # emulated: every time scaled by this
     seed: int = 0
     margin_cells: int = DEFAULT_MARGIN_CELLS
+    # Dynamic scheduler: a resolution fits when predicted x (1 + time_margin) <= time left.
+    # 0 is the paper's Algorithm 1. The per-frame predictions are fits to the typical time:
+    # on the calibration samples here the measured end-to-end time was up to 1.04-1.08x the
+    # prediction at p99 (benchmarks/deadlines.py's latency files), and a loaded host or the
+    # emulation's noise push some frames further.
+    time_margin: float = 0.1
 
     def __post_init__(self) -> None:
         if self.scheduler not in SCHEDULERS:
@@ -94,6 +100,9 @@ class RuntimeOptions:
             raise RuntimeOptionsError(f"RuntimeOptions.predictor: unknown {self.predictor!r}")
         if not (self.noise_sigma >= 0 and math.isfinite(self.noise_sigma)):
             raise RuntimeOptionsError(f"RuntimeOptions.noise_sigma must be >= 0, got {self.noise_sigma}")
+        if not (math.isfinite(self.time_margin) and 0 <= self.time_margin < 1):
+            raise RuntimeOptionsError(
+                f"RuntimeOptions.time_margin must be a fraction in [0, 1), got {self.time_margin}")
         f = self.emulate_device_factor
         if not (f > 0 and math.isfinite(f)):
             raise RuntimeOptionsError(f"RuntimeOptions.emulate_device_factor must be > 0, got {f}")
@@ -379,7 +388,8 @@ class AnytimeDetector:
         predictor = build_predictor(o.predictor, self.latency, make_emulator(self.model))
         if o.dense_opt:
             predictor = CropAwarePredictor(predictor, self.latency, self.model, o.margin_cells)
-        return DynamicScheduler(self.resolutions, predictor, clock=self.clock)
+        return DynamicScheduler(self.resolutions, predictor, clock=self.clock,
+                                margin=o.time_margin)
 
     # ----- state -------------------------------------------------------------------------
 

@@ -3,7 +3,9 @@
 :class:`DynamicScheduler` (DS): resolutions finest first; for each, predict the frame's time
 and re-read the clock; the first whose predicted total fits the time *remaining*
 (``deadline - (now - frame_start)``, so the scheduler's own overhead counts against it) wins;
-when none fits, the coarsest. :class:`StaticScheduler` (SS): the finest resolution whose WCET
+when none fits, the coarsest. ``margin`` (a fraction, default 0 as in the paper) asks the
+prediction to fit with that much headroom: the per-frame predictions are fits to the typical
+time, so on a host with jitter some frames run over them. :class:`StaticScheduler` (SS): the finest resolution whose WCET
 (end-to-end p99) fits the remaining time, or the coarsest.
 
 Times in seconds. The clock is injectable (any callable returning seconds) for tests and
@@ -70,7 +72,8 @@ def _ms(seconds: float) -> str:
     return f"{1e3 * seconds:.1f} ms"
 
 
-def _reason(chosen: Candidate, tried: Sequence[Candidate], fallback: bool) -> str:
+def _reason(chosen: Candidate, tried: Sequence[Candidate], fallback: bool,
+            margin: float = 0.0) -> str:
     misses = [f"{c.resolution.name} m predicted {_ms(c.predicted.total)} did not fit"
               for c in tried if not c.fits]
     r = chosen.resolution.name
@@ -80,6 +83,8 @@ def _reason(chosen: Candidate, tried: Sequence[Candidate], fallback: bool) -> st
         misses = misses[:-1]  # the coarsest is the head
     else:
         head = f"{r} m: predicted {_ms(chosen.predicted.total)} <= {_ms(chosen.remaining)} left"
+    if margin > 0:
+        head += f" (with a {100 * margin:g}% margin)"
     return "; ".join([head, *misses])
 
 
@@ -91,10 +96,14 @@ class DynamicScheduler:
         resolutions: Sequence[Resolution],
         predictor: Predictor,
         clock: Clock = time.perf_counter,
+        margin: float = 0.0,
     ) -> None:
+        if not (math.isfinite(margin) and 0 <= margin < 1):
+            raise ValueError(f"scheduler margin must be a fraction in [0, 1), got {margin}")
         self.resolutions = sort_finest_first(resolutions)
         self.predictor = predictor
         self.clock = clock
+        self.margin = margin
 
     def choose(
         self, cloud: PointCloud, deadline: float, frame_start: float | None = None
@@ -107,14 +116,15 @@ class DynamicScheduler:
         for res in self.resolutions:
             predicted = self.predictor.predict(cloud, res)
             remaining = d - (self.clock() - start)
-            c = Candidate(res, predicted, remaining, predicted.total <= remaining)
+            c = Candidate(res, predicted, remaining,
+                          predicted.total * (1 + self.margin) <= remaining)
             tried.append(c)
             if c.fits:
                 return Decision(res, predicted, remaining, tuple(tried), False,
-                                _reason(c, tried, False))
+                                _reason(c, tried, False, self.margin))
         last = tried[-1]
         return Decision(last.resolution, last.predicted, last.remaining, tuple(tried), True,
-                        _reason(last, tried, True))
+                        _reason(last, tried, True, self.margin))
 
 
 class StaticScheduler:

@@ -323,15 +323,20 @@ def build_methods(
     fixed_models: Sequence[tuple[str, torch.nn.Module, Any]] = (),
     emulate_device_factor: float = 1.0,
     seed: int = 0,
+    time_margin: float | None = None,
 ) -> list[Method]:
     """Method objects by name: "mural" (``options``), an ablation name (:data:`ABLATION`),
-    "fixed" (every trained resolution of ``model``, or each of ``fixed_models``), "valo"."""
+    "fixed" (every trained resolution of ``model``, or each of ``fixed_models``), "valo".
+    ``time_margin``, when given, is the dynamic scheduler's margin for "mural" and every
+    ablation variant alike."""
     from mural.baselines.fixed import fixed_detector
     from mural.baselines.valo import Valo
 
     def opts(base: RuntimeOptions) -> RuntimeOptions:
+        margin = base.time_margin if time_margin is None else time_margin
         return RuntimeOptions(**{**base.to_dict(), "timing": timing, "seed": seed,
-                                 "emulate_device_factor": emulate_device_factor})
+                                 "emulate_device_factor": emulate_device_factor,
+                                 "time_margin": margin})
 
     out: list[Method] = []
     for name in methods:
