@@ -41,6 +41,14 @@ def _floats(text: str) -> list[float]:
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def _time_margin_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--time-margin", type=float, default=None, metavar="FRACTION",
+        help="headroom the dynamic scheduler asks of a prediction: a resolution fits when "
+        "predicted x (1 + FRACTION) <= time left (default: the runtime's 0.1; 0 is the paper's "
+        "Algorithm 1)")
+
+
 def _range(text: str) -> tuple[float, ...]:
     vals = _floats(text)
     if len(vals) != 6:
@@ -152,10 +160,13 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> None:
+    from mural.anytime.runtime import RuntimeOptions
     from mural.eval.deadline import run_trace
 
     result = run_trace(args.checkpoint, args.data, args.deadline_ms, args.trace, args.latency,
-                       max_frames=args.max_frames)
+                       max_frames=args.max_frames,
+                       options=RuntimeOptions() if args.time_margin is None
+                       else RuntimeOptions(time_margin=args.time_margin))
     point = result.points[0]
     print(f"{point.num_frames} frames, {point.num_missed} missed (rate {point.miss_rate:.3f}); "
           f"mAP {point.mean_ap:.4f}, NDS {point.nds:.4f}; mean end-to-end "
@@ -169,7 +180,7 @@ def cmd_bench_deadlines(args: argparse.Namespace) -> None:
     path = bench_deadlines(
         args.checkpoint, args.data, args.deadlines, args.methods, args.out, args.timing,
         args.latency, fixed=args.fixed, period=args.period_ms / 1e3, max_frames=args.max_frames,
-        emulate_device_factor=args.device_factor, seed=args.seed,
+        emulate_device_factor=args.device_factor, seed=args.seed, time_margin=args.time_margin,
     )
     print(f"wrote {path} and the figures and tables beside it")
 
@@ -355,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--deadline-ms", type=float, required=True, help="deadline per frame (ms)")
     run.add_argument("--trace", required=True, help="per-frame JSONL trace to write")
     run.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    _time_margin_option(run)
     run.set_defaults(func=cmd_run)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(
@@ -385,6 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--max-frames", type=int, default=None, help="use only the first N frames")
     bd.add_argument("--seed", type=int, default=0)
     bd.add_argument("--out", required=True, help="output folder (results.json, PNGs, tables)")
+    _time_margin_option(bd)
     bd.set_defaults(func=cmd_bench_deadlines)
 
     viz = sub.add_parser("viz", help="pictures").add_subparsers(

@@ -393,11 +393,12 @@ def bench_results(
     fixed_models: Sequence[tuple[str, torch.nn.Module, Any]] = (),
     emulate_device_factor: float = 1.0,
     seed: int = 0,
+    time_margin: float | None = None,
 ) -> dict[str, Any]:
     """Every method at every deadline, as the JSON results.json holds."""
     ds = check_deadlines(deadlines, period)
     objs = build_methods(setup.model, setup.latency, methods, timing, options, fixed_models,
-                         emulate_device_factor, seed)
+                         emulate_device_factor, seed, time_margin)
     runs = run_deadline_benchmarks(objs, setup.frames, ds, period, seed=seed,
                                    max_dist=setup.max_dist)
     return results_document([r.to_dict() for r in runs], ds, setup.frames, timing, period,
@@ -441,6 +442,7 @@ def bench_deadlines(
     emulate_device_factor: float = 1.0,
     seed: int = 0,
     plots: bool = True,
+    time_margin: float | None = None,
 ) -> Path:
     """Run the benchmark and write ``out_dir/results.json`` (+ figures and tables unless
     ``plots`` is off); returns the JSON's path."""
@@ -457,7 +459,8 @@ def bench_deadlines(
         fixed_models.append((f"fixed-{Path(ck).stem}", m, load_latency(lp, m) if lp else None))
     results = bench_results(setup, parse_deadlines_ms(deadlines_ms), methods, timing,
                             period=period, fixed_models=fixed_models,
-                            emulate_device_factor=emulate_device_factor, seed=seed)
+                            emulate_device_factor=emulate_device_factor, seed=seed,
+                            time_margin=time_margin)
     out = Path(out_dir)
     path = atomic_write_json(out / "results.json", results)
     if plots:
