@@ -3,7 +3,8 @@
 Needs finished runs of ``benchmarks/train_baselines.py``: for each architecture ``A`` in
 (pp, pn), the fixed baselines ``A_0.250``, ``A_0.320``, ``A_0.500`` (those that exist are
 compared), the MURAL model ``mural_A`` (three resolutions, resolution-aware BN; else the
-fine-tuned ``mural_A_ft``) and, for the ablation, ``mural_A_sharedbn``.
+fine-tuned ``mural_A_ft``) and, for the ablation, its shared-BN twin trained by the same
+recipe (``mural_A_sharedbn`` or ``mural_A_sharedbn_ft``).
 Writes ``benchmarks/results/multires.json`` and ``benchmarks/results/bn_parameters.png``:
 
 - per-resolution mAP of MURAL against the separately trained baselines;
@@ -88,8 +89,12 @@ def arch_tables(prefix: str, runs: Path, frames, grids: str) -> dict | None:
                       "n_baselines": len(SIZES) * param_mib(one)},
     }
     table["param_ratio_mural_over_one"] = table["param_mib"]["mural"] / table["param_mib"]["one_baseline"]
-    shared = runs / f"mural_{prefix}_sharedbn" / "model.safetensors"
+    # the ablation trained by the same recipe: mural_A -> mural_A_sharedbn, mural_A_ft ->
+    # mural_A_sharedbn_ft
+    shared_name = run.name.replace(f"mural_{prefix}", f"mural_{prefix}_sharedbn", 1)
+    shared = runs / shared_name / "model.safetensors"
     if shared.exists() and "0.250" in base_map:
+        table["sharedbn_run"] = shared_name
         ref = base_map["0.250"] or float("nan")
         shared_map = mean_ap_at(shared, frames, SIZES)
         table["normalized_without_rabn"] = {s: 100 * shared_map[s] / ref for s in SIZES}

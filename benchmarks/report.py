@@ -156,7 +156,9 @@ def multires_section(d: dict) -> list[str]:
                   f"{paper['param_mib_mural_vs_one'][0]} vs 6 x {paper['param_mib_mural_vs_one'][1]} MiB.",
                   ""]
         if "normalized_without_rabn" in t:
-            lines += ["| normalized mAP | " + " | ".join(sizes) + " | paper |",
+            lines += [f"Without resolution-aware BN: run `{t.get('sharedbn_run', 'n/a')}` (same "
+                      "recipe, one BatchNorm for every pillar size); normalized to the 0.25 m "
+                      "baseline.", "", "| normalized mAP | " + " | ".join(sizes) + " | paper |",
                       "|---" * (len(sizes) + 2) + "|"]
             for key in ("normalized_without_rabn", "normalized_with_rabn"):
                 cells = " | ".join(f"{t[key][s]:.0f}" for s in sizes)
