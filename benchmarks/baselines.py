@@ -12,7 +12,6 @@ Writes ``benchmarks/results/baselines.json``; ``benchmarks/report.py`` renders i
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
 import subprocess
@@ -26,6 +25,7 @@ from mural.atomic import atomic_write_json
 from mural.data.sim import iter_frames, load_recipe, recipe_seeds
 from mural.eval.evaluate import evaluate_model
 from mural.models.checkpoint import build_from_checkpoint
+from mural.train.log import read_training_log
 from mural.types import Frame
 
 REPO = Path(__file__).resolve().parents[1]
@@ -46,14 +46,11 @@ def machine() -> dict[str, object]:
 
 
 def training_record(run_dir: Path) -> dict[str, float]:
-    """Steps and minutes from the run's log. ``minutes`` sums every step as it ran, whatever
-    else shared the machine; ``minutes_at_median_step`` (steps x the median step) is what the
-    run costs without the slowest steps, which on this shared machine are other jobs' doing."""
-    lines = [json.loads(x) for x in (run_dir / "log.jsonl").read_text().splitlines() if x.strip()]
-    seconds = [x["seconds"] for x in lines]
-    return {"steps": len(lines), "minutes": sum(seconds) / 60.0,
-            "median_step_s": statistics.median(seconds),
-            "minutes_at_median_step": len(seconds) * statistics.median(seconds) / 60.0}
+    """Steps and minutes from the run's log (:class:`mural.train.log.TrainingLog`)."""
+    log = read_training_log(run_dir / "log.jsonl")
+    return {"steps": log.steps, "minutes": log.train_seconds / 60.0,
+            "median_step_s": log.median_step_seconds,
+            "minutes_at_median_step": log.seconds_at_median_step / 60.0}
 
 
 def evaluate_at(model, frames: list[Frame], size: float) -> dict[str, object]:

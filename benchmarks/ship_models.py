@@ -43,6 +43,7 @@ from mural.models.checkpoint import (
     sha256_file,
 )
 from mural.models.config import ModelConfig
+from mural.train.log import TrainingLog, TrainingLogError, read_training_log
 
 REPO = Path(__file__).resolve().parents[1]
 MAX_BYTES = 10_000_000  # per weights file: the models are committed to git
@@ -127,43 +128,16 @@ def can_synthesize(meta: CheckpointMeta) -> str | None:
 # ----------------------------------------------------------------------------- recipe
 
 
-@dataclass
-class TrainingLog:
-    steps: int
-    train_seconds: float  # the steps' own times (resumed runs: pauses excluded)
-    elapsed_seconds: float  # first to last logged step, pauses included
-
-
-def read_training_log(path: Path) -> TrainingLog:
-    """Steps and wall time of a run's ``log.jsonl``; a step logged twice (a resumed run
-    repeats the steps after its last checkpoint) counts once, its last record."""
-    if not path.is_file():
-        raise ShipError(f"{path}: training log not found")
-    by_step: dict[int, dict[str, Any]] = {}
-    lines = path.read_text().splitlines()
-    for n, line in enumerate(lines, 1):
-        if not line.strip():
-            continue
-        try:
-            rec = json.loads(line)
-            by_step[int(rec["step"])] = rec
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError):
-            if n < len(lines):  # only the last line may be torn (a run killed mid-write)
-                raise ShipError(f"{path}: line {n} is not a step record") from None
-    if not by_step:
-        raise ShipError(f"{path}: no step records")
-    recs = [by_step[s] for s in sorted(by_step)]
-    times = [float(r["time"]) for r in recs if "time" in r]
-    return TrainingLog(
-        steps=max(by_step),
-        train_seconds=float(sum(float(r.get("seconds", 0.0)) for r in recs)),
-        elapsed_seconds=(max(times) - min(times)) if times else 0.0,
-    )
+def _training_log(path: Path) -> TrainingLog:
+    try:
+        return read_training_log(path)
+    except TrainingLogError as err:
+        raise ShipError(str(err)) from None
 
 
 def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
               recipes: dict[str, Run]) -> dict[str, Any]:  # fmt: skip
-    log = read_training_log(run_dir / "log.jsonl")
+    log = _training_log(run_dir / "log.jsonl")
     recipe = recipes.get(run)
     init_from = recipe.init_from if recipe else None
     run_config = _read_json(run_dir / "run_config.json")
@@ -188,7 +162,7 @@ def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
     init_log = run_dir.parent / str(init_from) / "log.jsonl"
     if init_from and init_log.is_file():
         # a fine-tuned model's cost includes the run it started from
-        out["init_train_seconds"] = round(read_training_log(init_log).train_seconds, 1)
+        out["init_train_seconds"] = round(_training_log(init_log).train_seconds, 1)
     return out
 
 

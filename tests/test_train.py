@@ -381,3 +381,26 @@ def test_two_process_ddp_keeps_ranks_identical(tmp_path) -> None:
     # 8 frames over 2 ranks in batches of 2: 2 steps, logged once (rank 0 only)
     assert [r["step"] for r in _log(tmp_path / "out")] == [1, 2]
     assert load_meta(tmp_path / "out/model").extra["world_size"] == 2
+
+
+def test_training_log_counts_a_resumed_step_once_and_tolerates_a_torn_last_line(
+    tmp_path: Path,
+) -> None:
+    """A resumed run logs the steps after its last checkpoint again: the last record counts."""
+    import json
+
+    from mural.train.log import TrainingLogError, read_training_log
+
+    recs = [{"step": s, "seconds": t, "time": 100.0 + i}
+            for i, (s, t) in enumerate([(1, 1.0), (2, 9.0), (2, 2.0), (3, 3.0)])]
+    log = tmp_path / "log.jsonl"
+    log.write_text("".join(json.dumps(r) + "\n" for r in recs) + '{"step": 4, "sec')
+    got = read_training_log(log)
+    assert got.steps == 3 and got.step_seconds == (1.0, 2.0, 3.0)
+    assert got.train_seconds == 6.0 and got.median_step_seconds == 2.0
+    assert got.elapsed_seconds == 3.0
+    log.write_text('{"step": 1, "sec\n' + json.dumps(recs[0]) + "\n")
+    with pytest.raises(TrainingLogError, match="line 1"):
+        read_training_log(log)
+    with pytest.raises(TrainingLogError, match="not found"):
+        read_training_log(tmp_path / "absent.jsonl")
