@@ -119,6 +119,8 @@ def test_calibration_writes_json_fits_and_samples_only_in_its_folder(
     assert data["lookup_table"] is None  # pillar model
     # the dense-CNN optimisation's path is timed on every sample and fitted
     assert entry["dco_dense_p99_ms"] > 0 and entry["dco_post_p99_ms"] > 0
+    # how far the samples ran over MURAL's own prediction (the scheduler margin's evidence)
+    assert 0.2 < entry["e2e_over_predicted_p99"] < 20
 
 
 def test_round_trip_predicts_the_same(calibrated: tuple[Detector, Path], tmp_path: Path) -> None:

@@ -101,12 +101,15 @@ def test_picks_the_finest_that_fits() -> None:
 
 
 def test_a_margin_asks_for_headroom() -> None:
-    """With a 20% margin, 60 ms predicted needs 72 ms left: 70 ms now takes the next one."""
+    """With a 20% margin on the fitted stages (this predictor puts everything in sparse),
+    60 ms predicted needs 72 ms left: 70 ms now takes the next one."""
     s = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock(), margin=0.2)
     d = s.choose(CLOUD, 0.070)
     assert d.resolution.name == "0.500" and not d.fallback
     assert "20% margin" in d.reason
     assert s.choose(CLOUD, 0.072).resolution.name == "0.400"
+    # dense and post are p99s already: no margin on them
+    assert s.needed(StageTimes(pfe=0.01, sparse=0.01, dense=0.05, post=0.01)) == pytest.approx(0.084)
     with pytest.raises(ValueError, match="margin"):
         DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock(), margin=-0.1)
 

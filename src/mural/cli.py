@@ -44,9 +44,9 @@ def _floats(text: str) -> list[float]:
 def _time_margin_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--time-margin", type=float, default=None, metavar="FRACTION",
-        help="headroom the dynamic scheduler asks of a prediction: a resolution fits when "
-        "predicted x (1 + FRACTION) <= time left (default: the runtime's 0.1; 0 is the paper's "
-        "Algorithm 1)")
+        help="headroom the dynamic scheduler asks of the stages it predicts by per-frame fits "
+        "(pfe, sparse): a resolution fits when predicted total + FRACTION x (pfe + sparse) <= "
+        "time left (default: the runtime's 0.1; 0 is the paper's Algorithm 1)")
 
 
 def _range(text: str) -> tuple[float, ...]:

@@ -381,7 +381,7 @@ def _fit_resolution(res: Resolution, samples: Sequence[Sample]) -> ResolutionLat
     for s in samples:
         for w, t in s.dense_by_width.items():
             widths.setdefault(w, []).append(t)
-    return ResolutionLatency(
+    entry = ResolutionLatency(
         resolution=res,
         pfe=pfe,
         layers=layers,
@@ -393,6 +393,24 @@ def _fit_resolution(res: Resolution, samples: Sequence[Sample]) -> ResolutionLat
         sparse_other=other,
         **_dco_p99(samples),
     )
+    entry.e2e_over_predicted_p99 = _over_prediction_p99(entry, samples)
+    return entry
+
+
+def _over_prediction_p99(entry: ResolutionLatency, samples: Sequence[Sample]) -> float | None:
+    """p99 of measured / predicted end-to-end, the prediction being MURAL's for each sample
+    (PFE fit at its points, sparse fits at its real counts, dense and post p99)."""
+    ratios = []
+    for s in samples:
+        counts = {t.name: t.num_in for t in s.layers}
+        if entry.layers and all(lf.name in counts for lf in entry.layers):
+            sparse = entry.sparse_time_from_inputs([counts[lf.name] for lf in entry.layers])
+        else:  # no sparse CNN (PointPillars), or a sample whose sparse stage was skipped
+            sparse = entry.stage_p99.sparse
+        predicted = entry.pfe(s.num_points) + sparse + entry.dense_p99 + entry.post_p99
+        if predicted > 0:
+            ratios.append(s.times.total / predicted)
+    return percentile(ratios, 99) if ratios else None
 
 
 def _dco_p99(samples: Sequence[Sample]) -> dict[str, float]:

@@ -84,11 +84,11 @@ class RuntimeOptions:
     emulate_device_factor: float = 1.0  # emulated: every time scaled by this
     seed: int = 0
     margin_cells: int = DEFAULT_MARGIN_CELLS
-    # Dynamic scheduler: a resolution fits when predicted x (1 + time_margin) <= time left.
-    # 0 is the paper's Algorithm 1. The per-frame predictions are fits to the typical time:
-    # on the calibration samples here the measured end-to-end time was up to 1.04-1.08x the
-    # prediction at p99 (benchmarks/deadlines.py's latency files), and a loaded host or the
-    # emulation's noise push some frames further.
+    # Dynamic scheduler: a resolution fits when its predicted total plus time_margin x its
+    # fitted stages (pfe + sparse) <= time left. 0 is the paper's Algorithm 1. The per-frame
+    # fits predict the typical time (dense and post are p99s already);
+    # a latency file's ``e2e_over_predicted_p99`` says how far its calibration samples ran
+    # over them, and a loaded host or the emulation's noise push some frames further.
     time_margin: float = 0.1
 
     def __post_init__(self) -> None:

@@ -4,8 +4,9 @@
 and re-read the clock; the first whose predicted total fits the time *remaining*
 (``deadline - (now - frame_start)``, so the scheduler's own overhead counts against it) wins;
 when none fits, the coarsest. ``margin`` (a fraction, default 0 as in the paper) asks the
-prediction to fit with that much headroom: the per-frame predictions are fits to the typical
-time, so on a host with jitter some frames run over them. :class:`StaticScheduler` (SS): the finest resolution whose WCET
+stages predicted by per-frame fits (``pfe`` and ``sparse``) to fit with that much headroom:
+the fits predict the typical time, so on a host with jitter some frames run over them, while
+``dense`` and ``post`` are already predicted by their 99th percentiles. :class:`StaticScheduler` (SS): the finest resolution whose WCET
 (end-to-end p99) fits the remaining time, or the coarsest.
 
 Times in seconds. The clock is injectable (any callable returning seconds) for tests and
@@ -84,7 +85,7 @@ def _reason(chosen: Candidate, tried: Sequence[Candidate], fallback: bool,
     else:
         head = f"{r} m: predicted {_ms(chosen.predicted.total)} <= {_ms(chosen.remaining)} left"
     if margin > 0:
-        head += f" (with a {100 * margin:g}% margin)"
+        head += f" (with a {100 * margin:g}% margin on pfe + sparse)"
     return "; ".join([head, *misses])
 
 
@@ -105,6 +106,10 @@ class DynamicScheduler:
         self.clock = clock
         self.margin = margin
 
+    def needed(self, predicted: StageTimes) -> float:
+        """Seconds a prediction needs left: its total plus the margin on the fitted stages."""
+        return predicted.total + self.margin * (predicted.pfe + predicted.sparse)
+
     def choose(
         self, cloud: PointCloud, deadline: float, frame_start: float | None = None
     ) -> Decision:
@@ -116,8 +121,7 @@ class DynamicScheduler:
         for res in self.resolutions:
             predicted = self.predictor.predict(cloud, res)
             remaining = d - (self.clock() - start)
-            c = Candidate(res, predicted, remaining,
-                          predicted.total * (1 + self.margin) <= remaining)
+            c = Candidate(res, predicted, remaining, self.needed(predicted) <= remaining)
             tried.append(c)
             if c.fits:
                 return Decision(res, predicted, remaining, tuple(tried), False,
