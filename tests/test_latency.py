@@ -115,12 +115,12 @@ def test_calibration_writes_json_fits_and_samples_only_in_its_folder(
     assert [layer["name"] for layer in entry["sparse_layers"]] == layers
     assert entry["e2e_min_ms"] <= entry["e2e_p99_ms"]
     assert entry["dense_p99_by_width_ms"] and all(k.isdigit() for k in entry["dense_p99_by_width_ms"])
-    assert all(k.endswith("_ms") for k in entry if "p99" in k or "min" in k)
+    assert all(k.endswith("_ms") for k in entry if ("p99" in k or "min" in k) and "ratio" not in k)
     assert data["lookup_table"] is None  # pillar model
     # the dense-CNN optimisation's path is timed on every sample and fitted
     assert entry["dco_dense_p99_ms"] > 0 and entry["dco_post_p99_ms"] > 0
     # how far the samples ran over MURAL's own prediction (the scheduler margin's evidence)
-    assert 0.2 < entry["e2e_over_predicted_p99"] < 20
+    assert 0.2 < entry["e2e_overrun_ratio_p99"] < 20
 
 
 def test_round_trip_predicts_the_same(calibrated: tuple[Detector, Path], tmp_path: Path) -> None:

@@ -393,7 +393,7 @@ def _fit_resolution(res: Resolution, samples: Sequence[Sample]) -> ResolutionLat
         sparse_other=other,
         **_dco_p99(samples),
     )
-    entry.e2e_over_predicted_p99 = _over_prediction_p99(entry, samples)
+    entry.e2e_overrun_ratio_p99 = _over_prediction_p99(entry, samples)
     return entry
 
 

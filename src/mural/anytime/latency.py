@@ -154,7 +154,7 @@ class ResolutionLatency:
     dco_post_p99: float | None = None
     # p99 over the calibration samples of measured end-to-end / MURAL's prediction for that
     # sample: how much headroom this machine needed (RuntimeOptions.time_margin); None: unknown
-    e2e_over_predicted_p99: float | None = None
+    e2e_overrun_ratio_p99: float | None = None
 
     @property
     def dense_p99(self) -> float:
@@ -218,7 +218,7 @@ class ResolutionLatency:
             "e2e_min_ms": 1e3 * self.e2e_min,
             "dco_dense_p99_ms": _ms_or_none(self.dco_dense_p99),
             "dco_post_p99_ms": _ms_or_none(self.dco_post_p99),
-            "e2e_over_predicted_p99": self.e2e_over_predicted_p99,
+            "e2e_overrun_ratio_p99": self.e2e_overrun_ratio_p99,
         }
 
     @staticmethod
@@ -239,8 +239,8 @@ class ResolutionLatency:
             sparse_other=Quadratic.from_json(d["sparse_other"]) if d.get("sparse_other") else None,
             dco_dense_p99=_s_or_none(d.get("dco_dense_p99_ms")),
             dco_post_p99=_s_or_none(d.get("dco_post_p99_ms")),
-            e2e_over_predicted_p99=(None if d.get("e2e_over_predicted_p99") is None
-                                    else float(d["e2e_over_predicted_p99"])),
+            e2e_overrun_ratio_p99=(None if d.get("e2e_overrun_ratio_p99") is None
+                                    else float(d["e2e_overrun_ratio_p99"])),
         )
 
 

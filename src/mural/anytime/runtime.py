@@ -87,7 +87,7 @@ class RuntimeOptions:
     # Dynamic scheduler: a resolution fits when its predicted total plus time_margin x its
     # fitted stages (pfe + sparse) <= time left. 0 is the paper's Algorithm 1. The per-frame
     # fits predict the typical time (dense and post are p99s already);
-    # a latency file's ``e2e_over_predicted_p99`` says how far its calibration samples ran
+    # a latency file's ``e2e_overrun_ratio_p99`` says how far its calibration samples ran
     # over them, and a loaded host or the emulation's noise push some frames further.
     time_margin: float = 0.1
 
