@@ -7,12 +7,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 #: ../shared beside the checkout; a user's fresh clone has none, so tests that need it skip.
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 REAL_SCAN = SHARED / "data" / "real" / "nuscenes_n015_LIDAR_TOP_1532402927647951.pcd.bin"
+
+def random_points(n: int, cols: int, seed: int = 0) -> np.ndarray:
+    """(n, cols) float32 normal noise: a cloud for I/O round trips."""
+    return np.random.default_rng(seed).normal(size=(n, cols)).astype(np.float32)
+
 
 #: A PointPillars small enough that a training step takes milliseconds (+-8 m, grids 64/32).
 TINY_MODEL: dict = {

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _shared import REAL_SCAN, SHARED  # noqa: F401
+from _shared import REAL_SCAN, SHARED, random_points  # noqa: F401
 
 from mural.data.kitti import (
     BinFileError,
@@ -15,10 +15,6 @@ from mural.data.kitti import (
     read_bin,
     write_bin,
 )
-
-
-def random_points(n: int, cols: int, seed: int = 0) -> np.ndarray:
-    return np.random.default_rng(seed).normal(size=(n, cols)).astype(np.float32)
 
 
 @pytest.mark.parametrize("cols", [4, 5])

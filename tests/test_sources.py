@@ -6,8 +6,8 @@ import shutil
 
 import numpy as np
 import pytest
-from test_kitti import REAL_SCAN, random_points
-from test_nuscenes_io import make_scene
+from _nuscenes_scene import make_scene
+from _shared import REAL_SCAN, random_points
 
 from mural.data.kitti import BinFileSource, BinFolderSource, write_bin
 from mural.data.nuscenes import NuScenesLayoutError, NuScenesSource
