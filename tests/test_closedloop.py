@@ -153,6 +153,15 @@ def test_planner_stops_for_the_corridor_not_beside_it() -> None:
     assert crossing.reason == "stop"
 
 
+def test_planner_holds_slow_tracks_still() -> None:
+    """A parked car beside the corridor whose track drifts at 0.4 m/s toward it (detection
+    jitter) is not extrapolated into it; the same car at 2 m/s is a conflict."""
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    ego = from_centre(0.0, EGO_Y, 0.0, 8.0)
+    assert plan(ego, route, [_car(12.0, EGO_Y - 3.0, vy=0.4)], 8.0).reason == "cruise"
+    assert plan(ego, route, [_car(12.0, EGO_Y - 3.0, vy=2.0)], 8.0).reason == "stop"
+
+
 def test_planner_brakes_harder_the_closer_the_conflict() -> None:
     route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
     ego = from_centre(0.0, EGO_Y, 0.0, 8.0)

@@ -1,7 +1,10 @@
 """Speed planning along the route: stop for predicted conflicts in the ego corridor, slow near
 vulnerable road users at its edge, accelerate to the target speed otherwise.
 
-Every confirmed track is predicted at constant velocity over ``horizon`` seconds. A predicted
+Every confirmed track is predicted at constant velocity over ``horizon`` seconds; one slower
+than ``static_speed`` is held where it is (at walking pace and below, a track's velocity is
+mostly its detections' jitter, and extrapolating it walks parked cars and poles into the
+corridor, as a real stack's static-object filter prevents). A predicted
 box that overlaps the corridor (the ego's width plus ``corridor_margin`` on each side, along
 the route) ahead of the ego is a conflict: the ego must stop ``stop_gap`` metres before the
 nearest one. A pedestrian or cyclist predicted within ``caution_margin`` of the corridor ahead
@@ -38,6 +41,7 @@ class PlannerConfig:
     step: float = 0.1  # s between predicted samples
     stop_gap: float = 2.0  # m between the front bumper and a conflict when stopped
     lookahead: float = 45.0  # m: conflicts farther ahead are ignored
+    static_speed: float = 0.5  # m/s: slower tracks are not extrapolated
     time_constant: float = 0.5  # s: speed tracking
 
     def __post_init__(self) -> None:
@@ -67,6 +71,7 @@ def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Exte
     taus = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
     xy0 = np.array([[t.x, t.y] for t in tracks])
     vel = np.array([[t.vx, t.vy] for t in tracks])
+    vel[np.hypot(vel[:, 0], vel[:, 1]) < cfg.static_speed] = 0.0
     pts = xy0[:, None, :] + vel[:, None, :] * taus[None, :, None]
     s, d = route.frenet(pts)
     heading = np.array([route.heading_at(float(v)) for v in s[:, 0]])
