@@ -35,6 +35,7 @@ from torch import nn
 
 from mural.anytime.calibrate import calibrate
 from mural.anytime.latency import LatencyModel
+from mural.anytime.runtime import RuntimeOptions
 from mural.anytime.scheduler import sort_finest_first
 from mural.anytime.timing import apply_resolution, run_timed
 from mural.atomic import atomic_write_json
@@ -130,7 +131,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", type=int, default=4, help="val scenes (10 keyframes each)")
     p.add_argument("--frames", type=int, default=10, help="keyframes per val scene")
     p.add_argument("--calib-scenes", type=int, default=2)
-    p.add_argument("--calib-samples", type=int, default=40)
+    p.add_argument("--calib-samples", type=int, default=40,
+                   help="calibration samples per resolution (default 40; the p99s of so few "
+                   "are close to their maximum, so on a noisy host use more)")
     p.add_argument("--out", type=Path, default=RESULTS / "deadlines_pp",
                    help="folder for per-method results, latency files, figures and tables")
     p.add_argument("--methods", nargs="+", default=list(METHODS),
@@ -167,6 +170,9 @@ def main(argv: list[str] | None = None) -> int:
         done, ds, val, "measured", period, reference_map(finest, val, model_max_dist(model)),
         arch=model.config.arch, mural_checkpoint=str(args.mural),
         fixed_checkpoints=[str(c) for c in fixed],
+        calibration={"scenes": args.calib_scenes, "samples": args.calib_samples,
+                     "recipe": "train"},
+        time_margin=RuntimeOptions().time_margin,
     )
     atomic_write_json(args.out.with_suffix(".json"), results)
     for path in write_outputs(results, args.out):
