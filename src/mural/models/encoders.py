@@ -65,7 +65,7 @@ class PillarFeatureNet(nn.Module):
 
 def _active_batch_norm(norm: nn.Module) -> nn.BatchNorm1d:
     if isinstance(norm, ResolutionAwareBatchNorm):
-        norm = norm.slots[norm.index]
+        norm = norm.active
     if not isinstance(norm, nn.BatchNorm1d) or norm.running_mean is None or norm.running_var is None:
         raise TypeError(f"PillarFeatureNet expects BatchNorm1d with running statistics, got {norm}")
     return norm

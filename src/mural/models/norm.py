@@ -53,8 +53,13 @@ class ResolutionAwareBatchNorm(nn.Module):
             )
         self.index = index
 
+    @property
+    def active(self) -> nn.Module:
+        """The BatchNorm of the active slot."""
+        return self.slots[self.index]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.slots[self.index](x)
+        return self.active(x)
 
     def extra_repr(self) -> str:
         return f"num_slots={self.num_slots}, active={self.index}"
