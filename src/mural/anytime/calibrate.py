@@ -393,11 +393,11 @@ def _fit_resolution(res: Resolution, samples: Sequence[Sample]) -> ResolutionLat
         sparse_other=other,
         **_dco_p99(samples),
     )
-    entry.e2e_overrun_ratio_p99 = _over_prediction_p99(entry, samples)
+    entry.e2e_overrun_ratio_p99 = _overrun_ratio_p99(entry, samples)
     return entry
 
 
-def _over_prediction_p99(entry: ResolutionLatency, samples: Sequence[Sample]) -> float | None:
+def _overrun_ratio_p99(entry: ResolutionLatency, samples: Sequence[Sample]) -> float | None:
     """p99 of measured / predicted end-to-end, the prediction being MURAL's for each sample
     (PFE fit at its points, sparse fits at its real counts, dense and post p99)."""
     ratios = []
