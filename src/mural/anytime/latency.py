@@ -164,10 +164,6 @@ class ResolutionLatency:
     def post_p99(self) -> float:
         return self.stage_p99.post
 
-    @property
-    def has_dco(self) -> bool:
-        return self.dco_dense_p99 is not None and self.dco_post_p99 is not None
-
     def dense_time(self, width: int, full_width: int, dco: bool = False) -> float:
         """Predicted dense seconds on ``width`` BEV columns: the calibrated per-width p99s,
         linearly interpolated, the full map's p99 at ``full_width``. With ``dco`` (and a DCO

@@ -259,7 +259,7 @@ def run_deadline_benchmarks(
     """Every method under each deadline, interleaved frame by frame (:func:`run_protocols`);
     ``on_deadline(deadline, points)`` is called as each deadline finishes (to checkpoint)."""
     if not frames:
-        raise ValueError("run_deadline_benchmark: no frames")
+        raise ValueError("run_deadline_benchmarks: no frames")
     ds = check_deadlines(deadlines, period)
     results = [empty_result(m, period) for m in methods]
     for d in ds:
