@@ -265,3 +265,37 @@ def test_wrong_schema_version_and_garbage_are_refused(
     broken = _rewrite(out, tmp_path / "b.json", lambda d: d["resolutions"][0].pop("pfe"))
     with pytest.raises(LatencyFileError, match="malformed.*pfe"):
         load_latency(broken)
+
+
+def test_calibration_records_the_mural_version(calibrated: tuple[Detector, Path]) -> None:
+    import mural
+
+    _, out = calibrated
+    assert json.loads(out.read_text())["mural_version"] == mural.__version__
+
+
+def test_demo_cache_remeasures_a_profile_from_another_version(
+    calibrated: tuple[Detector, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from mural import demo
+
+    model, out = calibrated
+    folder = tmp_path / "latency"
+    folder.mkdir()
+    cached = folder / f"latency_{model_hash(model)[:16]}_8.json"
+    for name in ("lat.json", "lat.samples.jsonl"):  # a finished calibration, samples and all
+        (folder / name.replace("lat", cached.stem)).write_text((out.parent / name).read_text())
+    measured: list[int] = []
+    real = calib._measure
+
+    def counting(model, cloud, res, index, widths, dco):  # type: ignore[no-untyped-def]
+        measured.append(index)
+        return real(model, cloud, res, index, widths, dco)
+
+    monkeypatch.setattr(calib, "_measure", counting)
+    _, _, hit = demo.calibrated_latency(model, frames(), 8, folder, progress=False)
+    assert hit and not measured  # same version, device and threads: the cache stands
+    _rewrite(cached, cached, lambda d: d.update(mural_version="0.0.1"))
+    lat, _, hit = demo.calibrated_latency(model, frames(), 8, folder, progress=False)
+    assert not hit and len(measured) == 8 * len(SIZES)  # all measured again, none resumed
+    assert lat.mural_version != "0.0.1"

@@ -138,13 +138,30 @@ def calibrated_latency(model: Any, frames: Sequence[Frame], samples: int, folder
     path = folder / f"latency_{model_hash(model)[:16]}_{samples}.json"
     if path.is_file():
         try:
-            return load_latency(path, model), path, True
+            cached = load_latency(path, model)
         except LatencyFileError:
-            pass  # damaged or from an older mural: measure again
-    # dense crop widths on 5 samples, not 10: the demo's budget is minutes
+            cached = None  # damaged or from an older schema: measure again
+        if cached is not None and _measured_here(cached, model):
+            return cached, path, True
+    # A finished file that fails the checks was measured elsewhere: its raw samples must not
+    # be resumed from either. Dense crop widths on 5 samples, not 10: the budget is minutes.
     latency = calibrate(model, None, frames, samples, path, progress=progress, plots=False,
-                        dense_width_samples=min(5, samples))
+                        resume=not path.is_file(), dense_width_samples=min(5, samples))
     return latency, path, False
+
+
+def _measured_here(latency: Any, model: Any) -> bool:
+    """Whether a cached profile was measured by this mural on this device at this thread
+    count: a profile is a property of the code and the machine, not only of the weights."""
+    import torch
+
+    import mural
+    from mural.anytime.latency import device_description
+    from mural.anytime.timing import model_device
+
+    return (latency.mural_version == mural.__version__
+            and latency.device == device_description(model_device(model))
+            and latency.torch_threads == torch.get_num_threads())
 
 
 def auto_deadlines(latency: Any, count: int = NUM_DEADLINES, period: float = PERIOD

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+import mural
 from mural.anytime.dense_opt import dense_stage, post_stage
 from mural.anytime.latency import (
     MIN_FIT_SAMPLES,
@@ -355,6 +356,7 @@ def fit_latency(
         entries=entries,
         lookup=lookup,
         created=now_iso(),
+        mural_version=mural.__version__,
     )
 
 

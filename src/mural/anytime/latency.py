@@ -347,6 +347,7 @@ class LatencyModel:
     lookup: LookupTable | None = None
     created: str = ""
     schema_version: int = SCHEMA_VERSION
+    mural_version: str = ""  # of the code that measured it ("" in files from before 0.1.0)
 
     @property
     def resolutions(self) -> list[Resolution]:
@@ -369,6 +370,7 @@ class LatencyModel:
             "device": self.device,
             "torch_threads": self.torch_threads,
             "created": self.created,
+            "mural_version": self.mural_version,
             "resolutions": [e.to_json() for e in self.entries],
             "lookup_table": self.lookup.to_json() if self.lookup is not None else None,
         }
@@ -386,6 +388,7 @@ class LatencyModel:
             lookup=LookupTable.from_json(lut) if lut is not None else None,
             created=str(d.get("created", "")),
             schema_version=int(d["schema_version"]),
+            mural_version=str(d.get("mural_version", "")),
         )
 
 
