@@ -257,62 +257,19 @@ def busiest_frame(frames: Sequence[Frame]) -> int:
 
 def plot_detections(frame: Frame, model: Any, latency: Any, deadline: float,
                     path: Path) -> Path:  # fmt: skip
-    """BEV of ``frame`` at the resolution MURAL runs under ``deadline``: ground truth in
-    class colours, detections (score >= SCORE_TO_DRAW) in red."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """BEV of ``frame`` at the resolution MURAL runs under ``deadline``: ground truth and
+    detections (score >= SCORE_TO_DRAW)."""
     from mural.anytime.runtime import AnytimeDetector
-    from mural.atomic import atomic_write
-    from mural.viz import bev_counts
+    from mural.viz import plot_detections as plot
 
     det = AnytimeDetector(model, latency, name="mural")
     result = det.detect(frame.cloud, deadline, now=frame.timestamp, ego_pose=frame.ego_pose)
     res = result.resolution or model.resolutions[0]
-    r = res.grid.point_range
-    fig, ax = plt.subplots(figsize=(7.0, 7.0))
-    try:
-        ax.imshow(np.log1p(bev_counts(frame.cloud.points, res.grid)), origin="lower",
-                  extent=(r[0], r[3], r[1], r[4]), cmap="gray_r", interpolation="nearest")
-        _draw(ax, frame.boxes.data, "tab:green", 1.0, "ground truth")
-        d = result.detections
-        keep = d.scores >= SCORE_TO_DRAW
-        _draw(ax, d.boxes[keep], "tab:red", 1.2, f"detections (score >= {SCORE_TO_DRAW})")
-        ax.set_xlim(r[0], r[3])
-        ax.set_ylim(r[1], r[4])
-        ax.plot(0, 0, marker=">", color="tab:blue", markersize=8)
-        kind = "synthesized" if res.synthesized else "trained"
-        met = "met" if result.deadline_met else "missed"
-        ax.set_title(f"{frame.token}: MURAL under {1e3 * deadline:.0f} ms ran {res.name} m "
-                     f"({kind}), {1e3 * result.latency:.0f} ms, {met}\n"
-                     f"{int(keep.sum())} detections, {len(frame.boxes)} ground-truth boxes",
-                     fontsize=9)
-        ax.set_xlabel("x (m, forward)")
-        ax.set_ylabel("y (m, left)")
-        ax.legend(loc="upper right", fontsize=8)
-        atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=110, bbox_inches="tight"))
-    finally:
-        plt.close(fig)
-    return path
-
-
-def _draw(ax: Any, boxes: np.ndarray, color: str, width: float, label: str) -> None:
-    import torch
-
-    from mural.ops.boxes import bev_corners
-
-    if not len(boxes):
-        ax.plot([], [], color=color, label=label)
-        return
-    corners = bev_corners(torch.from_numpy(np.ascontiguousarray(boxes, np.float32))).numpy()
-    for i, (quad, b) in enumerate(zip(corners, boxes, strict=True)):
-        closed = np.vstack([quad, quad[:1]])
-        ax.plot(closed[:, 0], closed[:, 1], color=color, linewidth=width,
-                label=label if i == 0 else None)
-        ax.plot([b[0], b[0] + 0.5 * b[3] * math.cos(b[6])],
-                [b[1], b[1] + 0.5 * b[3] * math.sin(b[6])], color=color, linewidth=width)
+    kind = "synthesized" if res.synthesized else "trained"
+    met = "met" if result.deadline_met else "missed"
+    title = (f"{frame.token}: MURAL under {1e3 * deadline:.0f} ms ran {res.name} m ({kind}), "
+             f"{1e3 * result.latency:.0f} ms, {met}")
+    return plot(frame, result.detections, res, title, path, min_score=SCORE_TO_DRAW)
 
 
 # ----------------------------------------------------------------------------- the job
