@@ -13,12 +13,13 @@ Writes ``benchmarks/results/multires.json`` and ``benchmarks/results/bn_paramete
 - parameter memory of MURAL against N separate models, from the real state dicts;
 - the BN-parameter figure (channel means per layer against grid area).
 
-    python benchmarks/multires.py [--grids 224,160,104]
+    python benchmarks/multires.py [--grids 224,160,104] [--archs pn]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -36,6 +37,7 @@ from mural.models.checkpoint import build_from_checkpoint  # noqa: E402
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 SIZES = ("0.250", "0.320", "0.500")
+ARCHS = ("pp", "pn")
 PAPER = {
     "mural_minus_baseline_pillarnet": [0.000, 0.023, -0.007],
     "normalized_without_rabn": [75, 93, 62],
@@ -132,20 +134,41 @@ def main(argv: list[str] | None = None) -> int:
                    "0.4 and 0.615 m, as shipped: two between trained grids, one beyond the coarsest)")
     p.add_argument("--scenes", type=int, default=10)
     p.add_argument("--frames", type=int, default=10)
+    p.add_argument("--archs", default=",".join(ARCHS),
+                   help="architectures to evaluate (default pp,pn); the tables of the others "
+                   "are kept from the existing multires.json")
     args = p.parse_args(argv)
+    archs = [a for a in args.archs.split(",") if a]
+    if bad := set(archs) - set(ARCHS):
+        p.error(f"--archs: unknown {sorted(bad)}; choose from {', '.join(ARCHS)}")
     recipe = load_recipe("val")
     frames = list(iter_frames(recipe, recipe_seeds(recipe, args.scenes), args.frames))
-    tables = {a: arch_tables(a, Path(args.runs_dir), frames, args.grids) for a in ("pp", "pn")}
-    missing = [a for a, t in tables.items() if t is None]
-    if len(missing) == len(tables):
+    out = RESULTS / "multires.json"
+    tables = kept_tables(out, archs, len(frames))
+    for a in archs:
+        table = arch_tables(a, Path(args.runs_dir), frames, args.grids)
+        if table is not None:
+            tables[a] = table | {"machine": machine()}
+    missing = [a for a in ARCHS if a not in tables]
+    if len(missing) == len(ARCHS):
         print("no architecture has all its runs yet: train them with benchmarks/train_baselines.py")
         return 1
-    atomic_write_json(RESULTS / "multires.json", {
-        "machine": machine(), "val_frames": len(frames), "paper": PAPER,
-        "tables": {a: t for a, t in tables.items() if t is not None}, "missing": missing,
-    })
-    print(f"wrote {RESULTS / 'multires.json'}")
+    atomic_write_json(out, {"machine": machine(), "val_frames": len(frames), "paper": PAPER,
+                            "tables": {a: tables[a] for a in ARCHS if a in tables},
+                            "missing": missing})
+    print(f"wrote {out}")
     return 0
+
+
+def kept_tables(path: Path, archs: list[str], val_frames: int) -> dict:
+    """The tables of architectures not evaluated now, from an earlier run on the same split."""
+    if not path.exists():
+        return {}
+    old = json.loads(path.read_text())
+    if old.get("val_frames") != val_frames:
+        return {}  # another split size: the tables would not compare
+    return {a: t | {"machine": t.get("machine", old["machine"])}
+            for a, t in old["tables"].items() if a not in archs}
 
 
 if __name__ == "__main__":

@@ -137,12 +137,13 @@ def _f(x: float | None, fmt: str = ".3f") -> str:
 def multires_section(d: dict) -> list[str]:
     paper = d["paper"]
     lines = ["## Multi-resolution MURAL against separate models (`benchmarks/multires.py`)", "",
-             _machine_line(d), "", f"Simulated val split, {d['val_frames']} keyframes; mAP "
+             f"Simulated val split, {d['val_frames']} keyframes; mAP "
              "through the devkit's algorithms.", ""]
     for arch, t in d["tables"].items():
         sizes = list(t["mural_mAP"])
-        lines += [f"### {arch} (MURAL run `{t['mural_run']}`)", "",
-                  "| pillar size | baseline mAP | MURAL mAP | MURAL - baseline | paper (PillarNet) |",
+        lines += [f"### {arch} (MURAL run `{t['mural_run']}`)", ""]
+        lines += [_machine_line(t if "machine" in t else d), ""]  # tables may differ in age
+        lines += ["| pillar size | baseline mAP | MURAL mAP | MURAL - baseline | paper (PillarNet) |",
                   "|---|---|---|---|---|"]
         for i, s in enumerate(sizes):
             b = t["baseline_mAP"].get(s)
