@@ -5,7 +5,8 @@ Needs finished runs of ``benchmarks/train_baselines.py``: for each architecture 
 compared), the MURAL model ``mural_A`` (three resolutions, resolution-aware BN; else the
 fine-tuned ``mural_A_ft``) and, for the ablation, its shared-BN twin trained by the same
 recipe (``mural_A_sharedbn`` or ``mural_A_sharedbn_ft``).
-Writes ``benchmarks/results/multires.json`` and ``benchmarks/results/bn_parameters.png``:
+Writes ``benchmarks/results/multires.json`` and the BN-parameter figures
+``benchmarks/results/bn_parameters.png`` (pp) and ``bn_parameters_pn.png``:
 
 - per-resolution mAP of MURAL against the separately trained baselines;
 - synthesized resolutions (``--grids``) against their trained neighbours;
@@ -101,13 +102,13 @@ def arch_tables(prefix: str, runs: Path, frames, grids: str) -> dict | None:
         shared_map = mean_ap_at(shared, frames, SIZES)
         table["normalized_without_rabn"] = {s: 100 * shared_map[s] / ref for s in SIZES}
         table["normalized_with_rabn"] = {s: 100 * mural_map[s] / ref for s in SIZES}
-    if prefix == "pp":
-        table |= synthesized_table(mural, run / "synthesized.safetensors", frames, grids, mural_map)
+    table |= synthesized_table(prefix, mural, run / "synthesized.safetensors", frames, grids,
+                               mural_map)
     return table
 
 
-def synthesized_table(mural: Path, out: Path, frames, grids: str,
-                      mural_map: dict[str, float]) -> dict:
+def synthesized_table(prefix: str, mural: Path, out: Path, frames, grids: str,
+                      mural_map: dict[str, float]) -> dict:  # fmt: skip
     """Each synthesized resolution's mAP beside its trained neighbours' (MURAL's own)."""
     report = synthesize(mural, [int(g) for g in grids.split(",")], out)
     model = build_from_checkpoint(out)
@@ -122,15 +123,16 @@ def synthesized_table(mural: Path, out: Path, frames, grids: str,
             "finer_neighbour_mAP": finer[-1] if finer else None,
             "coarser_neighbour_mAP": coarser[0] if coarser else None,
         }
-    plot_bn_parameters(bn_parameter_means(out), RESULTS / "bn_parameters.png")
-    return {"synthesized": rows, "synthesis_clamped_variances": report.clamped}
+    figure = "bn_parameters.png" if prefix == "pp" else f"bn_parameters_{prefix}.png"
+    plot_bn_parameters(bn_parameter_means(out), RESULTS / figure)
+    return {"synthesized": rows, "synthesis_clamped_variances": report.clamped, "bn_figure": figure}
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs-dir", default=str(REPO / "runs"))
     p.add_argument("--grids", default="224,160,104",
-                   help="grids to synthesize for PointPillars (default 224,160,104: 0.286, "
+                   help="grids to synthesize (default 224,160,104: 0.286, "
                    "0.4 and 0.615 m, as shipped: two between trained grids, one beyond the coarsest)")
     p.add_argument("--scenes", type=int, default=10)
     p.add_argument("--frames", type=int, default=10)

@@ -168,7 +168,7 @@ def multires_section(d: dict) -> list[str]:
             lines.append("")
         if "synthesized" in t:
             lines += ["Synthesized resolutions (BN parameters from a quadratic in grid area; "
-                      "`benchmarks/results/bn_parameters.png`):", "",
+                      f"`benchmarks/results/{t.get('bn_figure', 'bn_parameters.png')}`):", "",
                       "| pillar size | grid | mAP | finer trained | coarser trained |",
                       "|---|---|---|---|---|"]
             for name, r in t["synthesized"].items():
