@@ -71,12 +71,12 @@ SHIPPED: tuple[Shipped, ...] = (
             "MURAL PointPillars: one set of weights for 0.25 / 0.32 / 0.5 m pillars "
             "(resolution-aware BatchNorm), plus synthesized resolutions"),
     Shipped("pillarnet_synth", ("mural_pn", "mural_pn_ft", "pn_0.250"), False,
-            "PillarNet (sparse 2-D pillar backbone), MURAL multi-resolution when mural_pn "
-            "exists, else the fixed 0.25 m baseline"),
+            "PillarNet (sparse 2-D pillar backbone): MURAL multi-resolution from mural_pn or "
+            "mural_pn_ft where one is trained, else the fixed 0.25 m baseline"),
     Shipped("centerpoint_synth", ("mural_cp_ft", "cp_0.250"), False,
-            "CenterPoint (voxel-based, sparse 3-D backbone), MURAL multi-resolution when "
-            "mural_cp_ft exists, else 0.25 m only; BatchNorm synthesis does not apply to "
-            "voxel models"),
+            "CenterPoint (voxel-based, sparse 3-D backbone): MURAL multi-resolution from "
+            "mural_cp_ft where it is trained, else 0.25 m only; BatchNorm synthesis does not "
+            "apply to voxel models"),
 )
 
 
