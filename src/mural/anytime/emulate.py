@@ -22,10 +22,10 @@ the same cell as it does in the detector and the counts are exact, not estimates
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -212,7 +212,7 @@ class Occupancy:
         sel = self._points_in(tuple(g.point_range))
         nx, ny, nz = g.shape
         sides = (nx, ny, nz) if self.ndim == 3 else (nx, ny)
-        cells = int(np.prod(sides))
+        cells = math.prod(sides)
         # int32 keys and a bincount: 2.5x faster than int64 keys and an index_put on 300k
         # points (one CPU thread); the keys are the same cells either way
         itype = torch.int32 if cells < 2**31 else torch.int64
