@@ -20,6 +20,9 @@ period is the largest deadline (at least the 250 ms default) so that no deadline
 
     python benchmarks/deadlines.py --mural reference/mural_pp_synth.safetensors \\
         --fixed runs/pp_0.250/model.safetensors runs/pp_0.320/model.safetensors
+    python benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors \\
+        --fixed runs/pn_0.250/model.safetensors runs/pn_0.320/model.safetensors \\
+        runs/pn_0.500/model.safetensors --out benchmarks/results/deadlines_pn --threads 1
 """
 
 from __future__ import annotations

@@ -228,7 +228,8 @@ def deadlines_section(d: dict) -> list[str]:
             lines.append(f"- {1e3 * p['deadline_s']:.0f} ms: {sel}")
     lines += ["", "Ablation (paper: SS, DS, DS-APS, DS-APS-DCO, DS-APS-DCO-FRC):", "",
               ablation_table(d).strip()]
-    return [*lines, "", "Figures: `benchmarks/results/deadlines_pp/accuracy_vs_deadline.png`, "
+    folder = "deadlines_pp" if d["arch"] == "pointpillars" else "deadlines_pn"
+    return [*lines, "", f"Figures: `benchmarks/results/{folder}/accuracy_vs_deadline.png`, "
             "`selection_rates.png`; tables `ablation.md`, `miss_rates.md` beside them.", ""]
 
 
@@ -257,6 +258,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("multires", "benchmarks/multires.py", multires_section),
     ("latency", "benchmarks/latency.py", latency_section),
     ("deadlines_pp", "benchmarks/deadlines.py", deadlines_section),
+    ("deadlines_pn", "benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors",
+     deadlines_section),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
 ]
 
