@@ -9,8 +9,9 @@ hazard and the hazard is ahead of the ego. Per such keyframe it records the poin
 hazard and, per resolution, the best detection within ``--radius`` m of the hazard's centre
 (class, score, centre error).
 
-Per scenario, seed and resolution the summary gives the time from the hazard's first
-visibility (at least 5 points, the oracle's rule) to its first detection (score at least the
+Per scenario, seed and resolution the summary gives the time from the hazard's emergence
+(the start of its last unbroken stretch of visibility, at least 5 points: the oracle's rule)
+to its first detection (score at least the
 closed loop's threshold, centre within 2 m): the reaction time the detector adds before any
 latency. ``benchmarks/results/hazard_visibility.json``:
 
@@ -20,6 +21,7 @@ latency. ``benchmarks/results/hazard_visibility.json``:
 from __future__ import annotations
 
 import argparse
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -89,9 +91,23 @@ def probe_run(model: Any, scenario: str, seed: int, radius: float) -> list[dict[
     return probe.rows
 
 
+def emerged_at(rows: list[dict[str, Any]], gap: float = 0.3) -> float | None:
+    """Start of the last unbroken stretch in which the hazard is visible: a glimpse far
+    away (the truck through its alley) is not what the ego must react to."""
+    start = last = None
+    for r in rows:
+        if r["points"] < VISIBLE_POINTS:
+            continue
+        if last is None or r["t"] - last > gap:
+            start = r["t"]
+        last = r["t"]
+    return start
+
+
 def reaction(rows: list[dict[str, Any]], res: str, threshold: float) -> dict[str, Any]:
-    """First visibility, first detection at ``res`` and the delay between them (seconds)."""
-    seen = next((r["t"] for r in rows if r["points"] >= VISIBLE_POINTS), None)
+    """Emergence (:func:`emerged_at`), first detection at ``res`` after it and the delay
+    between them (seconds)."""
+    seen = emerged_at(rows)
     found = next((r["t"] for r in rows if seen is not None and r["t"] >= seen
                   and (b := r["best"].get(res)) and b["score"] >= threshold
                   and b["dist"] <= MATCH_DIST), None)
@@ -110,20 +126,24 @@ def main() -> None:
     ap.add_argument("--radius", type=float, default=4.0, help="m around the hazard searched")
     ap.add_argument("--score-threshold", type=float, default=DEFAULT_SCORE)
     ap.add_argument("--out", default=str(RESULTS / "hazard_visibility.json"))
+    ap.add_argument("--resummarize", action="store_true",
+                    help="recompute the summary from the frames already in --out (no runs)")
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    model = build_from_checkpoint(args.checkpoint).eval()
-    trained = [r.name for r in model.resolutions if not r.synthesized]
-    runs = []
-    jobs = [(s, k) for s in args.scenarios.split(",") for k in range(args.seeds)]
-    for scenario, seed in tqdm(jobs, desc="hazard runs"):
-        rows = probe_run(model, scenario, seed, args.radius)
-        runs.append({"scenario": scenario, "seed": seed, "frames": rows,
-                     "reaction": {r: reaction(rows, r, args.score_threshold) for r in trained}})
+    if args.resummarize:
+        runs = json.loads(Path(args.out).read_text())["runs"]
+    else:
+        torch.set_num_threads(1)
+        model = build_from_checkpoint(args.checkpoint).eval()
+        runs = [{"scenario": s, "seed": k, "frames": probe_run(model, s, k, args.radius)}
+                for s, k in tqdm([(s, k) for s in args.scenarios.split(",")
+                                  for k in range(args.seeds)], desc="hazard runs")]
+    trained = sorted({res for run in runs for row in run["frames"] for res in row["best"]})
+    for run in runs:
+        run["reaction"] = {r: reaction(run["frames"], r, args.score_threshold) for r in trained}
     for run in runs:
         cells = [f"{r} {x['delay_s'] if x['delay_s'] is not None else 'never'}"
                  for r, x in run["reaction"].items()]
-        print(f"{run['scenario']} seed {run['seed']}: visible at "
+        print(f"{run['scenario']} seed {run['seed']}: emerges at "
               f"{run['reaction'][trained[0]]['visible_at']} s; detection delay (s): "
               + ", ".join(cells))
     atomic_write_json(args.out, {"checkpoint": args.checkpoint, "score_threshold": args.score_threshold,
