@@ -113,7 +113,7 @@ def reaction(rows: list[dict[str, Any]], res: str, threshold: float) -> dict[str
                   and b["dist"] <= MATCH_DIST), None)
     after = [b["score"] for r in rows if seen is not None and r["t"] >= seen
              and (b := r["best"].get(res))]
-    return {"visible_at": seen, "detected_at": found,
+    return {"emerged_at": seen, "detected_at": found,
             "delay_s": None if seen is None or found is None else round(found - seen, 3),
             "median_score_while_visible": float(np.median(after)) if after else None}
 
@@ -144,7 +144,7 @@ def main() -> None:
         cells = [f"{r} {x['delay_s'] if x['delay_s'] is not None else 'never'}"
                  for r, x in run["reaction"].items()]
         print(f"{run['scenario']} seed {run['seed']}: emerges at "
-              f"{run['reaction'][trained[0]]['visible_at']} s; detection delay (s): "
+              f"{run['reaction'][trained[0]]['emerged_at']} s; detection delay (s): "
               + ", ".join(cells))
     atomic_write_json(args.out, {"checkpoint": args.checkpoint, "score_threshold": args.score_threshold,
                                  "match_dist_m": MATCH_DIST, "visible_points": VISIBLE_POINTS,
