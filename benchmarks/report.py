@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 from mural.atomic import atomic_write_text
@@ -200,7 +201,7 @@ def latency_section(d: dict) -> list[str]:
     return [*lines, "", "Paper: DS overhead 3.23 ms for PillarNet on a Jetson Orin.", ""]
 
 
-def deadlines_section(d: dict) -> list[str]:
+def deadlines_section(d: dict, folder: str) -> list[str]:
     ds = [f"{x:.0f} ms" for x in d["deadlines_ms"]]
     ref = d["reference"]
     lines = [f"## Open loop under deadlines, {d['arch']} (`benchmarks/deadlines.py`)", "",
@@ -228,7 +229,6 @@ def deadlines_section(d: dict) -> list[str]:
             lines.append(f"- {1e3 * p['deadline_s']:.0f} ms: {sel}")
     lines += ["", "Ablation (paper: SS, DS, DS-APS, DS-APS-DCO, DS-APS-DCO-FRC):", "",
               ablation_table(d).strip()]
-    folder = "deadlines_pp" if d["arch"] == "pointpillars" else "deadlines_pn"
     return [*lines, "", f"Figures: `benchmarks/results/{folder}/accuracy_vs_deadline.png`, "
             "`selection_rates.png`; tables `ablation.md`, `miss_rates.md` beside them.", ""]
 
@@ -257,9 +257,10 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("dense_opt", "benchmarks/dense_opt.py", dense_opt_section),
     ("multires", "benchmarks/multires.py", multires_section),
     ("latency", "benchmarks/latency.py", latency_section),
-    ("deadlines_pp", "benchmarks/deadlines.py", deadlines_section),
+    # the figures of a sweep lie in the folder named like its JSON (deadlines.py --out)
+    ("deadlines_pp", "benchmarks/deadlines.py", partial(deadlines_section, folder="deadlines_pp")),
     ("deadlines_pn", "benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors",
-     deadlines_section),
+     partial(deadlines_section, folder="deadlines_pn")),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
 ]
 
