@@ -4,7 +4,10 @@ Needs finished runs of ``benchmarks/train_baselines.py``: for each architecture 
 (pp, pn), the fixed baselines ``A_0.250``, ``A_0.320``, ``A_0.500`` (those that exist are
 compared), the MURAL model ``mural_A`` (three resolutions, resolution-aware BN; else the
 fine-tuned ``mural_A_ft``) and, for the ablation, its shared-BN twin trained by the same
-recipe (``mural_A_sharedbn`` or ``mural_A_sharedbn_ft``).
+recipe (``mural_A_sharedbn`` or ``mural_A_sharedbn_ft``). ``--mural-run`` evaluates another
+MURAL run instead. A baseline or ablation run that is no longer on disk keeps its numbers from
+the existing JSON (same split; evaluation is deterministic), and the table says so
+(``baseline_source``, ``ablation_mural_run``).
 Writes ``benchmarks/results/multires.json`` and the BN-parameter figures
 ``benchmarks/results/bn_parameters.png`` (pp) and ``bn_parameters_pn.png``:
 
@@ -14,7 +17,7 @@ Writes ``benchmarks/results/multires.json`` and the BN-parameter figures
 - parameter memory of MURAL against N separate models, from the real state dicts;
 - the BN-parameter figure (channel means per layer against grid area).
 
-    python benchmarks/multires.py [--grids 224,160,104] [--archs pn]
+    python benchmarks/multires.py [--grids 224,160,104] [--archs pn] [--mural-run mural_pn_ft]
 """
 
 from __future__ import annotations
@@ -65,46 +68,74 @@ def mean_ap_at(ckpt: Path, frames, sizes) -> dict[str, float]:
     return out
 
 
-def mural_run(runs: Path, prefix: str) -> Path | None:
-    """The from-scratch MURAL run where it exists, else the fine-tuned one."""
-    for name in (f"mural_{prefix}", f"mural_{prefix}_ft"):
-        if (runs / name / "model.safetensors").exists():
-            return runs / name
+def mural_run(runs: Path, prefix: str, name: str | None = None) -> Path | None:
+    """The run ``name`` where given, else the from-scratch MURAL run where it exists, else
+    the fine-tuned one."""
+    for n in [name] if name else (f"mural_{prefix}", f"mural_{prefix}_ft"):
+        if (runs / n / "model.safetensors").exists():
+            return runs / n
     return None
 
 
-def arch_tables(prefix: str, runs: Path, frames, grids: str) -> dict | None:
-    run = mural_run(runs, prefix)
-    bases = {s: runs / f"{prefix}_{s}" / "model.safetensors" for s in SIZES}
-    bases = {s: b for s, b in bases.items() if b.exists()}
-    if run is None or not bases:
+def baseline_maps(prefix: str, runs: Path, frames, old: dict) -> tuple[dict, dict, Path | None]:
+    """Each fixed baseline's mAP: evaluated where its run is on disk, else kept from the
+    earlier table on the same split (evaluation is deterministic). Returns the mAPs, where
+    each came from and the finest baseline's weights (for the parameter count) if on disk."""
+    maps, source, one = {}, {}, None
+    for s in SIZES:
+        path = runs / f"{prefix}_{s}" / "model.safetensors"
+        if path.exists():
+            maps[s], source[s] = mean_ap_at(path, frames, [s])[s], "evaluated"
+            one = one or path
+        elif s in old.get("baseline_mAP", {}):
+            maps[s] = old["baseline_mAP"][s]
+            source[s] = f"kept from the table of {old.get('machine', {}).get('time', '?')}"
+    return maps, source, one
+
+
+def arch_tables(prefix: str, runs: Path, frames, grids: str, old: dict,
+                mural_name: str | None = None) -> dict | None:  # fmt: skip
+    run = mural_run(runs, prefix, mural_name)
+    base_map, base_source, one = baseline_maps(prefix, runs, frames, old)
+    if run is None or not base_map:
         return None
     mural = run / "model.safetensors"
-    base_map = {s: mean_ap_at(p, frames, [s])[s] for s, p in bases.items()}
     mural_map = mean_ap_at(mural, frames, SIZES)
-    one = bases.get("0.250") or next(iter(bases.values()))
+    one_mib = param_mib(one) if one else old["param_mib"]["one_baseline"]
     table: dict = {
         "mural_run": run.name,
         "baseline_mAP": base_map,
+        "baseline_source": base_source,
         "mural_mAP": mural_map,
         "mural_minus_baseline": {s: mural_map[s] - base_map[s] for s in base_map},
-        "param_mib": {"mural": param_mib(mural), "one_baseline": param_mib(one),
-                      "n_baselines": len(SIZES) * param_mib(one)},
+        "param_mib": {"mural": param_mib(mural), "one_baseline": one_mib,
+                      "n_baselines": len(SIZES) * one_mib},
     }
     table["param_ratio_mural_over_one"] = table["param_mib"]["mural"] / table["param_mib"]["one_baseline"]
-    # the ablation trained by the same recipe: mural_A -> mural_A_sharedbn, mural_A_ft ->
-    # mural_A_sharedbn_ft
-    shared_name = run.name.replace(f"mural_{prefix}", f"mural_{prefix}_sharedbn", 1)
-    shared = runs / shared_name / "model.safetensors"
-    if shared.exists() and "0.250" in base_map:
-        table["sharedbn_run"] = shared_name
-        ref = base_map["0.250"] or float("nan")
-        shared_map = mean_ap_at(shared, frames, SIZES)
-        table["normalized_without_rabn"] = {s: 100 * shared_map[s] / ref for s in SIZES}
-        table["normalized_with_rabn"] = {s: 100 * mural_map[s] / ref for s in SIZES}
+    table |= ablation(prefix, runs, run.name, frames, base_map, mural_map, old)
     table |= synthesized_table(prefix, mural, run / "synthesized.safetensors", frames, grids,
                                mural_map)
     return table
+
+
+def ablation(prefix: str, runs: Path, run_name: str, frames, base_map: dict, mural_map: dict,
+             old: dict) -> dict:  # fmt: skip
+    """Without vs with resolution-aware BN, the shared-BN twin trained by the same recipe
+    (mural_A -> mural_A_sharedbn, mural_A_ft -> mural_A_sharedbn_ft), normalized to the
+    finest baseline; kept from the earlier table when the twin is not on disk."""
+    keys = ("sharedbn_run", "normalized_without_rabn", "normalized_with_rabn", "ablation_mural_run")
+    shared_name = run_name.replace(f"mural_{prefix}", f"mural_{prefix}_sharedbn", 1)
+    shared = runs / shared_name / "model.safetensors"
+    if not (shared.exists() and "0.250" in base_map):
+        kept = {k: old[k] for k in keys if k in old}
+        if kept:
+            kept.setdefault("ablation_mural_run", old.get("mural_run"))
+        return kept
+    ref = base_map["0.250"] or float("nan")
+    shared_map = mean_ap_at(shared, frames, SIZES)
+    return {"sharedbn_run": shared_name, "ablation_mural_run": run_name,
+            "normalized_without_rabn": {s: 100 * shared_map[s] / ref for s in SIZES},
+            "normalized_with_rabn": {s: 100 * mural_map[s] / ref for s in SIZES}}
 
 
 def synthesized_table(prefix: str, mural: Path, out: Path, frames, grids: str,
@@ -139,16 +170,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--archs", default=",".join(ARCHS),
                    help="architectures to evaluate (default pp,pn); the tables of the others "
                    "are kept from the existing multires.json")
+    p.add_argument("--mural-run", default=None,
+                   help="the MURAL run to evaluate (one architecture only; default mural_A, "
+                   "else mural_A_ft)")
     args = p.parse_args(argv)
     archs = [a for a in args.archs.split(",") if a]
     if bad := set(archs) - set(ARCHS):
         p.error(f"--archs: unknown {sorted(bad)}; choose from {', '.join(ARCHS)}")
+    if args.mural_run and len(archs) != 1:
+        p.error("--mural-run names one architecture's run: give --archs too")
     recipe = load_recipe("val")
     frames = list(iter_frames(recipe, recipe_seeds(recipe, args.scenes), args.frames))
     out = RESULTS / "multires.json"
-    tables = kept_tables(out, archs, len(frames))
+    old = earlier_tables(out, len(frames))
+    tables = {a: t for a, t in old.items() if a not in archs}
     for a in archs:
-        table = arch_tables(a, Path(args.runs_dir), frames, args.grids)
+        table = arch_tables(a, Path(args.runs_dir), frames, args.grids, old.get(a, {}),
+                            args.mural_run)
         if table is not None:
             tables[a] = table | {"machine": machine()}
     missing = [a for a in ARCHS if a not in tables]
@@ -162,15 +200,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def kept_tables(path: Path, archs: list[str], val_frames: int) -> dict:
-    """The tables of architectures not evaluated now, from an earlier run on the same split."""
+def earlier_tables(path: Path, val_frames: int) -> dict:
+    """The tables of an earlier run on the same split, each with its machine."""
     if not path.exists():
         return {}
     old = json.loads(path.read_text())
     if old.get("val_frames") != val_frames:
         return {}  # another split size: the tables would not compare
-    return {a: t | {"machine": t.get("machine", old["machine"])}
-            for a, t in old["tables"].items() if a not in archs}
+    return {a: t | {"machine": t.get("machine", old["machine"])} for a, t in old["tables"].items()}
 
 
 if __name__ == "__main__":

@@ -151,6 +151,10 @@ def multires_section(d: dict) -> list[str]:
             diff = t["mural_minus_baseline"].get(s)
             lines.append(f"| {s} | {_f(b)} | {t['mural_mAP'][s]:.3f} | {_f(diff, '+.3f')} "
                          f"| {paper['mural_minus_baseline_pillarnet'][i]:+.3f} |")
+        kept = sorted({v for v in t.get("baseline_source", {}).values() if v != "evaluated"})
+        if kept:
+            lines += ["", "Baselines whose runs are no longer on disk: " + "; ".join(kept)
+                      + " (same split, deterministic evaluation)."]
         pm = t["param_mib"]
         lines += ["", f"Parameters: MURAL {pm['mural']:.3f} MiB against {pm['one_baseline']:.3f} "
                   f"MiB for one baseline ({t['param_ratio_mural_over_one']:.4f} x; "
@@ -158,9 +162,9 @@ def multires_section(d: dict) -> list[str]:
                   f"{paper['param_mib_mural_vs_one'][0]} vs 6 x {paper['param_mib_mural_vs_one'][1]} MiB.",
                   ""]
         if "normalized_without_rabn" in t:
-            lines += [f"Without resolution-aware BN: run `{t.get('sharedbn_run', 'n/a')}` (same "
-                      "recipe, one BatchNorm for every pillar size); normalized to the 0.25 m "
-                      "baseline.", "", "| normalized mAP | " + " | ".join(sizes) + " | paper |",
+            lines += [f"Without resolution-aware BN: run `{t.get('sharedbn_run', 'n/a')}` against "
+                      f"`{t.get('ablation_mural_run', t['mural_run'])}` (same recipe, one "
+                      "BatchNorm for every pillar size); normalized to the 0.25 m baseline.", "", "| normalized mAP | " + " | ".join(sizes) + " | paper |",
                       "|---" * (len(sizes) + 2) + "|"]
             for key in ("normalized_without_rabn", "normalized_with_rabn"):
                 cells = " | ".join(f"{t[key][s]:.0f}" for s in sizes)

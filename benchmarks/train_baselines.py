@@ -31,15 +31,26 @@ class Run:
     sizes: list[float]  # pillar sizes trained together
     shared_bn: bool = False
     epochs: int | None = None  # None: the config's
-    init_from: str | None = None  # a run whose final weights start this one (fine-tuning)
+    # a run whose final weights start this one (fine-tuning), or a shipped model's path
+    # relative to the repository (it ends in .safetensors)
+    init_from: str | None = None
+    lr: float | None = None  # peak of the one-cycle schedule; None: the config's
+    extra_caches: tuple[str, ...] = ()  # frame caches added to the data (repo-relative)
 
     def train_overrides(self, runs_dir: Path) -> dict[str, object]:
         out: dict[str, object] = {}
         if self.epochs is not None:
             out["epochs"] = self.epochs
+        if self.lr is not None:
+            out["lr"] = self.lr
         if self.init_from is not None:
-            out["init_from"] = str(runs_dir / self.init_from / "model.safetensors")
+            shipped = self.init_from.endswith(".safetensors")
+            start = REPO / self.init_from if shipped else runs_dir / self.init_from / "model.safetensors"
+            out["init_from"] = str(start)
         return out
+
+    def data_overrides(self) -> dict[str, object]:
+        return {"extra_caches": [str(REPO / c) for c in self.extra_caches]} if self.extra_caches else {}
 
 
 PP, PN, CP = ("configs/pointpillars_synth.yaml", "configs/pillarnet_synth.yaml",
@@ -60,6 +71,16 @@ RUNS: dict[str, Run] = {
     "mural_pp_ft": Run(PP, ALL, epochs=2, init_from="pp_0.250"),
     # Its shared-BN ablation: the same start and schedule, one BatchNorm for all sizes.
     "mural_pp_sharedbn_ft": Run(PP, ALL, shared_bn=True, epochs=2, init_from="pp_0.250"),
+    # A second, gentler cycle on top of the shipped mural_pp_ft (peak LR a third of the
+    # first), for the 0.25 m gap that run leaves (the fine-tune's first steps at full LR
+    # pull the 0.25 m weights towards the coarser sizes).
+    "mural_pp_ft2": Run(PP, ALL, epochs=2, init_from="reference/mural_pp_synth.safetensors",
+                        lr=0.001),
+    # The closed loop's model: the shipped mural_pp_ft, one more gentle cycle on the train
+    # recipe plus keyframes of oracle drives through the closed-loop scenarios at seeds
+    # 1000-1005 (evaluation uses 0-9), recorded by benchmarks/drive_frames.py first.
+    "mural_pp_drive": Run(PP, ALL, epochs=1, init_from="reference/mural_pp_synth.safetensors",
+                          lr=0.001, extra_caches=("cache/drive_train",)),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
@@ -97,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(out)
         result = run_training(REPO / run.config, out, resume=resume, resolutions_override=run.sizes,
                               shared_bn=run.shared_bn,
-                              train_overrides=run.train_overrides(Path(args.out)), progress=False)
+                              train_overrides=run.train_overrides(Path(args.out)),
+                              data_overrides=run.data_overrides(), progress=False)
         print(f"{name}: {result.steps} steps, {(time.time() - t0) / 60:.1f} min this call", flush=True)
     return 0
 

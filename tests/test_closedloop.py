@@ -377,3 +377,27 @@ def test_report_writes_tables_json_and_strip(tmp_path) -> None:  # noqa: ANN001
     assert "| blind |" in md and "1/1" in md and "Median time" in md
     assert paths["strip"].read_bytes()[:4] == b"\x89PNG"
     assert summarize([fast])["methods"]["oracle:50"]["mean_latency_ms"] == pytest.approx(50.0)
+
+
+def test_recorded_drive_keeps_annotated_keyframes_densely_near_the_hazard() -> None:
+    from mural.closedloop.recording import FIRST_TRAINING_SEED, RecordingError, record_drive
+    from mural.data.sim.geometry import points_in_boxes
+
+    with pytest.raises(RecordingError, match="evaluation"):
+        record_drive("jaywalker", 3)
+    with pytest.raises(RecordingError, match="near_every"):
+        record_drive("jaywalker", FIRST_TRAINING_SEED, every=0.5, near_every=1.0)
+    frames = record_drive("jaywalker", FIRST_TRAINING_SEED, every=2.0, near_every=0.2)
+    gaps = np.diff([f.timestamp for f in frames])
+    assert gaps.min() == pytest.approx(0.2, abs=0.06) and gaps.max() >= 1.9
+    sc = build_scenario("jaywalker", FIRST_TRAINING_SEED)
+    walker = sc.world.objects[sc.hazards[0]]
+    seen = 0
+    for f in frames:
+        assert f.scene == f"drive_jaywalker_{FIRST_TRAINING_SEED:05d}" and len(f.boxes) > 0
+        # the annotations count the points of the merged cloud, as the simulator's frames do
+        np.testing.assert_array_equal(f.num_lidar_pts, points_in_boxes(f.cloud.points, f.boxes.data))
+        ids = [i.rsplit("_", 1)[-1] for i in f.instance_ids]
+        if f"{walker.uid:04d}" in ids:
+            seen += int(f.num_lidar_pts[ids.index(f"{walker.uid:04d}")] > 0)
+    assert seen >= 5  # the jaywalker, hit, on the dense stretch

@@ -256,9 +256,38 @@ def test_init_from_a_single_resolution_run_fills_every_batchnorm_slot(tmp_path) 
     multi = train(_run(init_from=str(single.checkpoint), epochs=1), tmp_path / "multi",
                   frames_train=random_frames(2), progress=False, on_resolution=check_first_forward)
     assert checked and load_meta(multi.checkpoint).resolution_aware_bn
-    with pytest.raises(CheckpointError, match="resolution-aware"):
-        train(_run(init_from=str(multi.checkpoint), epochs=1), tmp_path / "again",
-              frames_train=random_frames(2), progress=False)  # fmt: skip
+
+
+def test_init_from_a_multires_checkpoint_keeps_each_slot_and_drops_synthesized(tmp_path) -> None:
+    from mural.anytime.synthesis import synthesize
+    from mural.models.norm import ResolutionAwareBatchNorm
+
+    sizes = [0.2, 0.25, 0.5]  # grids 80, 64, 32: three, so that synthesis can fit
+    multi = train(_run(resolutions=sizes, epochs=1), tmp_path / "multi",
+                  frames_train=random_frames(2), progress=False)  # fmt: skip
+    synth = tmp_path / "synth"
+    synthesize(multi.checkpoint, [48], synth)
+    start = safetensors.torch.load_file(str(multi.checkpoint.with_suffix(".safetensors")))
+    checked: list[str] = []
+
+    def check_first_forward(model: torch.nn.Module, index: int, size: float) -> None:
+        if checked:
+            return
+        for name, m in model.named_modules():
+            if isinstance(m, ResolutionAwareBatchNorm):
+                assert m.num_slots == len(sizes)  # the synthesized slot is not trained on
+                assert all(torch.equal(s.running_var, start[f"{name}.slots.{k}.running_var"])
+                           for k, s in enumerate(m.slots))  # fmt: skip
+                checked.append(name)
+
+    again = train(_run(resolutions=sizes, init_from=str(synth), epochs=1), tmp_path / "again",
+                  frames_train=random_frames(2), progress=False, on_resolution=check_first_forward)
+    assert checked and [r.pillar_size for r in load_meta(again.checkpoint).resolutions] == sizes
+    for other, why in (({"resolutions": [0.25, 0.5]}, "trained at"),
+                       ({"resolutions": [0.25]}, "resolution-aware")):  # fmt: skip
+        with pytest.raises(CheckpointError, match=why):
+            train(_run(init_from=str(synth), epochs=1, **other), tmp_path / f"bad{len(other)}",
+                  frames_train=random_frames(2), progress=False)  # fmt: skip
 
 
 def test_run_config_rejects_unknown_keys_and_wrong_types(tmp_path) -> None:
@@ -404,3 +433,17 @@ def test_training_log_counts_a_resumed_step_once_and_tolerates_a_torn_last_line(
         read_training_log(log)
     with pytest.raises(TrainingLogError, match="not found"):
         read_training_log(tmp_path / "absent.jsonl")
+
+
+def test_extra_caches_add_their_frames_after_the_base_data(tmp_path, monkeypatch) -> None:
+    from mural.train import trainer
+
+    extra = random_frames(3, seed=7)
+    cache_frames(extra, tmp_path / "drives")
+    base = random_frames(2)
+    monkeypatch.setattr(trainer, "_base_frames", lambda run, out, info: base)
+    run = RunConfig.model_validate({"model": TINY_MODEL,
+                                    "data": {"extra_caches": [str(tmp_path / "drives")]}})
+    frames = trainer.frames_from_config(run, tmp_path, DistInfo(0, 1, 0, torch.device("cpu"), False))
+    assert [f.token for f in (frames[i] for i in range(len(frames)))] == \
+        [f.token for f in [*base, *extra]]

@@ -47,9 +47,10 @@ class TrainConfig(_Strict):
     find_unused_parameters: bool = False
     init_from: str | None = Field(
         default=None,
-        description="a plain-BatchNorm checkpoint of the same architecture and class list whose "
-        "weights start this run (fine-tuning); a multi-resolution run copies its BatchNorm "
-        "parameters and statistics into every slot",
+        description="a checkpoint of the same architecture and class list whose weights start "
+        "this run (fine-tuning): a plain-BatchNorm one has its BatchNorm copied into every "
+        "slot of a multi-resolution run; a resolution-aware one must have been trained at "
+        "exactly this run's pillar sizes (its synthesized slots are left out)",
     )
 
     @field_validator("resolutions")
@@ -77,6 +78,11 @@ class DataConfig(_Strict):
         default=None, description="frame cache folder; default: OUT_DIR/frame_cache"
     )
     path: str | None = Field(default=None, description="nuScenes folder instead of simulation")
+    extra_caches: list[str] = Field(
+        default_factory=list,
+        description="frame cache folders (mural.data.dataset.cache_frames, e.g. recorded "
+        "closed-loop drives) whose frames are added to the training data",
+    )
     split: str | None = None
     sweeps: int = Field(default=10, ge=1)
 

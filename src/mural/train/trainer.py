@@ -48,7 +48,7 @@ import torch
 import torch.distributed as dist
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import ConcatDataset, DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from mural.atomic import atomic_write_json, atomic_write_text
@@ -56,6 +56,7 @@ from mural.config import parse_config
 from mural.data.dataset import Batch, FrameDataset, cache_frames, cache_key, collate, load_cached
 from mural.models.checkpoint import (
     CheckpointError,
+    CheckpointMeta,
     check_compatible,
     check_slots,
     load_checkpoint,
@@ -191,7 +192,16 @@ class MultiResolutionLoss(nn.Module):
 
 def frames_from_config(run: RunConfig, out_dir: Path, info: DistInfo) -> Sequence[Frame]:
     """The training frames a run config names: a source on disk, or simulated scenes read
-    from (and on first use written to) the frame cache."""
+    from (and on first use written to) the frame cache; then the frames of its extra caches."""
+    base = _base_frames(run, out_dir, info)
+    if not run.data.extra_caches:
+        return base
+    # indexable and sized, all FrameDataset needs
+    extra = [load_cached(c) for c in run.data.extra_caches]
+    return ConcatDataset([base, *extra])  # type: ignore[list-item,return-value]
+
+
+def _base_frames(run: RunConfig, out_dir: Path, info: DistInfo) -> Sequence[Frame]:
     data = run.data
     if data.path is not None:
         from mural.data.sources import open_source
@@ -347,9 +357,10 @@ def _build(run: RunConfig, frames: Sequence[Frame], out_dir: Path, resume: bool,
     np.random.seed(t.seed)
     random.seed(t.seed)
     detector = Detector(run.model).to(info.device)
+    multires = len(run.resolutions) > 1 and not shared_bn
     if t.init_from is not None and latest is None:
-        _init_weights(detector, Path(t.init_from), run)
-    if len(run.resolutions) > 1 and not shared_bn:
+        _init_weights(detector, Path(t.init_from), run, multires)
+    elif multires:
         # before the optimizer is built: it must hold the per-slot BatchNorm parameters
         make_multires(detector)
     optimizer = torch.optim.AdamW(
@@ -365,20 +376,51 @@ def _build(run: RunConfig, frames: Sequence[Frame], out_dir: Path, resume: bool,
     return _Setup(run, info, folder, detector, optimizer, schedule, dataset, per_epoch, step)
 
 
-def _init_weights(detector: Detector, path: Path, run: RunConfig) -> None:
-    """Start from a plain-BN checkpoint, before any resolution-aware BN is added, so that
-    :func:`make_multires` copies its BatchNorm into every slot (the drop-in path)."""
+def _init_weights(detector: Detector, path: Path, run: RunConfig, multires: bool) -> None:
+    """Start from a checkpoint's weights, then give a multi-resolution run its slots.
+
+    A plain-BN checkpoint is loaded before any resolution-aware BN is added, so that
+    :func:`make_multires` copies its BatchNorm into every slot (the drop-in path). A
+    resolution-aware one (continuing a MURAL model on new data or a new schedule) must hold
+    a trained slot for exactly the run's pillar sizes; its synthesized slots are left out.
+    """
     source = f"train.init_from {path}"
     _, weights, meta = load_checkpoint(path)
-    if meta.resolution_aware_bn:
-        raise CheckpointError(
-            f"{source} has resolution-aware BatchNorm; start from a single-resolution (plain "
-            "BatchNorm) checkpoint, or resume that run instead"
-        )
     trained = [r.pillar_size for r in meta.resolutions if not r.synthesized]
     sizes = run.model.model_copy(update={"pillar_sizes": trained})
     check_compatible(meta, sizes, source)  # arch, classes, range; the sizes may differ
-    load_state_strict(detector, weights, source)
+    if not meta.resolution_aware_bn:
+        load_state_strict(detector, weights, source)
+        if multires:
+            make_multires(detector)
+        return
+    if not multires or sorted(trained) != sorted(run.resolutions):
+        raise CheckpointError(
+            f"{source} has resolution-aware BatchNorm trained at {sorted(trained)}; it can only "
+            f"start a multi-resolution run at those sizes with resolution-aware BatchNorm (this "
+            f"run: {run.resolutions}{', shared BN' if len(run.resolutions) > 1 else ''}); start "
+            "from a single-resolution checkpoint instead"
+        )
+    make_multires(detector)
+    load_state_strict(detector, _trained_slots(weights, meta, run.resolutions), source)
+
+
+def _trained_slots(weights: dict[str, torch.Tensor], meta: CheckpointMeta,
+                   sizes: Sequence[float]) -> dict[str, torch.Tensor]:  # fmt: skip
+    """``weights`` with BatchNorm slot ``k`` renumbered to the index of its pillar size in
+    ``sizes``; synthesized slots dropped."""
+    target = {k: sizes.index(r.pillar_size) for k, r in enumerate(meta.resolutions)
+              if not r.synthesized}
+    out = {}
+    for key, value in weights.items():
+        head, sep, rest = key.partition(".slots.")
+        if not sep:
+            out[key] = value
+            continue
+        slot, _, tail = rest.partition(".")
+        if int(slot) in target:
+            out[f"{head}.slots.{target[int(slot)]}.{tail}"] = value
+    return out
 
 
 def _restore(folder: Path, run: RunConfig, detector: Detector, optimizer: torch.optim.Optimizer,
@@ -610,16 +652,19 @@ def run_training(
     shared_bn: bool = False,
     progress: bool = True,
     train_overrides: dict[str, Any] | None = None,
+    data_overrides: dict[str, Any] | None = None,
 ) -> TrainResult:
     """Load a run config YAML and train it (the ``mural train`` command); ``train_overrides``
-    replace fields of its ``train`` section (validated like the file)."""
+    and ``data_overrides`` replace fields of its ``train`` and ``data`` sections (validated
+    like the file)."""
     run = load_run_config(config_path)
-    changes = dict(train_overrides or {})
+    changes = {"train": dict(train_overrides or {}), "data": dict(data_overrides or {})}
     if resolutions_override is not None:
-        changes["resolutions"] = list(resolutions_override)
-    if changes:
+        changes["train"]["resolutions"] = list(resolutions_override)
+    if any(changes.values()):
         data = run.model_dump(mode="json")
-        data["train"].update(changes)
+        for section, fields in changes.items():
+            data[section].update(fields)
         run = parse_config(data, RunConfig, f"{config_path} with {changes}")
     return train(run, out_dir, resume=resume, progress=progress, shared_bn=shared_bn)
 

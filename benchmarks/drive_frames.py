@@ -1,0 +1,55 @@
+"""Record training keyframes along oracle drives of the closed-loop scenarios.
+
+The hazard scenarios test situations the ``train`` recipe seldom shows (see
+``mural.closedloop.recording``). This writes a frame cache of keyframes from drives at seeds
+disjoint from the evaluation ones (from 1000 on), which ``benchmarks/train_baselines.py``
+adds to the ``train`` recipe for the ``mural_pp_drive`` run. A finished cache with the same
+settings is kept, not recorded again.
+
+    python benchmarks/drive_frames.py --out cache/drive_train
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import Counter
+
+from tqdm import tqdm
+
+from mural.closedloop.recording import FIRST_TRAINING_SEED, record_drive
+from mural.closedloop.scenarios import HAZARD_SCENARIOS
+from mural.data.dataset import cache_frames, cache_key
+
+SCENARIOS = (*HAZARD_SCENARIOS, "dense_urban")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="cache/drive_train", help="frame cache folder to write")
+    p.add_argument("--scenarios", default=",".join(SCENARIOS))
+    p.add_argument("--seeds", type=int, default=6, help=f"drives per scenario, seeds "
+                   f"{FIRST_TRAINING_SEED} on (default 6)")
+    p.add_argument("--every", type=float, default=2.0,
+                   help="seconds between kept keyframes while no hazard is near (default 2)")
+    p.add_argument("--near-every", type=float, default=0.3,
+                   help="seconds between kept keyframes while a hazard is near (default 0.3)")
+    args = p.parse_args(argv)
+    scenarios = [s for s in args.scenarios.split(",") if s]
+    seeds = list(range(FIRST_TRAINING_SEED, FIRST_TRAINING_SEED + args.seeds))
+    key = {"scenarios": scenarios, "seeds": seeds, "every": args.every,
+           "near_every": args.near_every}
+    if cache_key(args.out) == key:
+        print(f"{args.out}: already holds these drives")
+        return 0
+    frames = []
+    for name, seed in tqdm([(s, k) for s in scenarios for k in seeds], desc="drives"):
+        frames += record_drive(name, seed, args.every, args.near_every)
+    cache_frames(frames, args.out, key)
+    per = Counter(f.scene.rsplit("_", 1)[0].removeprefix("drive_") for f in frames)
+    print(f"wrote {len(frames)} keyframes to {args.out}: {dict(per)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
