@@ -74,6 +74,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="multi-resolution model .safetensors")
     ap.add_argument("--latency", required=True, help="its latency JSON (`mural calibrate`)")
+    ap.add_argument("--force-latency", action="store_true",
+                    help="accept a latency JSON measured on other weights of the same model "
+                    "and resolutions (emulated stage times depend on the architecture and the "
+                    "active cells, not on the weights' values)")
+    ap.add_argument("--score-threshold", type=float, default=None,
+                    help="detections below it never reach the tracker (default: the loop's)")
     ap.add_argument("--methods", default=None, help="comma-separated (default: mural, each "
                     "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
@@ -87,8 +93,9 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
+    threshold = {} if args.score_threshold is None else {"score_threshold": args.score_threshold}
     setup = load_sim_setup(args.checkpoint, args.latency, "emulated", None,
-                           args.finest_latency_ms)
+                           args.finest_latency_ms, force_latency=args.force_latency, **threshold)
     methods = args.methods.split(",") if args.methods else default_methods(setup.model)
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()
@@ -97,7 +104,10 @@ def main() -> None:
     strip = next((r for r in pictured if r["metrics"]["method"] == "mural"
                   and r["metrics"]["kind"] == "hazard"), pictured[0] if pictured else None)
     extra = {"benchmark": "closed_loop", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-             "machine": machine_info(), "setup": setup.describe(), "methods_run": methods,
+             "machine": machine_info(),
+             "setup": setup.describe() | {"latency_file": args.latency,
+                                          "latency_forced": args.force_latency},
+             "methods_run": methods,
              "scenarios": scenarios, "seeds": args.seeds,
              "wall_s_this_invocation": time.perf_counter() - t0,
              "wall_s_per_run": {m: float(np.mean([r["metrics"]["wall_s"] for r in records

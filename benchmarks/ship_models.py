@@ -70,6 +70,10 @@ SHIPPED: tuple[Shipped, ...] = (
     Shipped("mural_pp_synth", ("mural_pp", "mural_pp_ft"), True,
             "MURAL PointPillars: one set of weights for 0.25 / 0.32 / 0.5 m pillars "
             "(resolution-aware BatchNorm), plus synthesized resolutions"),
+    Shipped("mural_pp_drive", ("mural_pp_drive",), False,
+            "MURAL PointPillars for the closed loop: mural_pp_synth after one more cycle on "
+            "the train recipe plus keyframes of oracle drives through the closed-loop "
+            "scenarios at seeds 1000-1005 (evaluation uses 0-9)"),
     Shipped("pillarnet_synth", ("mural_pn", "mural_pn_ft", "pn_0.250"), False,
             "PillarNet (sparse 2-D pillar backbone): MURAL multi-resolution from mural_pn or "
             "mural_pn_ft where one is trained, else the fixed 0.25 m baseline"),
@@ -140,6 +144,7 @@ def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
     log = _training_log(run_dir / "log.jsonl")
     recipe = recipes.get(run)
     init_from = recipe.init_from if recipe else None
+    shipped_start = bool(init_from and init_from.endswith(".safetensors"))
     run_config = _read_json(run_dir / "run_config.json")
     data = run_config.get("data", {})
     train = run_config.get("train", {})
@@ -153,11 +158,14 @@ def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
         "steps": int(meta.step or log.steps),
         "epochs": train.get("epochs"),
         "batch_size": train.get("batch_size"),
-        "data": {k: data.get(k) for k in ("recipe", "seeds", "keyframes_per_scene", "sweeps")},
+        "lr": train.get("lr"),
+        "data": {k: data.get(k) for k in ("recipe", "seeds", "keyframes_per_scene", "sweeps",
+                                          "extra_caches")},
         "train_seconds": round(log.train_seconds, 1),
         "elapsed_seconds": round(log.elapsed_seconds, 1),
-        "command": f"python benchmarks/train_baselines.py --runs "
-                   f"{init_from + ' ' if init_from else ''}{run}",
+        "command": ("python benchmarks/drive_frames.py && " if data.get("extra_caches") else "")
+        + "python benchmarks/train_baselines.py --runs "
+        + f"{init_from + ' ' if init_from and not shipped_start else ''}{run}",
     }
     init_log = run_dir.parent / str(init_from) / "log.jsonl"
     if init_from and init_log.is_file():
@@ -305,13 +313,18 @@ def readme(man: dict[str, Any]) -> str:
             f"- arch: {m['arch']}; run `{r['run']}`, config `{r['config']}`",
             f"- trained: pillar sizes {r['resolutions']} together, "
             f"{'shared' if r['shared_bn'] else 'resolution-aware'} BatchNorm, {r['steps']} steps "
-            f"({r['epochs']} epochs, batch {r['batch_size']}), {hours:.2f} h of training "
+            f"({r['epochs']} epochs, batch {r['batch_size']}, peak LR {r.get('lr')}), "
+            f"{hours:.2f} h of training "
             f"({r['elapsed_seconds'] / 3600:.2f} h wall clock)",
             f"- data: simulator recipe `{r['data'].get('recipe')}`, "
             f"seeds {r['data'].get('seeds')}, "
-            f"{r['data'].get('keyframes_per_scene')} keyframes per scene",
+            f"{r['data'].get('keyframes_per_scene')} keyframes per scene"
+            + (f", plus the frame caches {', '.join(_shown(Path(c)) for c in extra)}"
+               if (extra := r["data"].get("extra_caches")) else ""),
             f"- BatchNorm synthesis: {m['synthesis']}",
-            *([f"- started from the final weights of run `{r['init_from']}`"
+            *([f"- started from the final weights of "
+               f"{'the shipped ' if r['init_from'].endswith('.safetensors') else 'run '}"
+               f"`{r['init_from']}`"
                + (f" ({r['init_train_seconds'] / 3600:.2f} h of training)"
                   if "init_train_seconds" in r else "")] if r.get("init_from") else []),
             f"- retrain: `{r['command']}`",
@@ -327,17 +340,26 @@ def readme(man: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def ship(runs: Path, out: Path, limit: int = MAX_BYTES,
-         specs: tuple[Shipped, ...] = SHIPPED) -> dict[str, Any]:  # fmt: skip
-    """Build every model whose run exists; write the manifest and README; return the manifest."""
+def ship(runs: Path, out: Path, limit: int = MAX_BYTES, specs: tuple[Shipped, ...] = SHIPPED,
+         only: set[str] | None = None) -> dict[str, Any]:  # fmt: skip
+    """Build every model whose run exists (with ``only``: just those, keeping the others'
+    files and manifest entries as they are); write the manifest and README; return it."""
     if not runs.is_dir():
         raise ShipError(f"{runs}: no runs folder (train first: "
                         "python benchmarks/train_baselines.py)")
+    if only and (unknown := only - {s.name for s in specs}):
+        raise ShipError(f"unknown model {sorted(unknown)}; shipped: {[s.name for s in specs]}")
     out.mkdir(parents=True, exist_ok=True)
     recipes = RUNS
+    kept = _kept_entries(out, {s.name for s in specs} - only) if only else {}
     entries: list[Entry] = []
     skipped: list[str] = []
     for spec in specs:
+        if spec.name in kept:
+            entries.append(kept[spec.name])
+            continue
+        if only and spec.name not in only:
+            continue
         found = find_run(runs, spec)
         if found is None:
             msg = (f"{spec.name}: no finished run among {', '.join(spec.runs)} in {_shown(runs)} "
@@ -361,6 +383,18 @@ def ship(runs: Path, out: Path, limit: int = MAX_BYTES,
     return man
 
 
+def _kept_entries(out: Path, names: set[str]) -> dict[str, Entry]:
+    """The existing manifest's entries for ``names`` whose files are still there unchanged."""
+    path = out / "MANIFEST.json"
+    if not path.is_file():
+        return {}
+    kept = {}
+    for m in _read_json(path).get("models", []):
+        if m["name"] in names and sha256_file(out / m["file"]) == m["sha256"]:
+            kept[m["name"]] = Entry(**m)
+    return kept
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -368,9 +402,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="folder of run folders (default runs/)")
     p.add_argument("--out", default=str(REPO / "reference"),
                    help="output folder (default reference/)")
+    p.add_argument("--only", default=None,
+                   help="comma-separated models to rebuild; the others stay as shipped")
     args = p.parse_args(argv)
+    only = {n for n in args.only.split(",") if n} if args.only else None
     try:
-        ship(Path(args.runs), Path(args.out))
+        ship(Path(args.runs), Path(args.out), only=only)
     except (ShipError, ValueError) as err:
         print(f"ship_models: error: {err}", file=sys.stderr)
         return 2

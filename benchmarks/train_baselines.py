@@ -92,6 +92,10 @@ RUNS: dict[str, Run] = {
     "mural_pn": Run(PN, ALL),
     "mural_pn_sharedbn": Run(PN, ALL, shared_bn=True),
     "mural_pn_ft": Run(PN, ALL, epochs=2, init_from="pn_0.250"),
+    # The same second cycle for the shipped PillarNet (one epoch: its steps cost about four
+    # times PointPillars' on this CPU).
+    "mural_pn_ft2": Run(PN, ALL, epochs=1, init_from="reference/pillarnet_synth.safetensors",
+                        lr=0.001),
     "cp_0.250": Run(CP, [0.25]),
     # CenterPoint, multi-resolution by the same fine-tuning recipe (voxel models get no
     # synthesized resolutions: the paper found BN synthesis does not transfer to them).

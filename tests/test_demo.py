@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -104,12 +105,33 @@ def test_manifest_records_files_hashes_and_recipe(shipped: tuple[Path, dict]) ->
     assert pn["recipe"]["run"] == "pn_0.250" and pn["synthesis"].startswith("none: 1 trained")
     assert [r["kind"] for r in pn["resolutions"]] == ["trained"]
     # CenterPoint had no run: skipped, with the reason in the manifest and README
-    assert len(man["skipped"]) == 1 and "cp_0.250" in man["skipped"][0]
+    skipped = {m.split(":")[0]: m for m in man["skipped"]}
+    assert set(skipped) == {"mural_pp_drive", "centerpoint_synth"} and "cp_0.250" in skipped["centerpoint_synth"]
     text = (ref / "README.md").read_text()
     assert "## mural_pp_synth" in text and "## pillarnet_synth" in text
     assert "python benchmarks/ship_models.py" in text
     assert "| 0.333 | 48 x 48 | synthesized |" in text
     assert not list(ref.glob(".staging-*"))
+
+
+def test_only_rebuilds_the_named_models_and_keeps_the_others(shipped: tuple[Path, dict],
+                                                             tmp_path: Path) -> None:  # fmt: skip
+    ref, man = shipped
+    out = tmp_path / "ref"
+    shutil.copytree(ref, out)
+    runs = ref.parent / "runs"
+    _fake_run(runs / "mural_pp_drive", THREE)
+    try:
+        again = ship_models.ship(runs, out, only={"mural_pp_drive"})
+    finally:
+        shutil.rmtree(runs / "mural_pp_drive")
+    by_name = {m["name"]: m for m in again["models"]}
+    assert list(by_name) == ["mural_pp_synth", "mural_pp_drive", "pillarnet_synth"]
+    old = {m["name"]: m for m in man["models"]}
+    assert by_name["mural_pp_synth"] == old["mural_pp_synth"]  # kept, not rebuilt
+    assert by_name["mural_pp_drive"]["sha256"] == sha256_file(out / "mural_pp_drive.safetensors")
+    with pytest.raises(ship_models.ShipError, match="unknown model"):
+        ship_models.ship(runs, out, only={"nope"})
 
 
 def test_a_model_over_the_size_limit_is_refused(shipped: tuple[Path, dict],
