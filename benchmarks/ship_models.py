@@ -67,16 +67,16 @@ class Shipped:
 
 
 SHIPPED: tuple[Shipped, ...] = (
-    Shipped("mural_pp_synth", ("mural_pp", "mural_pp_ft"), True,
+    Shipped("mural_pp_synth", ("mural_pp", "mural_pp_ft2", "mural_pp_ft"), True,
             "MURAL PointPillars: one set of weights for 0.25 / 0.32 / 0.5 m pillars "
             "(resolution-aware BatchNorm), plus synthesized resolutions"),
     Shipped("mural_pp_drive", ("mural_pp_drive",), False,
-            "MURAL PointPillars for the closed loop: mural_pp_synth after one more cycle on "
-            "the train recipe plus keyframes of oracle drives through the closed-loop "
-            "scenarios at seeds 1000-1005 (evaluation uses 0-9)"),
-    Shipped("pillarnet_synth", ("mural_pn", "mural_pn_ft", "pn_0.250"), False,
-            "PillarNet (sparse 2-D pillar backbone): MURAL multi-resolution from mural_pn or "
-            "mural_pn_ft where one is trained, else the fixed 0.25 m baseline"),
+            "MURAL PointPillars for the closed loop: mural_pp_ft after one more cycle on the "
+            "train recipe plus keyframes of oracle drives through the closed-loop scenarios at "
+            "seeds 1000-1005 (evaluation uses 0-9)"),
+    Shipped("pillarnet_synth", ("mural_pn", "mural_pn_ft2", "mural_pn_ft", "pn_0.250"), False,
+            "PillarNet (sparse 2-D pillar backbone): MURAL multi-resolution from the first of "
+            "mural_pn, mural_pn_ft2, mural_pn_ft that is trained, else the fixed 0.25 m baseline"),
     Shipped("centerpoint_synth", ("mural_cp_ft", "cp_0.250"), False,
             "CenterPoint (voxel-based, sparse 3-D backbone): MURAL multi-resolution from "
             "mural_cp_ft where it is trained, else 0.25 m only; BatchNorm synthesis does not "
@@ -144,7 +144,6 @@ def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
     log = _training_log(run_dir / "log.jsonl")
     recipe = recipes.get(run)
     init_from = recipe.init_from if recipe else None
-    shipped_start = bool(init_from and init_from.endswith(".safetensors"))
     run_config = _read_json(run_dir / "run_config.json")
     data = run_config.get("data", {})
     train = run_config.get("train", {})
@@ -164,14 +163,21 @@ def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
         "train_seconds": round(log.train_seconds, 1),
         "elapsed_seconds": round(log.elapsed_seconds, 1),
         "command": ("python benchmarks/drive_frames.py && " if data.get("extra_caches") else "")
-        + "python benchmarks/train_baselines.py --runs "
-        + f"{init_from + ' ' if init_from and not shipped_start else ''}{run}",
+        + "python benchmarks/train_baselines.py --runs " + " ".join(run_chain(run, recipes)),
     }
     init_log = run_dir.parent / str(init_from) / "log.jsonl"
     if init_from and init_log.is_file():
         # a fine-tuned model's cost includes the run it started from
         out["init_train_seconds"] = round(_training_log(init_log).train_seconds, 1)
     return out
+
+
+def run_chain(run: str, recipes: dict[str, Run]) -> list[str]:
+    """``run`` after the runs it starts from, in training order (a shipped start ends it)."""
+    chain = [run]
+    while (r := recipes.get(chain[0])) and r.init_from and not r.init_from.endswith(".safetensors"):
+        chain.insert(0, r.init_from)
+    return chain
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -71,16 +71,16 @@ RUNS: dict[str, Run] = {
     "mural_pp_ft": Run(PP, ALL, epochs=2, init_from="pp_0.250"),
     # Its shared-BN ablation: the same start and schedule, one BatchNorm for all sizes.
     "mural_pp_sharedbn_ft": Run(PP, ALL, shared_bn=True, epochs=2, init_from="pp_0.250"),
-    # A second, gentler cycle on top of the shipped mural_pp_ft (peak LR a third of the
-    # first), for the 0.25 m gap that run leaves (the fine-tune's first steps at full LR
-    # pull the 0.25 m weights towards the coarser sizes).
-    "mural_pp_ft2": Run(PP, ALL, epochs=2, init_from="reference/mural_pp_synth.safetensors",
-                        lr=0.001),
-    # The closed loop's model: the shipped mural_pp_ft, one more gentle cycle on the train
-    # recipe plus keyframes of oracle drives through the closed-loop scenarios at seeds
-    # 1000-1005 (evaluation uses 0-9), recorded by benchmarks/drive_frames.py first.
-    "mural_pp_drive": Run(PP, ALL, epochs=1, init_from="reference/mural_pp_synth.safetensors",
-                          lr=0.001, extra_caches=("cache/drive_train",)),
+    # A second, gentler cycle on top of mural_pp_ft (peak LR a third of the first), for the
+    # 0.25 m gap that run leaves: the fine-tune's steps at full LR pull the 0.25 m weights
+    # towards the coarser sizes. (The runs of 2026-12-15 started from the then shipped
+    # mural_pp_synth / pillarnet_synth, whose trained slots are those runs' final weights.)
+    "mural_pp_ft2": Run(PP, ALL, epochs=2, init_from="mural_pp_ft", lr=0.001),
+    # The closed loop's model: mural_pp_ft, one more gentle cycle on the train recipe plus
+    # keyframes of oracle drives through the closed-loop scenarios at seeds 1000-1005
+    # (evaluation uses 0-9), recorded by benchmarks/drive_frames.py first.
+    "mural_pp_drive": Run(PP, ALL, epochs=1, init_from="mural_pp_ft", lr=0.001,
+                          extra_caches=("cache/drive_train",)),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
@@ -94,8 +94,7 @@ RUNS: dict[str, Run] = {
     "mural_pn_ft": Run(PN, ALL, epochs=2, init_from="pn_0.250"),
     # The same second cycle for the shipped PillarNet (one epoch: its steps cost about four
     # times PointPillars' on this CPU).
-    "mural_pn_ft2": Run(PN, ALL, epochs=1, init_from="reference/pillarnet_synth.safetensors",
-                        lr=0.001),
+    "mural_pn_ft2": Run(PN, ALL, epochs=1, init_from="mural_pn_ft", lr=0.001),
     "cp_0.250": Run(CP, [0.25]),
     # CenterPoint, multi-resolution by the same fine-tuning recipe (voxel models get no
     # synthesized resolutions: the paper found BN synthesis does not transfer to them).
