@@ -78,6 +78,9 @@ def main() -> None:
                     help="accept a latency JSON measured on other weights of the same model "
                     "and resolutions (emulated stage times depend on the architecture and the "
                     "active cells, not on the weights' values)")
+    ap.add_argument("--vel-sigma", default="measured",
+                    help="the detector's velocity noise for the tracker, m/s, or 'measured' "
+                    "(default: the model's mAVE on simulated val keyframes)")
     ap.add_argument("--score-threshold", type=float, default=None,
                     help="detections below it never reach the tracker (default: the loop's)")
     ap.add_argument("--methods", default=None, help="comma-separated (default: mural, each "
@@ -95,7 +98,9 @@ def main() -> None:
     torch.set_num_threads(1)
     threshold = {} if args.score_threshold is None else {"score_threshold": args.score_threshold}
     setup = load_sim_setup(args.checkpoint, args.latency, "emulated", None,
-                           args.finest_latency_ms, force_latency=args.force_latency, **threshold)
+                           args.finest_latency_ms, force_latency=args.force_latency,
+                           vel_sigma=args.vel_sigma if args.vel_sigma == "measured"
+                           else float(args.vel_sigma), **threshold)
     methods = args.methods.split(",") if args.methods else default_methods(setup.model)
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()

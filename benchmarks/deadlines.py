@@ -173,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
         done, ds, val, "measured", period, reference_map(finest, val, model_max_dist(model)),
         arch=model.config.arch, mural_checkpoint=str(args.mural),
         fixed_checkpoints=[str(c) for c in fixed],
+        # paths get new weights when a model is re-shipped; the hashes say which were measured
+        checkpoint_sha256={str(c): sha256_file(Path(c)) for c in [args.mural, *fixed]},
         calibration={"scenes": args.calib_scenes, "samples": args.calib_samples,
                      "recipe": "train"},
         time_margin=RuntimeOptions().time_margin,

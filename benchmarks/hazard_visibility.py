@@ -36,7 +36,7 @@ from mural.closedloop.loop import ClosedLoop
 from mural.closedloop.methods import DEFAULT_SCORE, DetectionJob, JobOutcome, Oracle
 from mural.closedloop.scenarios import HAZARD_SCENARIOS, build_scenario
 from mural.eval.deadline import machine_info
-from mural.models.checkpoint import build_from_checkpoint
+from mural.models.checkpoint import build_from_checkpoint, sha256_file
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -146,7 +146,9 @@ def main() -> None:
         print(f"{run['scenario']} seed {run['seed']}: emerges at "
               f"{run['reaction'][trained[0]]['emerged_at']} s; detection delay (s): "
               + ", ".join(cells))
-    atomic_write_json(args.out, {"checkpoint": args.checkpoint, "score_threshold": args.score_threshold,
+    atomic_write_json(args.out, {"checkpoint": args.checkpoint,
+                                 "checkpoint_sha256": sha256_file(Path(args.checkpoint)),
+                                 "score_threshold": args.score_threshold,
                                  "match_dist_m": MATCH_DIST, "visible_points": VISIBLE_POINTS,
                                  "machine": machine_info(), "runs": runs})
     print(f"wrote {args.out}")

@@ -120,6 +120,24 @@ def test_tracker_keeps_one_track_and_predicts() -> None:
     assert np.allclose((view.vx, view.vy), v, atol=0.3)
 
 
+def test_tracker_weighs_detector_velocity_by_the_observations_noise() -> None:
+    """A detector that reports near-zero velocity for a crossing truck (as the small reference
+    models do): trusted at 0.1 m/s the track stays still; at the detector's measured noise
+    the positions win and the track's velocity approaches the truth."""
+    v = np.array([0.0, 6.0])
+    est = {}
+    for sigma in (0.1, 3.6):
+        tr = Tracker(TrackerConfig())
+        for k in range(6):
+            t = 0.15 * k
+            xy = np.array([10.0, -12.0]) + v * t
+            box = np.array([[*xy, 0.0, 7.0, 2.5, 3.0, 1.57, 0.0, 0.0]])
+            tr.update(Observation(box, ["truck"], np.ones(1), t, vel_sigma=sigma))
+        (view,) = tr.confirmed(0.75)
+        est[sigma] = view.vy
+    assert est[0.1] < 0.5 and est[3.6] > 3.0
+
+
 def test_tracker_confirms_after_min_hits_and_drops_stale_tracks() -> None:
     tr = Tracker(TrackerConfig(min_hits=2, max_age=0.5))
     box = np.array([[0.0, 0.0, 0.0, 0.7, 0.7, 1.7, 0.0, 0.0, 0.0]])
@@ -333,6 +351,13 @@ def test_cli_parser_and_help(capsys: pytest.CaptureFixture[str]) -> None:
     assert "250 - 12.5 v" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         p.parse_args(["sim", "--scenario", "moon", "--out", "x"])
+    assert args.vel_sigma == "measured"
+    base = ["sim", "--scenario", "truck", "--out", "x", "--vel-sigma"]
+    assert p.parse_args([*base, "tracker"]).vel_sigma is None
+    assert p.parse_args([*base, "2.5"]).vel_sigma == 2.5
+    for bad in ("-1", "fast"):
+        with pytest.raises(SystemExit):
+            p.parse_args([*base, bad])
 
 
 def test_cli_runs_oracle_and_resumes(tmp_path, capsys: pytest.CaptureFixture[str]) -> None:  # noqa: ANN001

@@ -79,10 +79,26 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
                    help=f"detections below this score are dropped (default {DEFAULT_SCORE})")
     p.add_argument("--force-latency", action="store_true",
                    help="use a latency file measured on other weights of the same model")
+    p.add_argument("--vel-sigma", type=_vel_sigma, default="measured",
+                   help="the detector's velocity noise for the tracker, m/s; 'measured' "
+                   "(default: the model's mAVE on 10 simulated val keyframes, about half a "
+                   "minute) or 'tracker' (the tracker config's 1 m/s)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sim)
     return p
+
+
+def _vel_sigma(text: str) -> float | str | None:
+    if text in ("measured", "tracker"):
+        return None if text == "tracker" else text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected m/s, 'measured' or 'tracker', got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"velocity noise must be positive m/s, got {text}")
+    return value
 
 
 def _deadline(text: str):  # noqa: ANN202 - DeadlineMap, imported lazily
@@ -104,10 +120,12 @@ def cmd_sim(args: argparse.Namespace) -> None:
 
     if args.runs < 1:
         raise ValueError(f"--runs must be at least 1, got {args.runs}")
-    if args.checkpoint is None and any(not m.startswith("oracle") for m in args.method):
+    uses_model = any(not m.startswith("oracle") for m in args.method)
+    if args.checkpoint is None and uses_model:
         raise ValueError("--checkpoint is needed for methods other than oracle")
     setup = load_sim_setup(args.checkpoint, args.latency, args.timing, args.device_factor,
-                           args.finest_latency_ms, args.score_threshold, args.force_latency)
+                           args.finest_latency_ms, args.score_threshold, args.force_latency,
+                           args.vel_sigma if uses_model else None)
     config = replace(DEFAULT_LOOP, deadline=_deadline(args.deadline))
     seeds = list(range(args.seed, args.seed + args.runs))
     records = run_many(setup, args.scenario, args.method, seeds, args.out, config,

@@ -23,6 +23,8 @@ DEFAULT_ORACLE_MS = 50.0
 # the synth PointPillars at 0.25 m: 40 % of its detections at 0.3 in dense_urban are false,
 # 13 % at 0.4 (the paper's finest model: 13.6 %)
 DEFAULT_SCORE = 0.4
+# the oracle's velocities are the true ones; a small noise keeps the filter well conditioned
+ORACLE_VEL_SIGMA = 0.1
 
 
 class MethodError(ValueError):
@@ -55,6 +57,7 @@ class JobOutcome:
     resolution: str  # pillar size name, or the method's label
     deadline_met: bool
     reason: str = ""
+    vel_sigma: float | None = None  # m/s: noise of the boxes' velocities (None: the tracker's)
 
 
 class ClosedLoopMethod(Protocol):
@@ -72,6 +75,7 @@ class RuntimeMethod:
     detector: Any
     name: str
     score_threshold: float = DEFAULT_SCORE
+    vel_sigma: float | None = None  # m/s: the model's measured velocity error (see velocity_sigma)
 
     def reset(self, seed: int) -> None:
         self.detector.reset(seed=seed)
@@ -84,7 +88,7 @@ class RuntimeMethod:
         res = r.resolution.name if r.resolution is not None else "none"
         # a frame the model did not run on (empty cloud) still costs no time: result at once
         return JobOutcome(d.boxes[keep].astype(np.float64), names, d.scores[keep], float(r.latency),
-                          res, bool(r.deadline_met), r.reason)
+                          res, bool(r.deadline_met), r.reason, self.vel_sigma)
 
 
 @dataclass
@@ -112,7 +116,7 @@ class Oracle:
             boxes[:, :2] += self.rng.normal(0.0, self.position_sigma, (len(boxes), 2))
         names = [n for n, s in zip(job.gt_names, seen, strict=True) if s]
         return JobOutcome(boxes, names, np.ones(len(boxes)), self.latency, self.name,
-                          self.latency <= job.deadline)
+                          self.latency <= job.deadline, vel_sigma=ORACLE_VEL_SIGMA)
 
 
 def parse_oracle(spec: str) -> Oracle:
@@ -146,9 +150,24 @@ def device_factor_for(latency: Any, finest_ms: float, model: Any = None,
     return finest_ms / 1e3 / seconds
 
 
+def velocity_sigma(model: Any, scenes: int = 2, frames: int = 5) -> float:
+    """The model's velocity error (m/s): the devkit's mAVE at its finest trained resolution on
+    simulated val keyframes. The tracker weighs the detector's velocities by it: the small
+    reference models learn velocity poorly (mAVE of several m/s), and trusting their
+    near-zero velocity for a crossing truck hides its approach until it is in the lane."""
+    from mural.data.sim import iter_frames, load_recipe, recipe_seeds
+    from mural.eval.evaluate import evaluate_model
+
+    recipe = load_recipe("val")
+    val = list(iter_frames(recipe, recipe_seeds(recipe, scenes), frames))
+    finest = min((r for r in model.resolutions if not r.synthesized), key=lambda r: r.pillar_size)
+    vel = float(evaluate_model(model, val, finest.pillar_size).metrics.tp.vel)
+    return vel if math.isfinite(vel) and vel > 0 else 1.0
+
+
 def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: str = "emulated",
-                 device_factor: float = 1.0, seed: int = 0,
-                 score_threshold: float = DEFAULT_SCORE) -> ClosedLoopMethod:
+                 device_factor: float = 1.0, seed: int = 0, score_threshold: float = DEFAULT_SCORE,
+                 vel_sigma: float | None = None) -> ClosedLoopMethod:
     """A method by name (see the module doc); detectors need ``model`` and ``latency``."""
     if spec == "oracle" or spec.startswith("oracle:"):
         return parse_oracle(spec)
@@ -163,7 +182,7 @@ def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: s
         opts = RuntimeOptions(forecasting=False, timing=timing, seed=seed,
                               emulate_device_factor=device_factor)
         return RuntimeMethod(AnytimeDetector(model, latency, opts, name="mural"), "mural",
-                             score_threshold)
+                             score_threshold, vel_sigma)
     if spec.startswith("fixed:"):
         from mural.baselines.fixed import fixed_detector
         from mural.models.multires import ResolutionError
@@ -175,6 +194,6 @@ def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: s
         except (ValueError, ResolutionError) as err:
             names = ", ".join(r.name for r in model.resolutions)
             raise MethodError(f"method {spec!r}: {err} (the checkpoint runs {names})") from None
-        return RuntimeMethod(det, spec, score_threshold)
+        return RuntimeMethod(det, spec, score_threshold, vel_sigma)
     raise MethodError(f"unknown method {spec!r}; use mural, fixed:SIZE (e.g. fixed:0.25), "
                       "oracle or oracle:MS")

@@ -22,6 +22,7 @@ from mural.closedloop.methods import (
     ClosedLoopMethod,
     build_method,
     device_factor_for,
+    velocity_sigma,
 )
 from mural.closedloop.scenarios import build_scenario
 
@@ -38,24 +39,32 @@ class SimSetup:
     device_factor: float = 1.0
     score_threshold: float = DEFAULT_SCORE
     checkpoint: str | None = None
+    vel_sigma: float | None = None  # m/s: the detector's velocity noise for the tracker
 
     def method(self, spec: str, seed: int = 0) -> ClosedLoopMethod:
         return build_method(spec, self.model, self.latency, timing=self.timing,
                             device_factor=self.device_factor, seed=seed,
-                            score_threshold=self.score_threshold)
+                            score_threshold=self.score_threshold, vel_sigma=self.vel_sigma)
 
     def describe(self) -> dict[str, Any]:
-        return {"checkpoint": self.checkpoint, "timing": self.timing,
+        from mural.models.checkpoint import sha256_file
+
+        sha = sha256_file(Path(self.checkpoint)) if self.checkpoint else None
+        return {"checkpoint": self.checkpoint, "checkpoint_sha256": sha, "timing": self.timing,
                 "device_factor": self.device_factor, "score_threshold": self.score_threshold,
+                "detector_vel_sigma": self.vel_sigma,
                 "latency_device": getattr(self.latency, "device", None)}
 
 
 def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | None,
                    timing: str = "emulated", device_factor: float | None = None,
                    finest_ms: float | None = 250.0, score_threshold: float = DEFAULT_SCORE,
-                   force_latency: bool = False) -> SimSetup:
+                   force_latency: bool = False, vel_sigma: float | str | None = None) -> SimSetup:
     """The model and latency profile; the device factor is given, or set so that the finest
-    resolution's end-to-end p99 takes ``finest_ms`` (emulated timing only)."""
+    resolution's end-to-end p99 takes ``finest_ms`` (emulated timing only). ``vel_sigma`` is
+    the detector's velocity noise for the tracker: m/s, ``"measured"`` (the model's mAVE on
+    val keyframes, :func:`~mural.closedloop.methods.velocity_sigma`) or None (the tracker
+    config's)."""
     if checkpoint is None:
         return SimSetup(timing=timing, score_threshold=score_threshold)
     import torch
@@ -71,7 +80,11 @@ def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | Non
         factor = float(device_factor)
     elif finest_ms is not None and latency is not None and timing == "emulated":
         factor = device_factor_for(latency, finest_ms, model, reference_cloud())
-    return SimSetup(model, latency, timing, factor, score_threshold, str(checkpoint))
+    if vel_sigma == "measured":
+        vel_sigma = velocity_sigma(model)
+    elif isinstance(vel_sigma, str):
+        raise ValueError(f"vel_sigma: m/s, 'measured' or None, got {vel_sigma!r}")
+    return SimSetup(model, latency, timing, factor, score_threshold, str(checkpoint), vel_sigma)
 
 
 def reference_cloud() -> Any:

@@ -22,7 +22,7 @@ class TrackerConfig:
     max_age: float = 0.8  # seconds without an update
     accel_sigma: float = 3.0  # m/s^2: process noise (white acceleration)
     pos_sigma: float = 0.3  # m: measurement noise of a position
-    vel_sigma: float = 1.0  # m/s: measurement noise of a detector's velocity
+    vel_sigma: float = 1.0  # m/s: a detector's velocity noise, where its Observation has none
     init_vel_sigma: float = 3.0  # m/s: prior on velocity without a measured one
     use_velocity: bool = True  # use the detector's velocity estimate
 
@@ -33,12 +33,14 @@ class TrackerConfig:
 
 @dataclass
 class Observation:
-    """World-frame detections of one frame: boxes (K, 9), class names, scores, time."""
+    """World-frame detections of one frame: boxes (K, 9), class names, scores, time, and the
+    detector's velocity noise (m/s; None: the tracker config's ``vel_sigma``)."""
 
     boxes: np.ndarray
     names: list[str]
     scores: np.ndarray
     time: float
+    vel_sigma: float | None = None
 
 
 @dataclass
@@ -97,14 +99,14 @@ class Tracker:
         track.p = f @ track.p @ f.T + q
         track.t = t
 
-    def _measure(self, box: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _measure(self, box: np.ndarray, vel_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.config
         if c.use_velocity and np.isfinite(box[7:9]).all():
-            return box[[0, 1, 7, 8]], np.eye(4), np.diag([c.pos_sigma**2] * 2 + [c.vel_sigma**2] * 2)
+            return box[[0, 1, 7, 8]], np.eye(4), np.diag([c.pos_sigma**2] * 2 + [vel_sigma**2] * 2)
         return box[:2], np.eye(4)[:2], np.diag([c.pos_sigma**2] * 2)
 
-    def _update(self, track: Track, box: np.ndarray, name: str, t: float) -> None:
-        z, h, r = self._measure(box)
+    def _update(self, track: Track, box: np.ndarray, name: str, t: float, vel_sigma: float) -> None:
+        z, h, r = self._measure(box, vel_sigma)
         s = h @ track.p @ h.T + r
         k = track.p @ h.T @ np.linalg.inv(s)
         track.x = track.x + k @ (z - h @ track.x)
@@ -114,10 +116,10 @@ class Tracker:
         track.hits += 1
         track.last_update = t
 
-    def _new(self, box: np.ndarray, name: str, t: float) -> None:
+    def _new(self, box: np.ndarray, name: str, t: float, vel_sigma: float) -> None:
         c = self.config
         vel = box[7:9] if c.use_velocity and np.isfinite(box[7:9]).all() else np.zeros(2)
-        vs = c.vel_sigma if c.use_velocity else c.init_vel_sigma
+        vs = vel_sigma if c.use_velocity else c.init_vel_sigma
         p = np.diag([c.pos_sigma**2] * 2 + [vs**2] * 2)
         self.tracks.append(Track(self.next_uid, np.array([box[0], box[1], *vel], float), p, t,
                                  box[3:6].astype(float), float(box[6]), name, 1, t))
@@ -126,6 +128,7 @@ class Tracker:
     def update(self, obs: Observation) -> None:
         """Predict every track to the observation's time, associate, update, spawn, prune."""
         t = obs.time
+        vel_sigma = self.config.vel_sigma if obs.vel_sigma is None else obs.vel_sigma
         for tr in self.tracks:
             self._predict(tr, t)
         boxes = np.asarray(obs.boxes, np.float64).reshape(-1, 9)
@@ -136,11 +139,11 @@ class Tracker:
             rows, cols = linear_sum_assignment(np.where(cost <= self.config.gate, cost, 1e6))
             for r, c in zip(rows, cols, strict=True):
                 if cost[r, c] <= self.config.gate:
-                    self._update(self.tracks[r], boxes[c], obs.names[c], t)
+                    self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma)
                     matched_det.add(int(c))
         for j in range(len(boxes)):
             if j not in matched_det:
-                self._new(boxes[j], obs.names[j], t)
+                self._new(boxes[j], obs.names[j], t, vel_sigma)
         self.tracks = [tr for tr in self.tracks if t - tr.last_update <= self.config.max_age]
 
     def confirmed(self, t: float) -> list[TrackView]:
