@@ -87,6 +87,8 @@ def main() -> None:
                     "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
     ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--dense-seeds", type=int, default=None,
+                    help="seeds of dense_urban, whose runs are the longest (default --seeds)")
     ap.add_argument("--finest-latency-ms", type=float, default=250.0)
     ap.add_argument("--work", default=str(RESULTS / "closed_loop_runs"),
                     help="folder of per-run JSONs (resumable)")
@@ -104,7 +106,10 @@ def main() -> None:
     methods = args.methods.split(",") if args.methods else default_methods(setup.model)
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()
-    records = run_many(setup, scenarios, methods, range(args.seeds), args.work)
+    dense_seeds = args.seeds if args.dense_seeds is None else args.dense_seeds
+    records = [r for name in scenarios for r in run_many(
+        setup, [name], methods, range(dense_seeds if name == "dense_urban" else args.seeds),
+        args.work)]
     pictured = [r for r in records if r["trace"]["snapshots"]]
     strip = next((r for r in pictured if r["metrics"]["method"] == "mural"
                   and r["metrics"]["kind"] == "hazard"), pictured[0] if pictured else None)
@@ -113,7 +118,7 @@ def main() -> None:
              "setup": setup.describe() | {"latency_file": args.latency,
                                           "latency_forced": args.force_latency},
              "methods_run": methods,
-             "scenarios": scenarios, "seeds": args.seeds,
+             "scenarios": scenarios, "seeds": args.seeds, "dense_seeds": dense_seeds,
              "wall_s_this_invocation": time.perf_counter() - t0,
              "wall_s_per_run": {m: float(np.mean([r["metrics"]["wall_s"] for r in records
                                                   if r["metrics"]["method"] == m]))

@@ -81,7 +81,7 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
                    help="use a latency file measured on other weights of the same model")
     p.add_argument("--vel-sigma", type=_vel_sigma, default="measured",
                    help="the detector's velocity noise for the tracker, m/s; 'measured' "
-                   "(default: the model's mAVE on 10 simulated val keyframes, about half a "
+                   "(default: the model's mAVE on 40 simulated val keyframes, under a "
                    "minute) or 'tracker' (the tracker config's 1 m/s)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -150,7 +150,7 @@ def device_factor_for(latency: Any, finest_ms: float, model: Any = None,
     return finest_ms / 1e3 / seconds
 
 
-def velocity_sigma(model: Any, scenes: int = 2, frames: int = 5) -> float:
+def velocity_sigma(model: Any, scenes: int = 4, frames: int = 10) -> float:
     """The model's velocity error (m/s): the devkit's mAVE at its finest trained resolution on
     simulated val keyframes. The tracker weighs the detector's velocities by it: the small
     reference models learn velocity poorly (mAVE of several m/s), and trusting their
