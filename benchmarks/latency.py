@@ -37,7 +37,7 @@ from mural.anytime.scheduler import DynamicScheduler, StaticScheduler  # noqa: E
 from mural.anytime.timing import apply_resolution, run_timed  # noqa: E402
 from mural.atomic import atomic_write, atomic_write_json  # noqa: E402
 from mural.data.sim import iter_frames, load_recipe, recipe_seeds  # noqa: E402
-from mural.models.checkpoint import build_from_checkpoint  # noqa: E402
+from mural.models.checkpoint import build_from_checkpoint, sha256_file  # noqa: E402
 from mural.models.detector import Detector  # noqa: E402
 from mural.train.config import load_run_config  # noqa: E402
 
@@ -154,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     plot_cdf(results, RESULTS / "latency_error_cdf.png")
     atomic_write_json(RESULTS / "latency.json", {
         "machine": machine(), "model": source, "arch": model.config.arch,
+        "model_sha256": sha256_file(Path(args.checkpoint)) if Path(args.checkpoint).is_file() else None,
         "calibration": {"samples_per_resolution": args.calib_samples, "frames": len(calib_frames)},
         "val_frames": len(val_frames), "resolutions": results,
         "overhead_ms": over, "overhead_share_of_finest_median_e2e": share,

@@ -241,14 +241,19 @@ def closed_loop_section(d: dict) -> list[str]:
     # The tables are rendered by the benchmark itself (mural.closedloop.report) from the same
     # records as closed_loop.json; repeated here so RESULTS.md is the one page to read.
     tables = (RESULTS / "closed_loop.md").read_text().strip().splitlines()
+    setup = d.get("setup", {})
     body = [line for line in tables if not line.startswith("# ")]
     body = [("###" + line[2:]) if line.startswith("## ") else line for line in body]
     return ["## Closed-loop driving (`benchmarks/closed_loop.py`)", "",
-            f"_Measured {d['created']}; {d['seeds']} seed(s) per scenario, methods "
+            f"_Measured {d['created']}; {d['seeds']} seed(s) per hazard scenario, "
+            f"{d.get('dense_seeds', d['seeds'])} in dense urban, methods "
             f"{', '.join(d['methods_run'])}; emulated detection latency._", "",
-            "`fixed:SIZE` is the shipped MURAL model held at one trained pillar size (not a "
-            "separately trained model). Simulated worlds, detectors trained on simulated data; "
-            "a real vehicle or AWSIM/Autoware as in the paper would need those.", "", *body, "",
+            f"Model `{setup.get('checkpoint')}`; `fixed:SIZE` is the same model held at one "
+            "trained pillar size (not a separately trained model). The tracker weighs the "
+            f"detector's velocities with a noise of {_f(setup.get('detector_vel_sigma'), '.2f')} "
+            "m/s (the model's measured mAVE; `n/a`: the tracker's own 1 m/s). Simulated worlds, "
+            "detectors trained on simulated data; a real vehicle or AWSIM/Autoware as in the "
+            "paper would need those.", "", *body, "",
             "Picture strip of one run: `benchmarks/results/closed_loop_strip.png`; latency per "
             "method: `closed_loop_latency.png`.", ""]
 

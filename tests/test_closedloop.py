@@ -426,3 +426,18 @@ def test_recorded_drive_keeps_annotated_keyframes_densely_near_the_hazard() -> N
         if f"{walker.uid:04d}" in ids:
             seen += int(f.num_lidar_pts[ids.index(f"{walker.uid:04d}")] > 0)
     assert seen >= 5  # the jaywalker, hit, on the dense stretch
+
+
+def test_completion_check_is_undecided_when_the_finest_baseline_stalls() -> None:
+    from mural.closedloop.report import _checks
+
+    def dense(completed: int, median: float) -> dict:
+        return {"dense": {"runs": 3, "completed": completed, "median_time_s": median},
+                "hazard": {"runs": 0}}
+
+    stalled = _checks({"mural": dense(0, 70.0), "fixed:0.25": dense(0, 70.0)})
+    assert stalled["mural_within_15pct_of_finest"] is None  # both at the time limit: no verdict
+    done = _checks({"mural": dense(3, 33.0), "fixed:0.25": dense(2, 31.0)})
+    assert done["mural_within_15pct_of_finest"] is True
+    slow = _checks({"mural": dense(3, 40.0), "fixed:0.25": dense(2, 31.0)})
+    assert slow["mural_within_15pct_of_finest"] is False

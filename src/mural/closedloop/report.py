@@ -126,10 +126,13 @@ def _checks(rows: dict[str, Any]) -> dict[str, Any]:
         out["mural_no_hazard_collision"] = mural["hazard"]["collisions"] == 0
         out["mural_met_every_hazard"] = mural["hazard"]["hazard_not_met"] == 0
     if mural and fixed and mural["dense"].get("runs") and rows[fixed[0][1]]["dense"].get("runs"):
-        finest = rows[fixed[0][1]]["dense"]["median_time_s"]
-        ratio = mural["dense"]["median_time_s"] / finest
+        finest_row = rows[fixed[0][1]]["dense"]
+        ratio = mural["dense"]["median_time_s"] / finest_row["median_time_s"]
         out["mural_over_finest_median_time"] = ratio
-        out["mural_within_15pct_of_finest"] = ratio <= 1 + FINEST_TOLERANCE
+        # a stalled run counts with its time limit: when most of the finest baseline's runs
+        # stalled its median is that limit, and the comparison says nothing (None)
+        measurable = 2 * finest_row["completed"] > finest_row["runs"]
+        out["mural_within_15pct_of_finest"] = ratio <= 1 + FINEST_TOLERANCE if measurable else None
     if fixed:
         finest_t = min(rows[m]["dense"].get("median_time_s", math.inf) for _, m in fixed)
         good = []
@@ -173,7 +176,8 @@ def tables_markdown(summary: dict[str, Any]) -> str:
         out.append("")
     checks = summary["checks"]
     if checks:
-        out += ["Targets:", ""] + [f"- {k}: {v}" for k, v in checks.items()] + [""]
+        out += ["Targets:", ""] + [f"- {k}: {'undecided (the finest baseline stalled in most runs)' if v is None else v}"
+                                   for k, v in checks.items()] + [""]
     return "\n".join(out)
 
 
