@@ -74,6 +74,14 @@ def test_bad_pillar_size_names_the_problem(capsys) -> None:
     assert "0.3" in err and "whole cells" in err
 
 
+def test_demo_refuses_a_thread_count_below_one(capsys) -> None:
+    import torch
+
+    before = torch.get_num_threads()
+    assert main(["demo", "--threads", "0"]) == 2
+    assert "--threads" in capsys.readouterr().err and torch.get_num_threads() == before
+
+
 def test_calibrate_run_and_bench_deadlines_end_to_end(tmp_path, capsys) -> None:
     """A tiny two-resolution checkpoint through `mural eval`, `mural calibrate`, `mural run`
     (trace) and `mural bench deadlines` (emulated timing) on a simulated drive."""

@@ -218,8 +218,13 @@ def _pick_frame(args: argparse.Namespace):
 def cmd_demo(args: argparse.Namespace) -> None:
     import dataclasses
 
+    import torch
+
     from mural.demo import DemoOptions, run_demo
 
+    if args.threads < 1:
+        raise ValueError(f"--threads must be at least 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
     model, out = Path(args.model), Path(args.out)
     opts = DemoOptions.quick(model, out, progress=True) if args.quick else DemoOptions(model, out)
     given = {"frames": args.frames, "samples": args.samples,
@@ -448,6 +453,10 @@ def build_parser() -> argparse.ArgumentParser:
                       help="comma-separated deadlines in ms (default: 4 chosen from the calibration)")
     demo.add_argument("--quick", action="store_true",
                       help="a small run (3 frames, 3 samples, 2 deadlines), for smoke tests")
+    demo.add_argument("--threads", type=int, default=1,
+                      help="torch threads (default 1: on a shared machine, more threads than idle "
+                      "cores made every frame about 10x slower here; the latency calibration "
+                      "is cached per thread count)")
     demo.set_defaults(func=cmd_demo)
     return p
 
