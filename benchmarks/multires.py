@@ -3,12 +3,12 @@
 Needs finished runs of ``benchmarks/train_baselines.py``: for each architecture ``A`` in
 (pp, pn), the fixed baselines ``A_0.250``, ``A_0.320``, ``A_0.500`` (those that exist are
 compared), the MURAL model ``mural_A`` (three resolutions, resolution-aware BN; else the
-fine-tuned ``mural_A_ft``) and, for the ablation, its shared-BN twin trained by the same
-recipe (``mural_A_sharedbn`` or ``mural_A_sharedbn_ft``). ``--mural-run`` evaluates another
-MURAL run instead (the shipped PointPillars model is ``mural_pp_ft2``). A baseline or
-ablation run that is no longer on disk keeps its numbers from the existing JSON (same split;
-evaluation is deterministic), and the table says so (``baseline_source``,
-``ablation_mural_run``).
+fine-tuned ``mural_A_ft2`` or ``mural_A_ft``) and, for the ablation, its shared-BN twin
+trained by the same recipe (``mural_A_sharedbn`` or ``mural_A_sharedbn_ft``). ``--mural-run``
+evaluates another MURAL run instead (the shipped models are ``mural_pp_ft2`` and
+``mural_pn_ft2``). A baseline or ablation run that is no longer on disk keeps its numbers
+from the existing JSON (same split; evaluation is deterministic), and the table says so
+(``baseline_source``, ``ablation_mural_run``).
 Writes ``benchmarks/results/multires.json`` and the BN-parameter figures
 ``benchmarks/results/bn_parameters.png`` (pp) and ``bn_parameters_pn.png``:
 
@@ -70,9 +70,9 @@ def mean_ap_at(ckpt: Path, frames, sizes) -> dict[str, float]:
 
 
 def mural_run(runs: Path, prefix: str, name: str | None = None) -> Path | None:
-    """The run ``name`` where given, else the from-scratch MURAL run where it exists, else
-    the fine-tuned one."""
-    for n in [name] if name else (f"mural_{prefix}", f"mural_{prefix}_ft"):
+    """The run ``name`` where given, else the first of the from-scratch MURAL run, the twice
+    and the once fine-tuned one that exists."""
+    for n in [name] if name else (f"mural_{prefix}", f"mural_{prefix}_ft2", f"mural_{prefix}_ft"):
         if (runs / n / "model.safetensors").exists():
             return runs / n
     return None

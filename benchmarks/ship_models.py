@@ -74,9 +74,9 @@ SHIPPED: tuple[Shipped, ...] = (
             "MURAL PointPillars for the closed loop: mural_pp_ft after one more cycle on the "
             "train recipe plus keyframes of oracle drives through the closed-loop scenarios at "
             "seeds 1000-1005 (evaluation uses 0-9)"),
-    Shipped("pillarnet_synth", ("mural_pn", "mural_pn_ft", "pn_0.250"), False,
-            "PillarNet (sparse 2-D pillar backbone): MURAL multi-resolution from mural_pn or "
-            "mural_pn_ft where one is trained, else the fixed 0.25 m baseline"),
+    Shipped("pillarnet_synth", ("mural_pn", "mural_pn_ft2", "mural_pn_ft", "pn_0.250"), False,
+            "PillarNet (sparse 2-D pillar backbone): MURAL multi-resolution from the first of "
+            "mural_pn, mural_pn_ft2, mural_pn_ft that is trained, else the fixed 0.25 m baseline"),
     Shipped("centerpoint_synth", ("mural_cp_ft", "cp_0.250"), False,
             "CenterPoint (voxel-based, sparse 3-D backbone): MURAL multi-resolution from "
             "mural_cp_ft where it is trained, else 0.25 m only; BatchNorm synthesis does not "

@@ -92,8 +92,9 @@ RUNS: dict[str, Run] = {
     "mural_pn": Run(PN, ALL),
     "mural_pn_sharedbn": Run(PN, ALL, shared_bn=True),
     "mural_pn_ft": Run(PN, ALL, epochs=2, init_from="pn_0.250"),
-    # The same second cycle for PillarNet. (One epoch of it made every size worse: 0.257 /
-    # 0.208 / 0.107 mAP against mural_pn_ft's 0.266 / 0.215 / 0.109, 2026-12-15.)
+    # The same second cycle for PillarNet, shipped as pillarnet_synth. (One epoch of it made
+    # every size worse: 0.257 / 0.208 / 0.107 mAP against mural_pn_ft's 0.266 / 0.215 /
+    # 0.109; two epochs gave 0.321 / 0.271 / 0.136, 2026-12-15.)
     "mural_pn_ft2": Run(PN, ALL, epochs=2, init_from="mural_pn_ft", lr=0.001),
     "cp_0.250": Run(CP, [0.25]),
     # CenterPoint, multi-resolution by the same fine-tuning recipe (voxel models get no
