@@ -365,6 +365,10 @@ def ship(runs: Path, out: Path, limit: int = MAX_BYTES, specs: tuple[Shipped, ..
             entries.append(kept[spec.name])
             continue
         if only and spec.name not in only:
+            msg = (f"{spec.name}: not rebuilt (--only) and not kept: its file is missing or "
+                   f"differs from the manifest; rebuild it with --only {spec.name}")
+            print(msg, flush=True)
+            skipped.append(msg)
             continue
         found = find_run(runs, spec)
         if found is None:

@@ -154,7 +154,8 @@ def velocity_sigma(model: Any, scenes: int = 4, frames: int = 10) -> float:
     """The model's velocity error (m/s): the devkit's mAVE at its finest trained resolution on
     simulated val keyframes. The tracker weighs the detector's velocities by it: the small
     reference models learn velocity poorly (mAVE of several m/s), and trusting their
-    near-zero velocity for a crossing truck hides its approach until it is in the lane."""
+    near-zero velocity for a crossing truck hides its approach until it is in the lane.
+    1 m/s (the tracker's default) when the keyframes give no estimate (no true positives)."""
     from mural.data.sim import iter_frames, load_recipe, recipe_seeds
     from mural.eval.evaluate import evaluate_model
 

@@ -17,7 +17,6 @@ collision) and sparsely (``every``) otherwise.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -91,11 +90,3 @@ def record_drive(scenario: str, seed: int, every: float = 2.0,
     loop.run()
     return rec.frames
 
-
-def record_drives(scenarios: Iterable[str], seeds: Iterable[int], every: float = 2.0,
-                  near_every: float = 0.2) -> Iterator[Frame]:  # fmt: skip
-    """Every kept keyframe of every (scenario, seed) drive, scenario by scenario."""
-    seeds = list(seeds)
-    for name in scenarios:
-        for seed in seeds:
-            yield from record_drive(name, seed, every, near_every)
