@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -236,31 +237,41 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path) -> None:
 # ----------------------------------------------------------------------------- configs
 
 
-def test_init_from_a_single_resolution_run_fills_every_batchnorm_slot(tmp_path) -> None:
+def _on_first_forward(check: Callable[[str, torch.nn.Module], None]) -> tuple[Callable, list[str]]:
+    """An ``on_resolution`` hook that calls ``check(name, norm)`` for every resolution-aware
+    BatchNorm at the run's first forward pass, and the names it checked."""
     from mural.models.norm import ResolutionAwareBatchNorm
 
-    single = train(_run(resolutions=[0.25], epochs=1), tmp_path / "single",
-                   frames_train=random_frames(2), progress=False)  # fmt: skip
-    start = safetensors.torch.load_file(str(single.checkpoint.with_suffix(".safetensors")))
     checked: list[str] = []
 
-    def check_first_forward(model: torch.nn.Module, index: int, size: float) -> None:
+    def hook(model: torch.nn.Module, index: int, size: float) -> None:
         if checked:
             return
         for name, m in model.named_modules():
             if isinstance(m, ResolutionAwareBatchNorm):
-                # every slot starts from the single-resolution run's statistics
-                assert all(torch.equal(s.running_mean, start[f"{name}.running_mean"]) for s in m.slots)
+                check(name, m)
                 checked.append(name)
 
+    return hook, checked
+
+
+def test_init_from_a_single_resolution_run_fills_every_batchnorm_slot(tmp_path) -> None:
+    single = train(_run(resolutions=[0.25], epochs=1), tmp_path / "single",
+                   frames_train=random_frames(2), progress=False)  # fmt: skip
+    start = safetensors.torch.load_file(str(single.checkpoint.with_suffix(".safetensors")))
+
+    def same_as_single(name: str, norm: torch.nn.Module) -> None:
+        # every slot starts from the single-resolution run's statistics
+        assert all(torch.equal(s.running_mean, start[f"{name}.running_mean"]) for s in norm.slots)
+
+    hook, checked = _on_first_forward(same_as_single)
     multi = train(_run(init_from=str(single.checkpoint), epochs=1), tmp_path / "multi",
-                  frames_train=random_frames(2), progress=False, on_resolution=check_first_forward)
+                  frames_train=random_frames(2), progress=False, on_resolution=hook)
     assert checked and load_meta(multi.checkpoint).resolution_aware_bn
 
 
 def test_init_from_a_multires_checkpoint_keeps_each_slot_and_drops_synthesized(tmp_path) -> None:
     from mural.anytime.synthesis import synthesize
-    from mural.models.norm import ResolutionAwareBatchNorm
 
     sizes = [0.2, 0.25, 0.5]  # grids 80, 64, 32: three, so that synthesis can fit
     multi = train(_run(resolutions=sizes, epochs=1), tmp_path / "multi",
@@ -268,25 +279,20 @@ def test_init_from_a_multires_checkpoint_keeps_each_slot_and_drops_synthesized(t
     synth = tmp_path / "synth"
     synthesize(multi.checkpoint, [48], synth)
     start = safetensors.torch.load_file(str(multi.checkpoint.with_suffix(".safetensors")))
-    checked: list[str] = []
 
-    def check_first_forward(model: torch.nn.Module, index: int, size: float) -> None:
-        if checked:
-            return
-        for name, m in model.named_modules():
-            if isinstance(m, ResolutionAwareBatchNorm):
-                assert m.num_slots == len(sizes)  # the synthesized slot is not trained on
-                assert all(torch.equal(s.running_var, start[f"{name}.slots.{k}.running_var"])
-                           for k, s in enumerate(m.slots))  # fmt: skip
-                checked.append(name)
+    def own_slot_each(name: str, norm: torch.nn.Module) -> None:
+        assert norm.num_slots == len(sizes)  # the synthesized slot is not trained on
+        assert all(torch.equal(s.running_var, start[f"{name}.slots.{k}.running_var"])
+                   for k, s in enumerate(norm.slots))  # fmt: skip
 
+    hook, checked = _on_first_forward(own_slot_each)
     again = train(_run(resolutions=sizes, init_from=str(synth), epochs=1), tmp_path / "again",
-                  frames_train=random_frames(2), progress=False, on_resolution=check_first_forward)
+                  frames_train=random_frames(2), progress=False, on_resolution=hook)
     assert checked and [r.pillar_size for r in load_meta(again.checkpoint).resolutions] == sizes
-    for other, why in (({"resolutions": [0.25, 0.5]}, "trained at"),
-                       ({"resolutions": [0.25]}, "resolution-aware")):  # fmt: skip
+    cases = (({"resolutions": [0.25, 0.5]}, "trained at"), ({"resolutions": [0.25]}, "resolution-aware"))
+    for n, (other, why) in enumerate(cases):
         with pytest.raises(CheckpointError, match=why):
-            train(_run(init_from=str(synth), epochs=1, **other), tmp_path / f"bad{len(other)}",
+            train(_run(init_from=str(synth), epochs=1, **other), tmp_path / f"bad{n}",
                   frames_train=random_frames(2), progress=False)  # fmt: skip
 
 
