@@ -258,6 +258,23 @@ def closed_loop_section(d: dict) -> list[str]:
             "method: `closed_loop_latency.png`.", ""]
 
 
+def hazard_visibility_section(d: dict) -> list[str]:
+    """Detection delay from each hazard's emergence, per resolution, latency set aside."""
+    sizes = sorted({s for run in d["runs"] for s in run["reaction"]})
+    lines = [f"## Hazard visibility: `{d['checkpoint']}` (`benchmarks/hazard_visibility.py`)", "",
+             f"Seconds from a hazard's emergence to its first detection (score at least "
+             f"{d['score_threshold']}, centre within {d['match_dist_m']} m), the model run with "
+             "no latency on every keyframe of a 50 ms oracle drive; `never`: not detected.", "",
+             "| scenario | seed | emerges at (s) | " + " | ".join(f"{s} m" for s in sizes) + " |",
+             "|---" * (len(sizes) + 3) + "|"]
+    for run in d["runs"]:
+        r = run["reaction"]
+        delays = [_f(r[s]["delay_s"], ".1f").replace("n/a", "never") for s in sizes]
+        lines.append(f"| {run['scenario']} | {run['seed']} | {_f(r[sizes[0]]['emerged_at'], '.1f')} "
+                     f"| {' | '.join(delays)} |")
+    return [*lines, ""]
+
+
 SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("baselines", "benchmarks/baselines.py", baselines_section),
     ("sim_speed", "benchmarks/sim_speed.py", sim_section),
@@ -271,6 +288,11 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("deadlines_pn", "benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors",
      partial(deadlines_section, folder="deadlines_pn")),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
+    ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
+     "reference/mural_pp_synth.safetensors", hazard_visibility_section),
+    ("hazard_visibility_drive", "benchmarks/hazard_visibility.py --checkpoint "
+     "reference/mural_pp_drive.safetensors --out benchmarks/results/hazard_visibility_drive.json",
+     hazard_visibility_section),
 ]
 
 
