@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 
 from mural.atomic import atomic_write
+from mural.closedloop.cli import parse_vel_sigma  # noqa: E402
+from mural.closedloop.methods import DEFAULT_SCORE  # noqa: E402
 from mural.closedloop.report import method_order, write_report  # noqa: E402
 from mural.closedloop.runner import load_sim_setup, run_many  # noqa: E402
 from mural.closedloop.scenarios import SCENARIOS  # noqa: E402
@@ -78,11 +80,11 @@ def main() -> None:
                     help="accept a latency JSON measured on other weights of the same model "
                     "and resolutions (emulated stage times depend on the architecture and the "
                     "active cells, not on the weights' values)")
-    ap.add_argument("--vel-sigma", default="measured",
-                    help="the detector's velocity noise for the tracker, m/s, or 'measured' "
-                    "(default: the model's mAVE on simulated val keyframes)")
-    ap.add_argument("--score-threshold", type=float, default=None,
-                    help="detections below it never reach the tracker (default: the loop's)")
+    ap.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
+                    help="the detector's velocity noise for the tracker: m/s, 'measured' "
+                    "(default: the model's mAVE on simulated val keyframes) or 'tracker'")
+    ap.add_argument("--score-threshold", type=float, default=DEFAULT_SCORE,
+                    help=f"detections below it never reach the tracker (default {DEFAULT_SCORE})")
     ap.add_argument("--methods", default=None, help="comma-separated (default: mural, each "
                     "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
@@ -98,11 +100,9 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    threshold = {} if args.score_threshold is None else {"score_threshold": args.score_threshold}
     setup = load_sim_setup(args.checkpoint, args.latency, "emulated", None,
-                           args.finest_latency_ms, force_latency=args.force_latency,
-                           vel_sigma=args.vel_sigma if args.vel_sigma == "measured"
-                           else float(args.vel_sigma), **threshold)
+                           args.finest_latency_ms, args.score_threshold, args.force_latency,
+                           args.vel_sigma)
     methods = args.methods.split(",") if args.methods else default_methods(setup.model)
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()

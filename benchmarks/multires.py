@@ -172,8 +172,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="architectures to evaluate (default pp,pn); the tables of the others "
                    "are kept from the existing multires.json")
     p.add_argument("--mural-run", default=None,
-                   help="the MURAL run to evaluate (one architecture only; default mural_A, "
-                   "else mural_A_ft)")
+                   help="the MURAL run to evaluate (one architecture only; default the first "
+                   "of mural_A, mural_A_ft2, mural_A_ft on disk)")
     args = p.parse_args(argv)
     archs = [a for a in args.archs.split(",") if a]
     if bad := set(archs) - set(ARCHS):

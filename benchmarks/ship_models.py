@@ -173,9 +173,9 @@ def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
 
 
 def run_chain(run: str, recipes: dict[str, Run]) -> list[str]:
-    """``run`` after the runs it starts from, in training order (a shipped start ends it)."""
+    """``run`` after the runs it starts from, in training order."""
     chain = [run]
-    while (r := recipes.get(chain[0])) and r.init_from and not r.init_from.endswith(".safetensors"):
+    while (r := recipes.get(chain[0])) and r.init_from:
         chain.insert(0, r.init_from)
     return chain
 
@@ -328,9 +328,7 @@ def readme(man: dict[str, Any]) -> str:
             + (f", plus the frame caches {', '.join(_shown(Path(c)) for c in extra)}"
                if (extra := r["data"].get("extra_caches")) else ""),
             f"- BatchNorm synthesis: {m['synthesis']}",
-            *([f"- started from the final weights of "
-               f"{'the shipped ' if r['init_from'].endswith('.safetensors') else 'run '}"
-               f"`{r['init_from']}`"
+            *([f"- started from the final weights of run `{r['init_from']}`"
                + (f" ({r['init_train_seconds'] / 3600:.2f} h of training)"
                   if "init_train_seconds" in r else "")] if r.get("init_from") else []),
             f"- retrain: `{r['command']}`",

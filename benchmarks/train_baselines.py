@@ -31,9 +31,7 @@ class Run:
     sizes: list[float]  # pillar sizes trained together
     shared_bn: bool = False
     epochs: int | None = None  # None: the config's
-    # a run whose final weights start this one (fine-tuning), or a shipped model's path
-    # relative to the repository (it ends in .safetensors)
-    init_from: str | None = None
+    init_from: str | None = None  # a run whose final weights start this one (fine-tuning)
     lr: float | None = None  # peak of the one-cycle schedule; None: the config's
     extra_caches: tuple[str, ...] = ()  # frame caches added to the data (repo-relative)
 
@@ -44,9 +42,7 @@ class Run:
         if self.lr is not None:
             out["lr"] = self.lr
         if self.init_from is not None:
-            shipped = self.init_from.endswith(".safetensors")
-            start = REPO / self.init_from if shipped else runs_dir / self.init_from / "model.safetensors"
-            out["init_from"] = str(start)
+            out["init_from"] = str(runs_dir / self.init_from / "model.safetensors")
         return out
 
     def data_overrides(self) -> dict[str, object]:

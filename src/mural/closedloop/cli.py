@@ -79,7 +79,7 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
                    help=f"detections below this score are dropped (default {DEFAULT_SCORE})")
     p.add_argument("--force-latency", action="store_true",
                    help="use a latency file measured on other weights of the same model")
-    p.add_argument("--vel-sigma", type=_vel_sigma, default="measured",
+    p.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
                    help="the detector's velocity noise for the tracker, m/s; 'measured' "
                    "(default: the model's mAVE on 40 simulated val keyframes, under a "
                    "minute) or 'tracker' (the tracker config's 1 m/s)")
@@ -89,7 +89,8 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
     return p
 
 
-def _vel_sigma(text: str) -> float | str | None:
+def parse_vel_sigma(text: str) -> float | str | None:
+    """``--vel-sigma``: m/s, ``measured`` or ``tracker`` (None: the tracker config's)."""
     if text in ("measured", "tracker"):
         return None if text == "tracker" else text
     try:

@@ -40,6 +40,7 @@ class SimSetup:
     score_threshold: float = DEFAULT_SCORE
     checkpoint: str | None = None
     vel_sigma: float | None = None  # m/s: the detector's velocity noise for the tracker
+    checkpoint_sha256: str | None = None
 
     def method(self, spec: str, seed: int = 0) -> ClosedLoopMethod:
         return build_method(spec, self.model, self.latency, timing=self.timing,
@@ -47,10 +48,8 @@ class SimSetup:
                             score_threshold=self.score_threshold, vel_sigma=self.vel_sigma)
 
     def describe(self) -> dict[str, Any]:
-        from mural.models.checkpoint import sha256_file
-
-        sha = sha256_file(Path(self.checkpoint)) if self.checkpoint else None
-        return {"checkpoint": self.checkpoint, "checkpoint_sha256": sha, "timing": self.timing,
+        return {"checkpoint": self.checkpoint, "checkpoint_sha256": self.checkpoint_sha256,
+                "timing": self.timing,
                 "device_factor": self.device_factor, "score_threshold": self.score_threshold,
                 "detector_vel_sigma": self.vel_sigma,
                 "latency_device": getattr(self.latency, "device", None)}
@@ -70,7 +69,7 @@ def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | Non
     import torch
 
     from mural.anytime.latency import load_latency
-    from mural.models.checkpoint import build_from_checkpoint
+    from mural.models.checkpoint import build_from_checkpoint, sha256_file
 
     torch.set_num_threads(1)  # the model is small; one thread is fastest on shared cores
     model = build_from_checkpoint(checkpoint)
@@ -84,7 +83,8 @@ def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | Non
         vel_sigma = velocity_sigma(model)
     elif isinstance(vel_sigma, str):
         raise ValueError(f"vel_sigma: m/s, 'measured' or None, got {vel_sigma!r}")
-    return SimSetup(model, latency, timing, factor, score_threshold, str(checkpoint), vel_sigma)
+    return SimSetup(model, latency, timing, factor, score_threshold, str(checkpoint), vel_sigma,
+                    sha256_file(Path(checkpoint)))
 
 
 def reference_cloud() -> Any:
