@@ -14,8 +14,9 @@ loses at most one deadline. Writes ``OUT.json`` (default
 Measured timing is this machine's clock: run it on an otherwise idle machine, or the
 latencies (and so the misses) include whatever else ran. The synth models take far longer on
 a 2-core CPU than the paper's on a Jetson, so by default (``--deadlines auto``) the sweep is
-placed on this machine's own scale: five deadlines from just under the coarsest trained
-resolution's median end-to-end time on val frames to just over the finest's, and the frame
+placed on this machine's own scale: five deadlines from just over the median end-to-end time
+on val frames of the MURAL model's coarsest resolution (a synthesized one) to just over its
+finest's, and the frame
 period is the largest deadline (at least the 250 ms default) so that no deadline exceeds it.
 
     python benchmarks/deadlines.py --mural reference/mural_pp_synth.safetensors \\
@@ -103,16 +104,19 @@ def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: fl
 
 
 def auto_deadlines_ms(model: nn.Module, frames: list[Frame], count: int = 5) -> list[float]:
-    """``count`` deadlines (ms, rounded to 10) from 0.9 x the coarsest trained resolution's
-    median end-to-end time on ``frames`` to 1.15 x the finest's."""
-    trained = sort_finest_first([r for r in model.resolutions  # type: ignore[attr-defined]
-                                 if not r.synthesized])
+    """``count`` deadlines (ms, rounded to 10) from 1.2 x the median end-to-end time on
+    ``frames`` of the model's coarsest resolution (synthesized ones included) to 1.15 x its
+    finest trained one's: the range in which the scheduler always has a resolution that fits,
+    and over which the fixed models go from missing to fitting."""
+    coarsest = sort_finest_first(list(model.resolutions))[-1]  # type: ignore[attr-defined]
+    finest = sort_finest_first([r for r in model.resolutions  # type: ignore[attr-defined]
+                                if not r.synthesized])[0]
     medians = []
-    for res in (trained[0], trained[-1]):  # finest first
+    for res in (finest, coarsest):
         apply_resolution(model, res)
         run_timed(model, frames[0].cloud)  # warm-up
         medians.append(statistics.median(run_timed(model, f.cloud).times.total for f in frames))
-    lo, hi = 0.9 * medians[1], 1.15 * medians[0]
+    lo, hi = 1.2 * medians[1], 1.15 * medians[0]
     return [round(100 * (lo + (hi - lo) * i / (count - 1))) * 10.0 for i in range(count)]
 
 

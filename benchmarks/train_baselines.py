@@ -34,6 +34,7 @@ class Run:
     init_from: str | None = None  # a run whose final weights start this one (fine-tuning)
     lr: float | None = None  # peak of the one-cycle schedule; None: the config's
     extra_caches: tuple[str, ...] = ()  # frame caches added to the data (repo-relative)
+    code_weights: tuple[float, ...] | None = None  # the head's regression weights; None: config's
 
     def train_overrides(self, runs_dir: Path) -> dict[str, object]:
         out: dict[str, object] = {}
@@ -44,6 +45,9 @@ class Run:
         if self.init_from is not None:
             out["init_from"] = str(runs_dir / self.init_from / "model.safetensors")
         return out
+
+    def head_overrides(self) -> dict[str, object]:
+        return {"code_weights": list(self.code_weights)} if self.code_weights else {}
 
     def data_overrides(self) -> dict[str, object]:
         return {"extra_caches": [str(REPO / c) for c in self.extra_caches]} if self.extra_caches else {}
@@ -77,6 +81,11 @@ RUNS: dict[str, Run] = {
     # (evaluation uses 0-9), recorded by benchmarks/drive_frames.py first.
     "mural_pp_drive": Run(PP, ALL, epochs=1, init_from="mural_pp_ft", lr=0.001,
                           extra_caches=("cache/drive_train",)),
+    # mural_pp_drive with velocity weighted as much as the box (CenterPoint's 0.2 left the
+    # small model's velocities near zero for crossing traffic: devkit mAVE 2.6 m/s), two more
+    # gentle cycles on the same data, for the closed loop's crossing truck.
+    "mural_pp_vel": Run(PP, ALL, epochs=2, init_from="mural_pp_drive", lr=0.001,
+                        extra_caches=("cache/drive_train",), code_weights=(1.0,) * 10),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
@@ -119,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
         result = run_training(REPO / run.config, out, resume=resume, resolutions_override=run.sizes,
                               shared_bn=run.shared_bn,
                               train_overrides=run.train_overrides(Path(args.out)),
-                              data_overrides=run.data_overrides(), progress=False)
+                              data_overrides=run.data_overrides(),
+                              head_overrides=run.head_overrides(), progress=False)
         print(f"{name}: {result.steps} steps, {(time.time() - t0) / 60:.1f} min this call", flush=True)
     return 0
 

@@ -20,7 +20,7 @@ from _shared import TINY_MODEL, one_thread  # noqa: F401
 
 from mural.config import ConfigError
 from mural.data.dataset import cache_frames, random_frames
-from mural.models.checkpoint import CheckpointError, build_from_checkpoint, load_meta
+from mural.models.checkpoint import CheckpointError, build_from_checkpoint, load_checkpoint, load_meta
 from mural.models.config import ModelConfig
 from mural.models.detector import Detector
 from mural.train.config import RunConfig, load_run_config
@@ -365,6 +365,29 @@ def test_run_training_reads_the_frame_cache_and_overrides_resolutions(tmp_path) 
     assert result.steps == 1
     with pytest.raises(ConfigError, match="0.3"):
         run_training(path, tmp_path / "out2", resolutions_override=[0.3], progress=False)
+
+
+def test_run_training_head_overrides_set_the_loss_weights_kept_with_the_model(tmp_path) -> None:
+    from mural.data.sim.recipe import load_recipe
+
+    cache = tmp_path / "cache"
+    key = {"recipe": load_recipe("train").model_dump(mode="json"), "seeds": [0, 1],
+           "keyframes_per_scene": 2}  # fmt: skip
+    cache_frames(random_frames(2), cache, key)
+    path = tmp_path / "run.yaml"
+    path.write_text(yaml.safe_dump({
+        "model": TINY_MODEL, "train": {"epochs": 1, "batch_size": 2},
+        "data": {"recipe": "train", "seeds": [0, 1], "keyframes_per_scene": 2,
+                 "cache_dir": str(cache)},
+    }))
+    weights = [1.0] * 8 + [1.0, 1.0]
+    result = run_training(path, tmp_path / "out", head_overrides={"code_weights": weights},
+                          progress=False)  # fmt: skip
+    config, _, _ = load_checkpoint(result.checkpoint)
+    assert config.head.code_weights == weights
+    with pytest.raises(ConfigError, match="code_weights"):
+        run_training(path, tmp_path / "out2", head_overrides={"code_weights": [1.0] * 8},
+                     progress=False)  # fmt: skip
 
 
 def test_training_on_simulated_frames(tmp_path) -> None:

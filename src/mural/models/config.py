@@ -7,7 +7,7 @@ between them at run time.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
@@ -57,6 +57,11 @@ class HeadConfig(_Strict):
     score_threshold: float = Field(default=0.1, ge=0.0, le=1.0)
     max_detections: int = Field(default=500, ge=1)
     nms: Literal["circle", "rotated_iou"] = "circle"
+    # Regression loss weight per channel (offset 2, z 1, size 3, rot 2, vel 2); None keeps
+    # CenterPoint's (1 each, 0.2 for velocity). A training choice kept with the model, as
+    # OpenPCDet keeps its LOSS_CONFIG.
+    code_weights: list[Annotated[float, Field(ge=0.0)]] | None = Field(
+        default=None, min_length=10, max_length=10)
 
 
 class ModelConfig(_Strict):

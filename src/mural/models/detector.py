@@ -66,6 +66,7 @@ class Detector(nn.Module):
                 score_threshold=h.score_threshold,
                 max_detections=h.max_detections,
                 nms="rotated" if h.nms == "rotated_iou" else "circle",
+                code_weights=None if h.code_weights is None else tuple(h.code_weights),
             )
         )
         self.grid: GridSpec = config.grid_for(config.pillar_sizes[0])

@@ -653,19 +653,22 @@ def run_training(
     progress: bool = True,
     train_overrides: dict[str, Any] | None = None,
     data_overrides: dict[str, Any] | None = None,
+    head_overrides: dict[str, Any] | None = None,
 ) -> TrainResult:
-    """Load a run config YAML and train it (the ``mural train`` command); ``train_overrides``
-    and ``data_overrides`` replace fields of its ``train`` and ``data`` sections (validated
-    like the file)."""
+    """Load a run config YAML and train it (the ``mural train`` command); ``train_overrides``,
+    ``data_overrides`` and ``head_overrides`` replace fields of its ``train``, ``data`` and
+    ``model.head`` sections (validated like the file)."""
     run = load_run_config(config_path)
     changes = {"train": dict(train_overrides or {}), "data": dict(data_overrides or {})}
     if resolutions_override is not None:
         changes["train"]["resolutions"] = list(resolutions_override)
-    if any(changes.values()):
+    if any(changes.values()) or head_overrides:
         data = run.model_dump(mode="json")
         for section, fields in changes.items():
             data[section].update(fields)
-        run = parse_config(data, RunConfig, f"{config_path} with {changes}")
+        data["model"]["head"].update(head_overrides or {})
+        what = {**changes, "model.head": dict(head_overrides or {})}
+        run = parse_config(data, RunConfig, f"{config_path} with {what}")
     return train(run, out_dir, resume=resume, progress=progress, shared_bn=shared_bn)
 
 
