@@ -20,7 +20,12 @@ from _shared import TINY_MODEL, one_thread  # noqa: F401
 
 from mural.config import ConfigError
 from mural.data.dataset import cache_frames, random_frames
-from mural.models.checkpoint import CheckpointError, build_from_checkpoint, load_checkpoint, load_meta
+from mural.models.checkpoint import (
+    CheckpointError,
+    build_from_checkpoint,
+    load_checkpoint,
+    load_meta,
+)
 from mural.models.config import ModelConfig
 from mural.models.detector import Detector
 from mural.train.config import RunConfig, load_run_config
