@@ -7,6 +7,7 @@ adds to the ``train`` recipe for the ``mural_pp_drive`` run. A finished cache wi
 settings is kept, not recorded again.
 
     python benchmarks/drive_frames.py --out cache/drive_train
+    python benchmarks/drive_frames.py --out cache/drive_train2 --dense-every 0.5  # mural_pp_vel
 """
 
 from __future__ import annotations
@@ -34,17 +35,23 @@ def main(argv: list[str] | None = None) -> int:
                    help="seconds between kept keyframes while no hazard is near (default 2)")
     p.add_argument("--near-every", type=float, default=0.3,
                    help="seconds between kept keyframes while a hazard is near (default 0.3)")
+    p.add_argument("--dense-every", type=float, default=None,
+                   help="seconds between kept keyframes in dense_urban, which has no hazard "
+                   "(default: --every)")
     args = p.parse_args(argv)
     scenarios = [s for s in args.scenarios.split(",") if s]
     seeds = list(range(FIRST_TRAINING_SEED, FIRST_TRAINING_SEED + args.seeds))
     key = {"scenarios": scenarios, "seeds": seeds, "every": args.every,
            "near_every": args.near_every}
+    if args.dense_every is not None:
+        key["dense_every"] = args.dense_every
     if cache_key(args.out) == key:
         print(f"{args.out}: already holds these drives")
         return 0
     frames = []
     for name, seed in tqdm([(s, k) for s in scenarios for k in seeds], desc="drives"):
-        frames += record_drive(name, seed, args.every, args.near_every)
+        every = args.dense_every if name == "dense_urban" and args.dense_every else args.every
+        frames += record_drive(name, seed, every, min(args.near_every, every))
     cache_frames(frames, args.out, key)
     per = Counter(f.scene.rsplit("_", 1)[0].removeprefix("drive_") for f in frames)
     print(f"wrote {len(frames)} keyframes to {args.out}: {dict(per)}")

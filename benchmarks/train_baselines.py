@@ -83,9 +83,12 @@ RUNS: dict[str, Run] = {
                           extra_caches=("cache/drive_train",)),
     # mural_pp_drive with velocity weighted as much as the box (CenterPoint's 0.2 left the
     # small model's velocities near zero for crossing traffic: devkit mAVE 2.6 m/s), two more
-    # gentle cycles on the same data, for the closed loop's crossing truck.
+    # gentle cycles, for the closed loop's crossing truck; the drives are recorded again with
+    # dense_urban kept every 0.5 s (its double-parked vans, seen from close behind, got yaws
+    # 45 degrees off that stalled the ego):
+    #     python benchmarks/drive_frames.py --out cache/drive_train2 --dense-every 0.5
     "mural_pp_vel": Run(PP, ALL, epochs=2, init_from="mural_pp_drive", lr=0.001,
-                        extra_caches=("cache/drive_train",), code_weights=(1.0,) * 10),
+                        extra_caches=("cache/drive_train2",), code_weights=(1.0,) * 10),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
