@@ -1,14 +1,15 @@
 """Latency prediction error (MURAL max-pool vs VALO history) and scheduling overhead.
 
 1. Calibrates the model on simulated train-recipe frames (``mural.anytime.calibrate``).
-2. Drives through simulated val scenes in order, at each resolution: before each frame the
-   MURAL and history predictors predict the sparse stage and end-to-end time, then the frame
-   runs (per-layer timing) and the history predictor observes it. Errors are predicted minus
-   measured.
+2. Drives through simulated val scenes in order, each frame at every resolution in turn (as
+   calibration runs its samples): before each run the MURAL and history predictors predict the
+   sparse stage and end-to-end time, then it runs (per-layer timing) and the history predictor
+   observes it. Errors are predicted minus measured; MURAL's are also given per stage.
 3. Times ``choose()`` of each scheduler variant per frame; overhead is also given as a share
    of the median end-to-end time at the finest resolution.
 
-Writes ``benchmarks/results/latency.json`` and ``benchmarks/results/latency_error_cdf.png``.
+Writes ``latency.json``, ``latency_error_cdf.png`` and the latency model (``latency_model/``) in
+``--out`` (default ``benchmarks/results``).
 
     python benchmarks/latency.py --checkpoint runs/pn_0.250/model.safetensors
 """
@@ -60,33 +61,45 @@ def p95_abs(errors: list[float]) -> float:
 
 
 def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredictor) -> dict:
-    out: dict[str, dict] = {}
-    for res in model_resolutions(model):
-        apply_resolution(model, res)
-        rec: dict[str, list[float]] = {k: [] for k in
-                                       ("sparse_mural", "sparse_history", "e2e_mural",
-                                        "e2e_history", "sparse_ms", "e2e_ms")}
-        for frame in tqdm(frames, desc=f"drive @ {res.name} m", leave=False):
+    """Every frame at every resolution in turn, as calibration runs them (and as the runtime
+    switches between them), so both see the same cache state; the history predictor's
+    "previous frame" is the previous one at that resolution."""
+    resolutions = model_resolutions(model)
+    rec: dict[str, dict[str, list[float]]] = {r.name: {} for r in resolutions}
+
+    def add(res: str, key: str, value: float) -> None:
+        rec[res].setdefault(key, []).append(value)
+
+    for frame in tqdm(frames, desc="val drive", unit="frame", leave=False):
+        for res in resolutions:
+            apply_resolution(model, res)
             pm = mural.predict(frame.cloud, res)
             ph = history.predict(frame.cloud, res)
             run = run_timed(model, frame.cloud, per_layer=True)
             counts = [LayerCounts(t.name, t.num_in, t.num_out) for t in run.layers]
             history.observe(run.times, counts, res, frame.cloud)
             t = run.times
-            rec["sparse_mural"].append(1e3 * (pm.sparse - t.sparse))
-            rec["sparse_history"].append(1e3 * (ph.sparse - t.sparse))
-            rec["e2e_mural"].append(1e3 * (pm.total - t.total))
-            rec["e2e_history"].append(1e3 * (ph.total - t.total))
-            rec["sparse_ms"].append(1e3 * t.sparse)
-            rec["e2e_ms"].append(1e3 * t.total)
-        med = statistics.median(rec["e2e_ms"])
-        out[res.name] = {
-            "errors_ms": {k: rec[k] for k in rec if "_" in k and not k.endswith("_ms")},
-            "median_sparse_ms": statistics.median(rec["sparse_ms"]),
+            for stage in ("pfe", "sparse", "dense", "post"):
+                add(res.name, f"{stage}_mural", 1e3 * (getattr(pm, stage) - getattr(t, stage)))
+            add(res.name, "sparse_history", 1e3 * (ph.sparse - t.sparse))
+            add(res.name, "e2e_mural", 1e3 * (pm.total - t.total))
+            add(res.name, "e2e_history", 1e3 * (ph.total - t.total))
+            add(res.name, "sparse_ms", 1e3 * t.sparse)
+            add(res.name, "e2e_ms", 1e3 * t.total)
+    out: dict[str, dict] = {}
+    for name, r in rec.items():
+        med = statistics.median(r["e2e_ms"])
+        out[name] = {
+            "errors_ms": {k: r[k] for k in ("sparse_mural", "sparse_history", "e2e_mural",
+                                            "e2e_history")},
+            "median_sparse_ms": statistics.median(r["sparse_ms"]),
             "median_e2e_ms": med,
-            "p95_abs_error_ms": {k: p95_abs(rec[k]) for k in
+            "p95_abs_error_ms": {k: p95_abs(r[k]) for k in
                                  ("sparse_mural", "sparse_history", "e2e_mural", "e2e_history")},
-            "e2e_mural_p95_over_median_e2e": p95_abs(rec["e2e_mural"]) / med,
+            "e2e_mural_p95_over_median_e2e": p95_abs(r["e2e_mural"]) / med,
+            # where MURAL's end-to-end error comes from: each stage's median signed error
+            "median_stage_error_ms": {s: statistics.median(r[f"{s}_mural"])
+                                      for s in ("pfe", "sparse", "dense", "post")},
         }
     return out
 
@@ -139,20 +152,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calib-scenes", type=int, default=3)
     p.add_argument("--val-scenes", type=int, default=2)
     p.add_argument("--frames", type=int, default=10, help="keyframes per scene")
+    p.add_argument("--out", type=Path, default=RESULTS,
+                   help="folder for latency.json, the CDF figure and the latency model")
     args = p.parse_args(argv)
     model, source = load_model(args.checkpoint, args.config)
     train, val = load_recipe("train"), load_recipe("val")
     calib_frames = list(iter_frames(train, recipe_seeds(train, args.calib_scenes), args.frames))
     val_frames = list(iter_frames(val, recipe_seeds(val, args.val_scenes), args.frames))
     latency = calibrate(model, None, calib_frames, args.calib_samples,
-                        RESULTS / "latency_model" / "latency.json", resume=False)
+                        args.out / "latency_model" / "latency.json", resume=False)
     emulator = MaxPoolEmulator.from_detector(model)
     results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency))
     over = overhead(model, val_frames, latency, emulator)
     finest = min(results, key=float)
     share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}
-    plot_cdf(results, RESULTS / "latency_error_cdf.png")
-    atomic_write_json(RESULTS / "latency.json", {
+    plot_cdf(results, args.out / "latency_error_cdf.png")
+    atomic_write_json(args.out / "latency.json", {
         "machine": machine(), "model": source, "arch": model.config.arch,
         "model_sha256": sha256_file(Path(args.checkpoint)) if Path(args.checkpoint).is_file() else None,
         "calibration": {"samples_per_resolution": args.calib_samples, "frames": len(calib_frames)},
