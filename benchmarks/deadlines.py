@@ -78,19 +78,23 @@ def _latency(model: nn.Module, checkpoint: Path, frames: list[Frame], samples: i
 
 
 def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: float,
-          max_dist: float, folder: Path) -> list[dict]:
+          max_dist: float, folder: Path, checkpoints: dict[str, str]) -> list[dict]:
     """Every method at every deadline, interleaved frame by frame so that all of them see the
     same machine load; each deadline's points are saved as it finishes and skipped on a
-    rerun (with the same methods)."""
+    rerun with the same methods and the same weights (``checkpoints``: path -> sha256)."""
     names = [m.name for m in methods]
     path = {d: folder / f"{1e3 * d:.0f}ms.json" for d in deadlines}
+    same = {"methods": names, "checkpoints": checkpoints}
 
     def save(d: float, points: list) -> None:
-        atomic_write_json(path[d], {"methods": names, "points": [p.to_dict() for p in points]})
+        atomic_write_json(path[d], {**same, "points": [p.to_dict() for p in points]})
         print(f"{1e3 * d:.0f} ms done", flush=True)
 
     def saved(d: float) -> bool:
-        return path[d].exists() and json.loads(path[d].read_text())["methods"] == names
+        if not path[d].exists():
+            return False
+        kept = json.loads(path[d].read_text())
+        return all(kept.get(k) == v for k, v in same.items())
 
     todo = [d for d in deadlines if not saved(d)]
     if todo:
@@ -118,6 +122,19 @@ def auto_deadlines_ms(model: nn.Module, frames: list[Frame], count: int = 5) -> 
         medians.append(statistics.median(run_timed(model, f.cloud).times.total for f in frames))
     lo, hi = 1.2 * medians[1], 1.15 * medians[0]
     return [round(100 * (lo + (hi - lo) * i / (count - 1))) * 10.0 for i in range(count)]
+
+
+def _auto_deadlines_kept(model: nn.Module, frames: list[Frame], path: Path,
+                         checkpoints: dict[str, str]) -> list[float]:
+    """:func:`auto_deadlines_ms`, measured once per set of weights and kept in ``path``: a
+    rerun after a stop must resume the same sweep, not one placed by a new, noisy timing."""
+    if path.exists():
+        kept = json.loads(path.read_text())
+        if kept.get("checkpoints") == checkpoints:
+            return [float(d) for d in kept["deadlines_ms"]]
+    deadlines = auto_deadlines_ms(model, frames)
+    atomic_write_json(path, {"checkpoints": checkpoints, "deadlines_ms": deadlines})
+    return deadlines
 
 
 def _fixed_label(model: nn.Module) -> str:
@@ -164,21 +181,23 @@ def main(argv: list[str] | None = None) -> int:
         m = build_from_checkpoint(ck)
         fixed_models.append((_fixed_label(m), m, _latency(m, ck, calib, args.calib_samples,
                                                           args.out / "latency")))
-    spec = auto_deadlines_ms(model, val[: args.frames]) if args.deadlines == "auto" else args.deadlines
+    shas = {str(c): sha256_file(Path(c)) for c in [args.mural, *fixed]}
+    spec = (_auto_deadlines_kept(model, val[: args.frames], args.out / "auto_deadlines.json", shas)
+            if args.deadlines == "auto" else args.deadlines)
     deadlines = parse_deadlines_ms(spec)
     period = max(DEFAULT_PERIOD, max(deadlines))
     ds = check_deadlines(deadlines, period)
     print("deadlines (ms):", [round(1e3 * d) for d in ds], f"period {1e3 * period:.0f} ms")
     names = list(args.methods) + (["fixed"] if fixed_models else [])
     methods = build_methods(model, latency, names, "measured", fixed_models=fixed_models)
-    done = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points")
+    done = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points", shas)
     finest = fixed_models[0][1] if fixed_models else model
     results = results_document(
         done, ds, val, "measured", period, reference_map(finest, val, model_max_dist(model)),
         arch=model.config.arch, mural_checkpoint=str(args.mural),
         fixed_checkpoints=[str(c) for c in fixed],
         # paths get new weights when a model is re-shipped; the hashes say which were measured
-        checkpoint_sha256={str(c): sha256_file(Path(c)) for c in [args.mural, *fixed]},
+        checkpoint_sha256=shas,
         calibration={"scenes": args.calib_scenes, "samples": args.calib_samples,
                      "recipe": "train"},
         time_margin=RuntimeOptions().time_margin,
