@@ -17,6 +17,7 @@ Writes ``latency.json``, ``latency_error_cdf.png`` and the latency model (``late
 from __future__ import annotations
 
 import argparse
+import math
 import statistics
 import sys
 import time
@@ -86,6 +87,8 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
             add(res.name, "e2e_history", 1e3 * (ph.total - t.total))
             add(res.name, "sparse_ms", 1e3 * t.sparse)
             add(res.name, "e2e_ms", 1e3 * t.total)
+            # the host's own jitter: the same frame again, right after (see noise_floor)
+            add(res.name, "repeat_diff", 1e3 * (run_timed(model, frame.cloud).times.total - t.total))
     out: dict[str, dict] = {}
     for name, r in rec.items():
         med = statistics.median(r["e2e_ms"])
@@ -97,6 +100,9 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
             "p95_abs_error_ms": {k: p95_abs(r[k]) for k in
                                  ("sparse_mural", "sparse_history", "e2e_mural", "e2e_history")},
             "e2e_mural_p95_over_median_e2e": p95_abs(r["e2e_mural"]) / med,
+            # p95 |t - t'| / sqrt 2 over reruns of the same frame: what even a predictor that
+            # knew each frame's expected time would miss by on this host, end to end
+            "e2e_noise_floor_p95_ms": p95_abs(r["repeat_diff"]) / math.sqrt(2),
             # where MURAL's end-to-end error comes from: each stage's median signed error
             "median_stage_error_ms": {s: statistics.median(r[f"{s}_mural"])
                                       for s in ("pfe", "sparse", "dense", "post")},
