@@ -16,8 +16,8 @@ latencies (and so the misses) include whatever else ran. The synth models take f
 a 2-core CPU than the paper's on a Jetson, so by default (``--deadlines auto``) the sweep is
 placed on this machine's own scale: five deadlines from just over the median end-to-end time
 on val frames of the MURAL model's coarsest resolution (a synthesized one) to just over its
-finest's, and the frame
-period is the largest deadline (at least the 250 ms default) so that no deadline exceeds it.
+finest's, and the frame period is the largest deadline (at least the 250 ms default) so that
+no deadline exceeds it. The deadlines are kept in ``OUT/auto_deadlines.json`` per set of weights.
 
     python benchmarks/deadlines.py --mural reference/mural_pp_synth.safetensors \\
         --fixed runs/pp_0.250/model.safetensors runs/pp_0.320/model.safetensors
@@ -110,8 +110,9 @@ def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: fl
 def auto_deadlines_ms(model: nn.Module, frames: list[Frame], count: int = 5) -> list[float]:
     """``count`` deadlines (ms, rounded to 10) from 1.2 x the median end-to-end time on
     ``frames`` of the model's coarsest resolution (synthesized ones included) to 1.15 x its
-    finest trained one's: the range in which the scheduler always has a resolution that fits,
-    and over which the fixed models go from missing to fitting."""
+    finest trained one's, over which the fixed models go from missing to fitting. These are
+    the bare model's times: the runtime adds cloud validation and forecasting (about 18 ms
+    per frame for PointPillars here, 2026-12-15), so the first deadline can still be tight."""
     coarsest = sort_finest_first(list(model.resolutions))[-1]  # type: ignore[attr-defined]
     finest = sort_finest_first([r for r in model.resolutions  # type: ignore[attr-defined]
                                 if not r.synthesized])[0]
