@@ -111,7 +111,7 @@ def auto_deadlines_ms(model: nn.Module, frames: list[Frame], count: int = 5) -> 
     """``count`` deadlines (ms, rounded to 10) from 1.2 x the median end-to-end time on
     ``frames`` of the model's coarsest resolution (synthesized ones included) to 1.15 x its
     finest trained one's, over which the fixed models go from missing to fitting. These are
-    the bare model's times: the runtime adds cloud validation and forecasting (about 18 ms
+    the bare model's times: the runtime adds cloud validation and forecasting (13-18 ms
     per frame for PointPillars here, 2026-12-15), so the first deadline can still be tight."""
     coarsest = sort_finest_first(list(model.resolutions))[-1]  # type: ignore[attr-defined]
     finest = sort_finest_first([r for r in model.resolutions  # type: ignore[attr-defined]
