@@ -349,7 +349,8 @@ def test_shipped_config_builds_and_trains_one_step(path: Path) -> None:
     assert all(p.grad is not None for p in model.parameters())
 
 
-def test_run_training_reads_the_frame_cache_and_overrides_resolutions(tmp_path) -> None:
+def _cached_run_yaml(tmp_path: Path) -> Path:
+    """A one-step run config whose frame cache (two random frames) is already written."""
     from mural.data.sim.recipe import load_recipe
 
     cache = tmp_path / "cache"
@@ -363,6 +364,11 @@ def test_run_training_reads_the_frame_cache_and_overrides_resolutions(tmp_path) 
     }
     path = tmp_path / "run.yaml"
     path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def test_run_training_reads_the_frame_cache_and_overrides_resolutions(tmp_path) -> None:
+    path = _cached_run_yaml(tmp_path)
     result = run_training(path, tmp_path / "out", resolutions_override=[0.5], shared_bn=True,
                           progress=False)  # fmt: skip
     meta = load_meta(result.checkpoint)
@@ -373,18 +379,7 @@ def test_run_training_reads_the_frame_cache_and_overrides_resolutions(tmp_path) 
 
 
 def test_run_training_head_overrides_set_the_loss_weights_kept_with_the_model(tmp_path) -> None:
-    from mural.data.sim.recipe import load_recipe
-
-    cache = tmp_path / "cache"
-    key = {"recipe": load_recipe("train").model_dump(mode="json"), "seeds": [0, 1],
-           "keyframes_per_scene": 2}  # fmt: skip
-    cache_frames(random_frames(2), cache, key)
-    path = tmp_path / "run.yaml"
-    path.write_text(yaml.safe_dump({
-        "model": TINY_MODEL, "train": {"epochs": 1, "batch_size": 2},
-        "data": {"recipe": "train", "seeds": [0, 1], "keyframes_per_scene": 2,
-                 "cache_dir": str(cache)},
-    }))
+    path = _cached_run_yaml(tmp_path)
     weights = [1.0] * 8 + [1.0, 1.0]
     result = run_training(path, tmp_path / "out", head_overrides={"code_weights": weights},
                           progress=False)  # fmt: skip

@@ -290,10 +290,10 @@ def prepare_cloud(cloud: object, point_range: Sequence[float]) -> Prepared:
     pts = cloud.points
     if pts.ndim != 2 or pts.shape[1] != 5 or pts.dtype != np.float32:
         return Prepared(None, f"bad cloud: expected (N, 5) float32, got {pts.shape} {pts.dtype}")
-    # The whole-array check is ~10x cheaper than the per-row one (0.3 against 3.6 ms on 290k
+    # The whole-array check is ~10x cheaper than the per-row mask (0.3 against 3.6 ms on 290k
     # points here), and nearly every cloud passes it.
-    finite = None if np.isfinite(pts).all() else np.isfinite(pts).all(axis=1)
-    if finite is not None:
+    if not np.isfinite(pts).all():
+        finite = np.isfinite(pts).all(axis=1)
         warnings.warn(f"detect: dropped {int((~finite).sum())} of {len(pts)} points with NaN "
                       "or inf values", stacklevel=3)
         pts = pts[finite]

@@ -150,6 +150,10 @@ def _checks(rows: dict[str, Any]) -> dict[str, Any]:
 # ---------------------------------------------------------------- tables
 
 
+def _verdict(value: object) -> str:
+    return "undecided (the finest baseline stalled in most runs)" if value is None else str(value)
+
+
 def tables_markdown(summary: dict[str, Any]) -> str:
     rows = summary["methods"]
     lines = ["| Method | Median time (s) | FP rate (%) | Completed | Collisions (hazards) | "
@@ -176,8 +180,7 @@ def tables_markdown(summary: dict[str, Any]) -> str:
         out.append("")
     checks = summary["checks"]
     if checks:
-        out += ["Targets:", ""] + [f"- {k}: {'undecided (the finest baseline stalled in most runs)' if v is None else v}"
-                                   for k, v in checks.items()] + [""]
+        out += ["Targets:", ""] + [f"- {k}: {_verdict(v)}" for k, v in checks.items()] + [""]
     return "\n".join(out)
 
 
