@@ -15,8 +15,8 @@ Measured timing is this machine's clock: run it on an otherwise idle machine, or
 latencies (and so the misses) include whatever else ran. The synth models take far longer on
 a 2-core CPU than the paper's on a Jetson, so by default (``--deadlines auto``) the sweep is
 placed on this machine's own scale: five deadlines from just over the median end-to-end time
-on val frames of the MURAL model's coarsest resolution (a synthesized one) to just over its
-finest's, and the frame period is the largest deadline (at least the 250 ms default) so that
+on val frames of the MURAL runtime held at its coarsest resolution (a synthesized one) to
+just over its finest trained one's, and the frame period is the largest deadline (at least the 250 ms default) so that
 no deadline exceeds it. The deadlines are kept in ``OUT/auto_deadlines.json`` per set of weights.
 
     python benchmarks/deadlines.py --mural reference/mural_pp_synth.safetensors \\
@@ -39,9 +39,8 @@ from torch import nn
 
 from mural.anytime.calibrate import calibrate
 from mural.anytime.latency import LatencyModel
-from mural.anytime.runtime import RuntimeOptions
+from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
 from mural.anytime.scheduler import sort_finest_first
-from mural.anytime.timing import apply_resolution, run_timed
 from mural.atomic import atomic_write_json
 from mural.data.sim import iter_frames, load_recipe, recipe_seeds
 from mural.eval.deadline import (
@@ -54,6 +53,7 @@ from mural.eval.deadline import (
     reference_map,
     results_document,
     run_deadline_benchmarks,
+    warm_up,
 )
 from mural.eval.plots import write_outputs
 from mural.models.checkpoint import build_from_checkpoint, sha256_file
@@ -81,10 +81,11 @@ def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: fl
           max_dist: float, folder: Path, checkpoints: dict[str, str]) -> list[dict]:
     """Every method at every deadline, interleaved frame by frame so that all of them see the
     same machine load; each deadline's points are saved as it finishes and skipped on a
-    rerun with the same methods and the same weights (``checkpoints``: path -> sha256)."""
+    rerun with the same methods, options and weights (``checkpoints``: path -> sha256)."""
     names = [m.name for m in methods]
     path = {d: folder / f"{1e3 * d:.0f}ms.json" for d in deadlines}
-    same = {"methods": names, "checkpoints": checkpoints}
+    options = {m.name: empty_result(m, period).options for m in methods}
+    same = {"methods": names, "checkpoints": checkpoints, "options": options}
 
     def save(d: float, points: list) -> None:
         atomic_write_json(path[d], {**same, "points": [p.to_dict() for p in points]})
@@ -107,34 +108,58 @@ def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: fl
     return out
 
 
-def auto_deadlines_ms(model: nn.Module, frames: list[Frame], count: int = 5) -> list[float]:
+# what auto_deadlines_ms times; kept deadlines placed another way are measured again
+AUTO_TIMED = "runtime at one resolution, interleaved with the other models, after warm-up"
+
+
+def auto_deadlines_ms(model: nn.Module, frames: list[Frame], others: list[nn.Module],
+                      count: int = 5) -> list[float]:
     """``count`` deadlines (ms, rounded to 10) from 1.2 x the median end-to-end time on
     ``frames`` of the model's coarsest resolution (synthesized ones included) to 1.15 x its
-    finest trained one's, over which the fixed models go from missing to fitting. These are
-    the bare model's times: the runtime adds cloud validation and forecasting (13-18 ms
-    per frame for PointPillars here, 2026-12-15), so the first deadline can still be tight."""
+    finest trained one's, over which the fixed models go from missing to fitting.
+
+    Each is timed as the sweep will run it: in the runtime (cloud validation and forecasting
+    add 10-18 ms to the bare PointPillars model here), with each of ``others`` run on the
+    frame just before (in the sweep the methods take turns, and the model that ran last has
+    the caches; alone, the coarsest PointPillars resolution took about 67 ms a frame, in the
+    sweep about 80, 2026-12-15)."""
     coarsest = sort_finest_first(list(model.resolutions))[-1]  # type: ignore[attr-defined]
     finest = sort_finest_first([r for r in model.resolutions  # type: ignore[attr-defined]
                                 if not r.synthesized])[0]
-    medians = []
-    for res in (finest, coarsest):
-        apply_resolution(model, res)
-        run_timed(model, frames[0].cloud)  # warm-up
-        medians.append(statistics.median(run_timed(model, f.cloud).times.total for f in frames))
+    rivals = [AnytimeDetector(m, None, resolutions=[r for r in m.resolutions  # type: ignore[attr-defined]
+                                                    if not r.synthesized]) for m in others]
+    medians = [_median_runtime_latency(AnytimeDetector(model, None, resolutions=[res]),
+                                       frames, rivals) for res in (finest, coarsest)]
     lo, hi = 1.2 * medians[1], 1.15 * medians[0]
     return [round(100 * (lo + (hi - lo) * i / (count - 1))) * 10.0 for i in range(count)]
 
 
-def _auto_deadlines_kept(model: nn.Module, frames: list[Frame], path: Path,
-                         checkpoints: dict[str, str]) -> list[float]:
+def _median_runtime_latency(runtime: AnytimeDetector, frames: list[Frame],
+                            others: list[AnytimeDetector]) -> float:
+    def run(r: AnytimeDetector, f: Frame) -> float:
+        return r.detect(f.cloud, 10.0, now=f.timestamp, ego_pose=f.ego_pose).latency
+
+    warm_up([runtime, *others], frames[:3], 10.0)
+    runtime.reset(seed=0)
+    times = []
+    for f in frames:
+        for other in others:
+            run(other, f)
+        times.append(run(runtime, f))
+    return statistics.median(times)
+
+
+def _auto_deadlines_kept(model: nn.Module, others: list[nn.Module], frames: list[Frame],
+                         path: Path, checkpoints: dict[str, str]) -> list[float]:
     """:func:`auto_deadlines_ms`, measured once per set of weights and kept in ``path``: a
     rerun after a stop must resume the same sweep, not one placed by a new, noisy timing."""
+    same = {"checkpoints": checkpoints, "timed": AUTO_TIMED}
     if path.exists():
         kept = json.loads(path.read_text())
-        if kept.get("checkpoints") == checkpoints:
+        if all(kept.get(k) == v for k, v in same.items()):
             return [float(d) for d in kept["deadlines_ms"]]
-    deadlines = auto_deadlines_ms(model, frames)
-    atomic_write_json(path, {"checkpoints": checkpoints, "deadlines_ms": deadlines})
+    deadlines = auto_deadlines_ms(model, frames, others)
+    atomic_write_json(path, {**same, "deadlines_ms": deadlines})
     return deadlines
 
 
@@ -183,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
         fixed_models.append((_fixed_label(m), m, _latency(m, ck, calib, args.calib_samples,
                                                           args.out / "latency")))
     shas = {str(c): sha256_file(Path(c)) for c in [args.mural, *fixed]}
-    spec = (_auto_deadlines_kept(model, val[: args.frames], args.out / "auto_deadlines.json", shas)
+    spec = (_auto_deadlines_kept(model, [m for _, m, _ in fixed_models], val[: args.frames],
+                                 args.out / "auto_deadlines.json", shas)
             if args.deadlines == "auto" else args.deadlines)
     deadlines = parse_deadlines_ms(spec)
     period = max(DEFAULT_PERIOD, max(deadlines))

@@ -96,6 +96,16 @@ def test_late_result_is_discarded_and_the_previous_stands_in() -> None:
     assert run.used == ["own", "standin", "standin", "standin", "own", "standin"]
 
 
+def test_methods_warm_up_on_the_first_frames_before_anything_counts() -> None:
+    frames = make_frames(scenes=1, per_scene=4)
+    # two warm-up calls (late, label 7: never an output), then the measured pass
+    method = Scripted([(False, 7), (False, 7)] + [(True, k) for k in range(4)])
+    (result,) = run_deadline_benchmarks([method], frames, [0.1], 0.25, warmup_frames=2)
+    assert method.script == []  # 2 + 4 calls: nothing more, nothing less
+    assert method.resets >= 1  # the protocol starts from a clean state after the warm-up
+    assert result.points[0].num_missed == 0  # the warm-up's late frames are not counted
+
+
 def test_forecasting_methods_stand_in_with_their_forecast() -> None:
     frames = make_frames(scenes=1, per_scene=2)
     run = run_protocol(Scripted([(True, 1), (False, 2)], forecasting=True), frames, 0.1)

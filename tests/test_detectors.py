@@ -80,15 +80,21 @@ def test_grid_off_the_stride_is_refused() -> None:
         model.set_grid(bad)
 
 
+@pytest.mark.parametrize("chunk_bytes", [None, 4096])
 @pytest.mark.parametrize("channels", [[32], [16, 32]])
-def test_pillar_feature_net_eval_fusion_matches_plain_layers(channels: list[int]) -> None:
+def test_pillar_feature_net_eval_fusion_matches_plain_layers(
+        channels: list[int], chunk_bytes: int | None, monkeypatch: pytest.MonkeyPatch) -> None:
     """In eval the PFE folds BatchNorm into the matmul and moves the last ReLU after the max;
     its output must equal Linear -> BatchNorm -> ReLU -> max run layer by layer, for the
-    active slot of a resolution-aware norm too."""
+    active slot of a resolution-aware norm too, and when the last layer runs in chunks of
+    points (4096 bytes: 32 rows of 32 channels, so pillars span chunks)."""
+    import mural.models.encoders as encoders
     from mural.models.encoders import PillarFeatureNet
     from mural.models.norm import make_resolution_aware, set_resolution
     from mural.ops.voxelize import decorate, scatter_to_cells, voxelize
 
+    if chunk_bytes is not None:
+        monkeypatch.setattr(encoders, "PFE_CHUNK_BYTES", chunk_bytes)
     torch.manual_seed(0)
     cfg = load_run_config(SYNTH[0]).model
     pfe = make_resolution_aware(PillarFeatureNet(5, channels), 2)

@@ -110,6 +110,8 @@ def test_bad_options_are_errors() -> None:
         RuntimeOptions(scheduler="fast")
     with pytest.raises(RuntimeOptionsError, match="device_factor"):
         RuntimeOptions(emulate_device_factor=0)
+    with pytest.raises(RuntimeOptionsError, match="overrun_window"):
+        RuntimeOptions(overrun_window=-1)
 
 
 def test_tighter_deadlines_pick_coarser_resolutions(tiny: tuple[Detector, LatencyModel]) -> None:
@@ -125,6 +127,27 @@ def test_tighter_deadlines_pick_coarser_resolutions(tiny: tuple[Detector, Latenc
     assert sizes[0] == max(r.pillar_size for r in det.resolutions)
     assert sizes[-1] == min(r.pillar_size for r in det.resolutions)
     assert len(set(sizes)) >= 2
+
+
+def test_overruns_of_recent_frames_widen_the_margin_across_scenes_not_runs(
+        tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    det = AnytimeDetector(model, lat, emulated(noise_sigma=0.5, seed=4, overrun_window=3,
+                                               forecasting=False))
+    cloud = random_cloud(2500, 7)
+    results = [det.detect(cloud, 0.2, now=0.25 * i) for i in range(5)]
+    over = [(r.times.total - r.predicted.total) / (r.predicted.pfe + r.predicted.sparse)
+            for r in results]
+    assert max(over) > 0.1  # with this much noise some frame ran over the 10% margin
+    assert det.scheduler.margin == pytest.approx(max(0.1, *over[-3:]))
+    det.reset()  # a new scene: the host is the same
+    assert det.scheduler.margin == pytest.approx(max(0.1, *over[-3:]))
+    det.reset(seed=4)  # a new run
+    assert det.scheduler.margin == pytest.approx(0.1)
+    off = AnytimeDetector(model, lat, emulated(noise_sigma=0.5, seed=4, overrun_window=0))
+    for i in range(3):
+        off.detect(cloud, 0.2, now=0.25 * i)
+    assert off.overrun is None and off.scheduler.margin == pytest.approx(0.1)
 
 
 def test_synthesized_resolutions_only_when_on(tiny: tuple[Detector, LatencyModel]) -> None:

@@ -24,7 +24,12 @@ from mural.anytime.predictors import (
     StaticWCETPredictor,
     build_predictor,
 )
-from mural.anytime.scheduler import DeadlineError, DynamicScheduler, StaticScheduler
+from mural.anytime.scheduler import (
+    DeadlineError,
+    DynamicScheduler,
+    OverrunTracker,
+    StaticScheduler,
+)
 from mural.models.config import ModelConfig
 from mural.models.detector import Detector
 from mural.ops.sparse import recording
@@ -110,6 +115,37 @@ def test_a_margin_asks_for_headroom() -> None:
     assert s.choose(CLOUD, 0.072).resolution.name == "0.400"
     # dense and post are p99s already: no margin on them
     assert s.needed(StageTimes(pfe=0.01, sparse=0.01, dense=0.05, post=0.01)) == pytest.approx(0.084)
+
+
+def test_a_recent_overrun_raises_the_margin_for_the_window_then_lets_go() -> None:
+    """A frame predicted at 60 ms (all in sparse) that took 75 ms ran 25% over: for the next
+    two frames 60 ms needs 75 ms left, so 72 ms left takes the next resolution down."""
+    overrun = OverrunTracker(window=2)
+    s = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock(), margin=0.1,
+                         overrun=overrun)
+    assert s.choose(CLOUD, 0.072).resolution.name == "0.400"  # 66 ms needed: fits
+    overrun.record(StageTimes(sparse=0.060), StageTimes(sparse=0.070, post=0.005))
+    assert s.margin == pytest.approx(0.25)
+    d = s.choose(CLOUD, 0.072)
+    assert d.resolution.name == "0.500"
+    assert "25% margin on pfe + sparse, the worst overrun of recent frames" in d.reason
+    # frames that ran under their predictions push the overrun out of the window
+    for _ in range(2):
+        overrun.record(StageTimes(sparse=0.060), StageTimes(sparse=0.050))
+    assert s.margin == pytest.approx(0.1)
+    assert s.choose(CLOUD, 0.072).resolution.name == "0.400"
+    overrun.record(StageTimes(sparse=0.060), StageTimes(sparse=0.090))
+    overrun.clear()
+    assert s.margin == pytest.approx(0.1)
+
+
+def test_an_overrun_tracker_needs_a_window_and_skips_frames_with_nothing_fitted() -> None:
+    with pytest.raises(ValueError, match="window must be >= 1"):
+        OverrunTracker(window=0)
+    t = OverrunTracker(window=3)
+    t.record(StageTimes(dense=0.02), StageTimes(dense=0.05))  # no pfe/sparse: no unit
+    t.record(StageTimes(pfe=0.01), StageTimes(pfe=math.inf))
+    assert t.margin() == 0.0
     with pytest.raises(ValueError, match="margin"):
         DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock(), margin=-0.1)
 

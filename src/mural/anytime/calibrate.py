@@ -29,6 +29,7 @@ from torch import nn
 
 import mural
 from mural.anytime.dense_opt import dense_stage, post_stage
+from mural.anytime.heap import keep_freed_memory
 from mural.anytime.latency import (
     MIN_FIT_SAMPLES,
     FitError,
@@ -281,6 +282,7 @@ def calibrate(
     """
     from tqdm import tqdm
 
+    keep_freed_memory()  # the runtime's malloc policy, so that its frames time as these
     if num_samples < MIN_FIT_SAMPLES:
         raise CalibrationError(
             f"num_samples={num_samples}: the quadratic fits need at least {MIN_FIT_SAMPLES} "

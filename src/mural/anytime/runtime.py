@@ -46,12 +46,14 @@ from mural.anytime.dense_opt import (
 )
 from mural.anytime.emulate import EmulatorError, MaxPoolEmulator
 from mural.anytime.forecast import Forecaster
+from mural.anytime.heap import keep_freed_memory
 from mural.anytime.latency import LatencyModel, Quadratic
 from mural.anytime.predictors import MuralPredictor, Predictor, build_predictor
 from mural.anytime.region_drop import plan_region_drop
 from mural.anytime.scheduler import (
     Decision,
     DynamicScheduler,
+    OverrunTracker,
     StaticScheduler,
     check_deadline,
     sort_finest_first,
@@ -90,6 +92,9 @@ class RuntimeOptions:
     # a latency file's ``e2e_overrun_ratio_p99`` says how far its calibration samples ran
     # over them, and a loaded host or the emulation's noise push some frames further.
     time_margin: float = 0.1
+    # Dynamic scheduler: the margin rises to the worst overrun of this many recent frames
+    # (:class:`OverrunTracker`); 0 turns the feedback off (the paper has none).
+    overrun_window: int = 10
 
     def __post_init__(self) -> None:
         if self.scheduler not in SCHEDULERS:
@@ -103,6 +108,10 @@ class RuntimeOptions:
         if not (math.isfinite(self.time_margin) and 0 <= self.time_margin < 1):
             raise RuntimeOptionsError(
                 f"RuntimeOptions.time_margin must be a fraction in [0, 1), got {self.time_margin}")
+        if not (isinstance(self.overrun_window, int) and self.overrun_window >= 0):
+            raise RuntimeOptionsError(
+                f"RuntimeOptions.overrun_window must be a whole number of frames >= 0, "
+                f"got {self.overrun_window!r}")
         f = self.emulate_device_factor
         if not (f > 0 and math.isfinite(f)):
             raise RuntimeOptionsError(f"RuntimeOptions.emulate_device_factor must be > 0, got {f}")
@@ -370,9 +379,12 @@ class AnytimeDetector:
             self.latency = restrict_latency(scale_latency(latency, options.emulate_device_factor),
                                             self.resolutions)
         self.clock: Clock = _FrozenClock() if emulated else clock
+        if not emulated:
+            keep_freed_memory()  # steady frame times; changes malloc for the process
         self.emulation = (EmulatedTiming(self.latency, model, options.noise_sigma, options.seed,
                                          dco=options.dense_opt)
                           if emulated and self.latency is not None else None)
+        self.overrun = OverrunTracker(options.overrun_window) if options.overrun_window else None
         self.scheduler = self._build_scheduler()
         self.forecaster = (forecaster or Forecaster()) if options.forecasting else None
         self._device = model_device(model)
@@ -391,7 +403,7 @@ class AnytimeDetector:
         if o.dense_opt:
             predictor = CropAwarePredictor(predictor, self.latency, self.model, o.margin_cells)
         return DynamicScheduler(self.resolutions, predictor, clock=self.clock,
-                                margin=o.time_margin)
+                                margin=o.time_margin, overrun=self.overrun)
 
     # ----- state -------------------------------------------------------------------------
 
@@ -401,7 +413,7 @@ class AnytimeDetector:
 
     def reset(self, seed: int | None = None) -> None:
         """Forget the forecaster's and predictors' history (a new scene); ``seed`` also
-        restarts the emulated noise (a new run)."""
+        restarts the emulated noise and forgets the recent overruns (a new run)."""
         if self.forecaster is not None:
             self.forecaster.reset()
         self.scheduler = self._build_scheduler()
@@ -409,6 +421,8 @@ class AnytimeDetector:
             self.emulation.reseed(seed)
         if seed is not None:
             self._virtual_now = 0.0
+            if self.overrun is not None:
+                self.overrun.clear()
 
     # ----- one frame ---------------------------------------------------------------------
 
@@ -498,6 +512,8 @@ class AnytimeDetector:
         are exact)."""
         if self.scheduler is None or decision is None:
             return
+        if self.overrun is not None and isinstance(self.scheduler, DynamicScheduler):
+            self.overrun.record(decision.predicted, run.times)
         res = decision.resolution
         counts = None
         if self.options.predictor == "history" and self.counter is not None \

@@ -6,8 +6,12 @@ and re-read the clock; the first whose predicted total fits the time *remaining*
 when none fits, the coarsest. ``margin`` (a fraction, default 0 as in the paper) asks the
 stages predicted by per-frame fits (``pfe`` and ``sparse``) to fit with that much headroom:
 the fits predict the typical time, so on a host with jitter some frames run over them, while
-``dense`` and ``post`` are already predicted by their 99th percentiles. :class:`StaticScheduler` (SS): the finest resolution whose WCET
-(end-to-end p99) fits the remaining time, or the coarsest.
+``dense`` and ``post`` are already predicted by their 99th percentiles. An
+:class:`OverrunTracker` (optional) raises that margin to the largest overrun of the last few
+frames: a host that has turned slower than its calibration (another job, a warm chip, the
+allocator in a worse state) shows it in every stage at once and for many frames, and one
+slow frame is enough to see it. :class:`StaticScheduler` (SS): the finest resolution whose
+WCET (end-to-end p99) fits the remaining time, or the coarsest.
 
 Times in seconds. The clock is injectable (any callable returning seconds) for tests and
 simulated time; the default is ``time.perf_counter``.
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -74,7 +79,7 @@ def _ms(seconds: float) -> str:
 
 
 def _reason(chosen: Candidate, tried: Sequence[Candidate], fallback: bool,
-            margin: float = 0.0) -> str:
+            margin: str = "") -> str:
     misses = [f"{c.resolution.name} m predicted {_ms(c.predicted.total)} did not fit"
               for c in tried if not c.fits]
     r = chosen.resolution.name
@@ -84,9 +89,34 @@ def _reason(chosen: Candidate, tried: Sequence[Candidate], fallback: bool,
         misses = misses[:-1]  # the coarsest is the head
     else:
         head = f"{r} m: predicted {_ms(chosen.predicted.total)} <= {_ms(chosen.remaining)} left"
-    if margin > 0:
-        head += f" (with a {100 * margin:g}% margin on pfe + sparse)"
+    if margin:
+        head += f" ({margin})"
     return "; ".join([head, *misses])
+
+
+class OverrunTracker:
+    """How far the last ``window`` frames ran over their predictions, in units of the stages
+    the margin applies to (pfe + sparse): the margin that would just have covered the worst.
+
+    Kept by the runtime across scene changes (the host does not change with the scene) and
+    cleared with a new run."""
+
+    def __init__(self, window: int) -> None:
+        if window < 1:
+            raise ValueError(f"OverrunTracker window must be >= 1 frame, got {window}")
+        self.recent: deque[float] = deque(maxlen=window)
+
+    def record(self, predicted: StageTimes, actual: StageTimes) -> None:
+        fitted = predicted.pfe + predicted.sparse
+        if fitted > 0 and math.isfinite(actual.total):
+            self.recent.append((actual.total - predicted.total) / fitted)
+
+    def margin(self) -> float:
+        """The worst recent overrun (0 with no history or none ran over)."""
+        return max(0.0, *self.recent) if self.recent else 0.0
+
+    def clear(self) -> None:
+        self.recent.clear()
 
 
 class DynamicScheduler:
@@ -98,17 +128,34 @@ class DynamicScheduler:
         predictor: Predictor,
         clock: Clock = time.perf_counter,
         margin: float = 0.0,
+        overrun: OverrunTracker | None = None,
     ) -> None:
         if not (math.isfinite(margin) and 0 <= margin < 1):
             raise ValueError(f"scheduler margin must be a fraction in [0, 1), got {margin}")
         self.resolutions = sort_finest_first(resolutions)
         self.predictor = predictor
         self.clock = clock
-        self.margin = margin
+        self.base_margin = margin
+        self.overrun = overrun
 
-    def needed(self, predicted: StageTimes) -> float:
+    @property
+    def margin(self) -> float:
+        """The margin on pfe + sparse now: the configured one, or the recent worst overrun
+        where that is larger."""
+        if self.overrun is None:
+            return self.base_margin
+        return max(self.base_margin, self.overrun.margin())
+
+    def needed(self, predicted: StageTimes, margin: float | None = None) -> float:
         """Seconds a prediction needs left: its total plus the margin on the fitted stages."""
-        return predicted.total + self.margin * (predicted.pfe + predicted.sparse)
+        m = self.margin if margin is None else margin
+        return predicted.total + m * (predicted.pfe + predicted.sparse)
+
+    def _margin_note(self, margin: float) -> str:
+        if margin <= 0:
+            return ""
+        why = ", the worst overrun of recent frames" if margin > self.base_margin else ""
+        return f"with a {100 * margin:.0f}% margin on pfe + sparse{why}"
 
     def choose(
         self, cloud: PointCloud, deadline: float, frame_start: float | None = None
@@ -117,18 +164,20 @@ class DynamicScheduler:
         (a reading of this scheduler's clock; default: now)."""
         d = check_deadline(deadline)
         start = self.clock() if frame_start is None else float(frame_start)
+        margin = self.margin
+        note = self._margin_note(margin)
         tried: list[Candidate] = []
         for res in self.resolutions:
             predicted = self.predictor.predict(cloud, res)
             remaining = d - (self.clock() - start)
-            c = Candidate(res, predicted, remaining, self.needed(predicted) <= remaining)
+            c = Candidate(res, predicted, remaining, self.needed(predicted, margin) <= remaining)
             tried.append(c)
             if c.fits:
                 return Decision(res, predicted, remaining, tuple(tried), False,
-                                _reason(c, tried, False, self.margin))
+                                _reason(c, tried, False, note))
         last = tried[-1]
         return Decision(last.resolution, last.predicted, last.remaining, tuple(tried), True,
-                        _reason(last, tried, True, self.margin))
+                        _reason(last, tried, True, note))
 
 
 class StaticScheduler:

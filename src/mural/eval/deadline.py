@@ -197,6 +197,17 @@ def run_protocols(
     return [r.run for r in runs]
 
 
+def warm_up(methods: Sequence[Method], frames: Sequence[Frame], deadline: float) -> None:
+    """Run every method on ``frames`` once, untimed, before anything is measured (each
+    protocol resets its method's state before it starts). In measured timing a process's
+    first frames run far slower than the rest: on this CPU the first few PointPillars frames
+    took 52-61 ms in the pillar encoder where the calibration had 40 (2026-12-15), which a
+    deadline sweep would count as misses of the scheduler."""
+    for frame in frames:
+        for m in methods:
+            m.detect(frame.cloud, deadline, now=frame.timestamp, ego_pose=frame.ego_pose)
+
+
 def point_of(method: Method, frames: Sequence[Frame], deadline: float, run: ProtocolRun,
              max_dist: float | None) -> DeadlinePoint:  # fmt: skip
     """The metrics of one method's :class:`ProtocolRun` at one deadline."""
@@ -255,13 +266,16 @@ def run_deadline_benchmarks(
     max_dist: float | None = None,
     trace: TraceWriter | None = None,
     on_deadline: Callable[[float, list[DeadlinePoint]], None] | None = None,
+    warmup_frames: int = 3,
 ) -> list[DeadlineResult]:
-    """Every method under each deadline, interleaved frame by frame (:func:`run_protocols`);
-    ``on_deadline(deadline, points)`` is called as each deadline finishes (to checkpoint)."""
+    """Every method under each deadline, interleaved frame by frame (:func:`run_protocols`),
+    after :func:`warm_up` on the first ``warmup_frames`` frames; ``on_deadline(deadline,
+    points)`` is called as each deadline finishes (to checkpoint)."""
     if not frames:
         raise ValueError("run_deadline_benchmarks: no frames")
     ds = check_deadlines(deadlines, period)
     results = [empty_result(m, period) for m in methods]
+    warm_up(methods, frames[:warmup_frames], period)
     for d in ds:
         runs = run_protocols(methods, frames, d, seed=seed, trace=trace)
         points = [point_of(m, frames, d, r, max_dist) for m, r in zip(methods, runs, strict=True)]

@@ -48,17 +48,17 @@ class PillarFeatureNet(nn.Module):
         x = feats.features
         last = len(self.linears) - 1
         for i, (linear, norm) in enumerate(zip(self.linears, self.norms, strict=True)):
+            if not self.training and i == last:
+                # In eval the last ReLU runs after the max (ReLU is monotone, so both orders
+                # agree): one row per cell instead of one per point.
+                return torch.relu_(_linear_bn_max_eval(linear, norm, x, feats.cell, vox.num_cells))
             if self.training:
                 x = torch.relu(norm(linear(x)))
             else:
-                x = _linear_bn_eval(linear, norm, x)
-                if i < last:
-                    x = torch.relu_(x)
+                x = torch.relu_(_linear_bn_eval(linear, norm, x))
             pooled = scatter_to_cells(x, feats.cell, vox.num_cells, "max")
             if i == last:
-                # In eval the last ReLU runs after the max (ReLU is monotone, so both orders
-                # agree): one row per cell instead of one per point.
-                return pooled if self.training else torch.relu_(pooled)
+                return pooled
             x = torch.cat([x, pooled.index_select(0, feats.cell)], dim=1)
         raise AssertionError("unreachable")
 
@@ -71,13 +71,9 @@ def _active_batch_norm(norm: nn.Module) -> nn.BatchNorm1d:
     return norm
 
 
-def _linear_bn_eval(linear: nn.Linear, norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """``norm(linear(x))`` in eval mode as one matmul: the BatchNorm's affine map is folded
-    into the weights (per call, so the active resolution slot is always the one used).
-
-    The PFE runs on every point (~300k per 10-sweep frame); the separate BatchNorm pass cost
-    about as much as the matmul itself on a CPU.
-    """
+def _folded(linear: nn.Linear, norm: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    """(weight, shift) of ``norm(linear(x))`` in eval mode as one affine map, folded per
+    call so that the active resolution slot is always the one used."""
     bn = _active_batch_norm(norm)
     scale = torch.rsqrt(bn.running_var + bn.eps)
     if bn.weight is not None:
@@ -88,7 +84,40 @@ def _linear_bn_eval(linear: nn.Linear, norm: nn.Module, x: torch.Tensor) -> torc
     weight = linear.weight * scale.unsqueeze(1)
     if linear.bias is not None:
         shift = shift + linear.bias * scale
+    return weight, shift
+
+
+def _linear_bn_eval(linear: nn.Linear, norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``norm(linear(x))`` in eval mode as one matmul. The PFE runs on every point (~300k
+    per 10-sweep frame); the separate BatchNorm pass cost about as much as the matmul itself
+    on a CPU."""
+    weight, shift = _folded(linear, norm)
     return torch.addmm(shift, x, weight.t())
+
+
+#: CPU eval: per-point rows of the last PFE layer are made and max-pooled this many bytes at
+#: a time. Made at once they are one ~35 MB block per PointPillars frame (290k points x 32
+#: channels), above glibc's largest mmap threshold (32 MB), so every frame mapped fresh
+#: memory: ~8.5k page faults, +12-15 ms of a 40 ms PFE on this CPU in some frames and not in
+#: others, whatever the heap held (measured with getrusage, 2026-12-15). Blocks this small
+#: come from the heap again and again; the max over cells is the same.
+PFE_CHUNK_BYTES = 4 << 20
+
+
+def _linear_bn_max_eval(linear: nn.Linear, norm: nn.Module, x: torch.Tensor, cell: torch.Tensor,
+                        num_cells: int) -> torch.Tensor:
+    """``scatter_to_cells(norm(linear(x)), cell, num_cells, "max")`` in eval mode, in chunks
+    of points on the CPU (:data:`PFE_CHUNK_BYTES`); at once elsewhere (CUDA's caching
+    allocator keeps its blocks)."""
+    weight, shift = _folded(linear, norm)
+    rows = max(1, PFE_CHUNK_BYTES // (4 * weight.shape[0]))
+    if x.device.type != "cpu" or x.shape[0] <= rows:
+        return scatter_to_cells(torch.addmm(shift, x, weight.t()), cell, num_cells, "max")
+    out = x.new_full((num_cells, weight.shape[0]), -torch.inf)
+    for lo in range(0, x.shape[0], rows):
+        y = torch.addmm(shift, x[lo:lo + rows], weight.t())
+        out.scatter_reduce_(0, cell[lo:lo + rows].unsqueeze(1).expand_as(y), y, "amax")
+    return out.masked_fill_(out == -torch.inf, 0.0)  # a cell without points gets 0, as at once
 
 
 class MeanVFE(nn.Module):
