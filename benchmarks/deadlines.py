@@ -34,6 +34,7 @@ import statistics
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -109,14 +110,18 @@ def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: fl
 
 
 # what auto_deadlines_ms times; kept deadlines placed another way are measured again
-AUTO_TIMED = "runtime at one resolution, interleaved with the other models, after warm-up"
+AUTO_TIMED = ("runtime at one resolution, interleaved with the other models, after warm-up; "
+              "from 1.1 x p95 of the coarsest")
 
 
 def auto_deadlines_ms(model: nn.Module, frames: list[Frame], others: list[nn.Module],
                       count: int = 5) -> list[float]:
-    """``count`` deadlines (ms, rounded to 10) from 1.2 x the median end-to-end time on
-    ``frames`` of the model's coarsest resolution (synthesized ones included) to 1.15 x its
-    finest trained one's, over which the fixed models go from missing to fitting.
+    """``count`` deadlines (ms, rounded to 10) from 1.1 x the 95th percentile of the
+    end-to-end time on ``frames`` of the model's coarsest resolution (synthesized ones
+    included) to 1.15 x the median of its finest trained one's, over which the fixed models
+    go from missing to fitting. Below the first, even the coarsest resolution misses often,
+    and every method only measures that floor (1.2 x its median, as first placed, left
+    10-15 % of the frames over it here).
 
     Each is timed as the sweep will run it: in the runtime (cloud validation and forecasting
     add 10-18 ms to the bare PointPillars model here), with each of ``others`` run on the
@@ -128,14 +133,14 @@ def auto_deadlines_ms(model: nn.Module, frames: list[Frame], others: list[nn.Mod
                                 if not r.synthesized])[0]
     rivals = [AnytimeDetector(m, None, resolutions=[r for r in m.resolutions  # type: ignore[attr-defined]
                                                     if not r.synthesized]) for m in others]
-    medians = [_median_runtime_latency(AnytimeDetector(model, None, resolutions=[res]),
-                                       frames, rivals) for res in (finest, coarsest)]
-    lo, hi = 1.2 * medians[1], 1.15 * medians[0]
+    fine, coarse = (_runtime_latencies(AnytimeDetector(model, None, resolutions=[res]),
+                                       frames, rivals) for res in (finest, coarsest))
+    lo, hi = 1.1 * float(np.percentile(coarse, 95)), 1.15 * statistics.median(fine)
     return [round(100 * (lo + (hi - lo) * i / (count - 1))) * 10.0 for i in range(count)]
 
 
-def _median_runtime_latency(runtime: AnytimeDetector, frames: list[Frame],
-                            others: list[AnytimeDetector]) -> float:
+def _runtime_latencies(runtime: AnytimeDetector, frames: list[Frame],
+                       others: list[AnytimeDetector]) -> list[float]:
     def run(r: AnytimeDetector, f: Frame) -> float:
         return r.detect(f.cloud, 10.0, now=f.timestamp, ego_pose=f.ego_pose).latency
 
@@ -146,7 +151,7 @@ def _median_runtime_latency(runtime: AnytimeDetector, frames: list[Frame],
         for other in others:
             run(other, f)
         times.append(run(runtime, f))
-    return statistics.median(times)
+    return times
 
 
 def _auto_deadlines_kept(model: nn.Module, others: list[nn.Module], frames: list[Frame],
@@ -178,7 +183,9 @@ def main(argv: list[str] | None = None) -> int:
                    "runs/pp_0.250, pp_0.320, pp_0.500 where they exist)")
     p.add_argument("--deadlines", default="auto",
                    help="ms, start:stop:step (inclusive), or auto (see above)")
-    p.add_argument("--scenes", type=int, default=4, help="val scenes (10 keyframes each)")
+    p.add_argument("--scenes", type=int, default=10,
+                   help="val scenes (default 10: 100 keyframes, so that a 1%% miss rate is "
+                   "one frame)")
     p.add_argument("--frames", type=int, default=10, help="keyframes per val scene")
     p.add_argument("--calib-scenes", type=int, default=2)
     p.add_argument("--calib-samples", type=int, default=40,
@@ -208,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         fixed_models.append((_fixed_label(m), m, _latency(m, ck, calib, args.calib_samples,
                                                           args.out / "latency")))
     shas = {str(c): sha256_file(Path(c)) for c in [args.mural, *fixed]}
-    spec = (_auto_deadlines_kept(model, [m for _, m, _ in fixed_models], val[: args.frames],
+    spec = (_auto_deadlines_kept(model, [m for _, m, _ in fixed_models], val[: 2 * args.frames],
                                  args.out / "auto_deadlines.json", shas)
             if args.deadlines == "auto" else args.deadlines)
     deadlines = parse_deadlines_ms(spec)

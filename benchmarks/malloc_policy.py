@@ -18,6 +18,7 @@ import json
 import resource
 import subprocess
 import sys
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -113,11 +114,14 @@ def main(argv: list[str] | None = None) -> int:
                  "--frames", str(args.frames)],
                 check=True, capture_output=True, text=True).stdout
             runs[policy].append(json.loads(out.strip().splitlines()[-1]))
+    from sim_speed import commit
+
     from mural.atomic import atomic_write_json
     from mural.eval.deadline import machine_info
 
     result = {
         "benchmark": "malloc_policy", "checkpoint": str(args.checkpoint),
+        "commit": commit(), "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
         "latency": str(args.latency), "deadlines_ms": list(DEADLINES_MS),
         "machine": machine_info(), "torch_threads": 1,
         "applied": all(run["applied"] for run in runs["on"]),

@@ -205,6 +205,25 @@ def latency_section(d: dict) -> list[str]:
     return [*lines, "", "Paper: DS overhead 3.23 ms for PillarNet on a Jetson Orin.", ""]
 
 
+def malloc_policy_section(d: dict) -> list[str]:
+    lines = ["## Frame-time jitter from the C allocator (`benchmarks/malloc_policy.py`)", "",
+             _machine_line(d), "", f"Model: {d['checkpoint']}; the full runtime over a "
+             f"simulated val drive, deadlines {d['deadlines_ms']} ms in turn, in fresh processes "
+             "with glibc's default malloc policy (off) and with `keep_freed_memory` (on), "
+             "alternating. Per resolution MURAL chose: pfe ms, pfe prediction error (measured - "
+             "predicted, p95; the latency file was calibrated with the policy on), minor page "
+             "faults per frame.", "",
+             "| resolution | policy | frames | pfe median | pfe p95 | pfe error p95 "
+             "| faults median | faults p95 |", "|---|---|---|---|---|---|---|---|"]
+    for policy in ("off", "on"):
+        for res, r in d["policies"][policy].items():
+            lines.append(
+                f"| {res} | {policy} | {r['frames']} | {r['pfe_ms']['median']:.1f} "
+                f"| {r['pfe_ms']['p95']:.1f} | {r['pfe_error_ms']['p95']:.1f} "
+                f"| {r['faults']['median']:.0f} | {r['faults']['p95']:.0f} |")
+    return [*lines, ""]
+
+
 def deadlines_section(d: dict, folder: str) -> list[str]:
     ds = [f"{x:.0f} ms" for x in d["deadlines_ms"]]
     ref = d["reference"]
@@ -283,6 +302,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("dense_opt", "benchmarks/dense_opt.py", dense_opt_section),
     ("multires", "benchmarks/multires.py", multires_section),
     ("latency", "benchmarks/latency.py", latency_section),
+    ("malloc_policy", "benchmarks/malloc_policy.py", malloc_policy_section),
     # the figures of a sweep lie in the folder named like its JSON (deadlines.py --out)
     ("deadlines_pp", "benchmarks/deadlines.py", partial(deadlines_section, folder="deadlines_pp")),
     ("deadlines_pn", "benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors",

@@ -129,25 +129,41 @@ def test_tighter_deadlines_pick_coarser_resolutions(tiny: tuple[Detector, Latenc
     assert len(set(sizes)) >= 2
 
 
+class Tick:
+    """A clock whose every reading advances ``step`` seconds."""
+
+    def __init__(self, step: float = 1e-3) -> None:
+        self.t, self.step = 0.0, step
+
+    def __call__(self) -> float:
+        self.t += self.step
+        return self.t
+
+
 def test_overruns_of_recent_frames_widen_the_margin_across_scenes_not_runs(
         tiny: tuple[Detector, LatencyModel]) -> None:
+    """Measured timing on a clock far slower than the calibration: every frame runs over
+    its prediction, and the margin becomes the worst of the window."""
     model, lat = tiny
-    det = AnytimeDetector(model, lat, emulated(noise_sigma=0.5, seed=4, overrun_window=3,
-                                               forecasting=False))
+    options = RuntimeOptions(overrun_window=3, forecasting=False)
+    det = AnytimeDetector(model, lat, options, clock=Tick(0.02))
     cloud = random_cloud(2500, 7)
-    results = [det.detect(cloud, 0.2, now=0.25 * i) for i in range(5)]
+    results = [det.detect(cloud, 5.0, now=0.25 * i) for i in range(5)]
     over = [(r.times.total - r.predicted.total) / (r.predicted.pfe + r.predicted.sparse)
             for r in results]
-    assert max(over) > 0.1  # with this much noise some frame ran over the 10% margin
-    assert det.scheduler.margin == pytest.approx(max(0.1, *over[-3:]))
+    assert min(over) > 0.1
+    assert det.scheduler.margin == pytest.approx(max(over[-3:]))
+    assert "the worst overrun of recent frames" in det.detect(cloud, 5.0, now=2.0).reason
     det.reset()  # a new scene: the host is the same
-    assert det.scheduler.margin == pytest.approx(max(0.1, *over[-3:]))
+    assert det.scheduler.margin > 0.1
     det.reset(seed=4)  # a new run
     assert det.scheduler.margin == pytest.approx(0.1)
-    off = AnytimeDetector(model, lat, emulated(noise_sigma=0.5, seed=4, overrun_window=0))
-    for i in range(3):
-        off.detect(cloud, 0.2, now=0.25 * i)
-    assert off.overrun is None and off.scheduler.margin == pytest.approx(0.1)
+    for off in (dataclasses.replace(options, overrun_window=0),
+                dataclasses.replace(options, timing="emulated")):
+        d = AnytimeDetector(model, lat, off, clock=Tick(0.02))
+        for i in range(3):
+            d.detect(cloud, 5.0, now=0.25 * i)
+        assert d.overrun is None and d.scheduler.margin == pytest.approx(0.1)
 
 
 def test_synthesized_resolutions_only_when_on(tiny: tuple[Detector, LatencyModel]) -> None:
@@ -199,16 +215,6 @@ def test_dense_opt_crops_and_region_drop_drops(tiny: tuple[Detector, LatencyMode
 
 def test_measured_mode_uses_the_injected_clock(tiny: tuple[Detector, LatencyModel]) -> None:
     model, lat = tiny
-
-    class Tick:
-        """Every reading advances 1 ms."""
-
-        def __init__(self) -> None:
-            self.t = 0.0
-
-        def __call__(self) -> float:
-            self.t += 1e-3
-            return self.t
 
     det = AnytimeDetector(model, lat, RuntimeOptions(predictor="wcet", forecasting=False),
                           clock=Tick())

@@ -92,8 +92,9 @@ class RuntimeOptions:
     # a latency file's ``e2e_overrun_ratio_p99`` says how far its calibration samples ran
     # over them, and a loaded host or the emulation's noise push some frames further.
     time_margin: float = 0.1
-    # Dynamic scheduler: the margin rises to the worst overrun of this many recent frames
-    # (:class:`OverrunTracker`); 0 turns the feedback off (the paper has none).
+    # Dynamic scheduler, measured timing: the margin rises to the worst overrun of this many
+    # recent frames (:class:`OverrunTracker`); 0 turns the feedback off (the paper has none).
+    # Emulated timing draws its noise independently per frame: nothing to track there.
     overrun_window: int = 10
 
     def __post_init__(self) -> None:
@@ -384,7 +385,8 @@ class AnytimeDetector:
         self.emulation = (EmulatedTiming(self.latency, model, options.noise_sigma, options.seed,
                                          dco=options.dense_opt)
                           if emulated and self.latency is not None else None)
-        self.overrun = OverrunTracker(options.overrun_window) if options.overrun_window else None
+        self.overrun = (OverrunTracker(options.overrun_window)
+                        if options.overrun_window and not emulated else None)
         self.scheduler = self._build_scheduler()
         self.forecaster = (forecaster or Forecaster()) if options.forecasting else None
         self._device = model_device(model)

@@ -200,9 +200,10 @@ def run_protocols(
 def warm_up(methods: Sequence[Method], frames: Sequence[Frame], deadline: float) -> None:
     """Run every method on ``frames`` once, untimed, before anything is measured (each
     protocol resets its method's state before it starts). In measured timing a process's
-    first frames run far slower than the rest: on this CPU the first few PointPillars frames
-    took 52-61 ms in the pillar encoder where the calibration had 40 (2026-12-15), which a
-    deadline sweep would count as misses of the scheduler."""
+    first frames run slower than the rest, until its heap holds the blocks a frame needs (see
+    :mod:`mural.anytime.heap`): the first PointPillars frames here took 45-70 ms in the pillar
+    encoder where later ones took 31-37 (2026-12-15), which a deadline sweep would count as
+    misses of the scheduler."""
     for frame in frames:
         for m in methods:
             m.detect(frame.cloud, deadline, now=frame.timestamp, ego_pose=frame.ego_pose)
