@@ -166,6 +166,26 @@ def test_overruns_of_recent_frames_widen_the_margin_across_scenes_not_runs(
         assert d.overrun is None and d.scheduler.margin == pytest.approx(0.1)
 
 
+def test_the_lower_bound_never_exceeds_the_prediction_nor_changes_a_decision(
+        tiny: tuple[Detector, LatencyModel], monkeypatch: pytest.MonkeyPatch) -> None:
+    from mural.anytime.runtime import CropAwarePredictor
+
+    model, lat = tiny
+    cloud = random_cloud(3000, 8)
+    det = AnytimeDetector(model, lat, emulated(forecasting=False))
+    predictor = det.scheduler.predictor
+    for res in det.resolutions:
+        low, full = predictor.lower_bound(cloud, res), predictor.predict(cloud, res)
+        assert low.sparse == 0 < full.sparse and low.total <= full.total
+    totals = [predictor.predict(cloud, r).total for r in det.resolutions]
+    deadlines = [1e-4, *(t * f for t in totals for f in (0.99, 1.2, 1.5))]
+    with_bound = [det.detect(cloud, d, now=0.0).resolution.name for d in deadlines]
+    monkeypatch.setattr(CropAwarePredictor, "lower_bound", None)
+    plain = AnytimeDetector(model, lat, emulated(forecasting=False))
+    assert [plain.detect(cloud, d, now=0.0).resolution.name for d in deadlines] == with_bound
+    assert len(set(with_bound)) >= 2
+
+
 def test_synthesized_resolutions_only_when_on(tiny: tuple[Detector, LatencyModel]) -> None:
     model, lat = tiny
     off = AnytimeDetector(model, lat, emulated(use_synthesized=False))

@@ -117,6 +117,39 @@ def test_a_margin_asks_for_headroom() -> None:
     assert s.needed(StageTimes(pfe=0.01, sparse=0.01, dense=0.05, post=0.01)) == pytest.approx(0.084)
 
 
+class BoundedPredictor(FixedPredictor):
+    """Half of each total in pfe, half in sparse; the lower bound is the pfe half."""
+
+    def __init__(self, totals: dict[str, float]) -> None:
+        super().__init__(totals)
+        self.bounded: list[str] = []
+
+    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        self.asked.append(resolution.name)
+        t = self.totals[resolution.name]
+        return StageTimes(pfe=t / 2, sparse=t / 2)
+
+    def lower_bound(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        self.bounded.append(resolution.name)
+        return StageTimes(pfe=self.totals[resolution.name] / 2)
+
+
+def test_a_lower_bound_rules_out_candidates_without_their_full_prediction() -> None:
+    """40 ms left: 0.25 m (at least 45 ms) is ruled out by its bound alone; 0.4 m's bound
+    (30 ms) fits, so it is predicted in full (60 ms: no); the coarsest is always predicted
+    in full. The decision is the one without bounds."""
+    p = BoundedPredictor(TOTALS)
+    d = DynamicScheduler(RESOLUTIONS, p, FakeClock()).choose(CLOUD, 0.040)
+    plain = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock()).choose(CLOUD, 0.040)
+    assert d.resolution.name == plain.resolution.name == "0.500"
+    assert p.bounded == ["0.250", "0.400"] and p.asked == ["0.400", "0.500"]
+    assert [c.bound for c in d.candidates] == [True, False, False]
+    assert "0.250 m at least 45.0 ms did not fit; 0.400 m predicted 60.0 ms did not fit" in d.reason
+    # nothing fits: the fallback still carries the coarsest's full prediction
+    f = DynamicScheduler(RESOLUTIONS, BoundedPredictor(TOTALS), FakeClock()).choose(CLOUD, 0.001)
+    assert f.fallback and not f.candidates[-1].bound and f.predicted.sparse > 0
+
+
 def test_a_recent_overrun_raises_the_margin_for_the_window_then_lets_go() -> None:
     """A frame predicted at 60 ms (all in sparse) that took 75 ms ran 25% over: for the next
     two frames 60 ms needs 75 ms left, so 72 ms left takes the next resolution down."""

@@ -85,6 +85,13 @@ class MuralPredictor:
             return _stages(entry, cloud, entry.stage_p99.sparse)
         return _stages(entry, cloud, entry.sparse_time(self.counts(cloud, resolution)))
 
+    def lower_bound(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        """:meth:`predict` without the sparse stage (its emulation is the costly part): never
+        more than the prediction, for the scheduler to rule out what cannot fit."""
+        entry = self.latency.entry(resolution)
+        sparse = entry.stage_p99.sparse if self.emulator is None else 0.0
+        return _stages(entry, cloud, sparse)
+
     def observe(
         self,
         measured: StageTimes,

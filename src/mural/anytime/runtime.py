@@ -187,7 +187,17 @@ class CropAwarePredictor:
         self.base, self.latency, self.model, self.margin = base, latency, model, margin_cells
 
     def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
-        p = self.base.predict(cloud, resolution)
+        return self._cropped(self.base.predict(cloud, resolution), cloud, resolution)
+
+    @property
+    def lower_bound(self) -> Callable[[PointCloud, Resolution], StageTimes] | None:
+        """The base predictor's lower bound with the crop's dense time, where it has one."""
+        base = getattr(self.base, "lower_bound", None)
+        if base is None:
+            return None
+        return lambda cloud, res: self._cropped(base(cloud, res), cloud, res)
+
+    def _cropped(self, p: StageTimes, cloud: PointCloud, resolution: Resolution) -> StageTimes:
         entry = self.latency.entry(resolution)
         width = predicted_crop(self.model, cloud, resolution, self.margin).width
         dense = entry.dense_time(width, bev_width(self.model, resolution), dco=True)

@@ -6,7 +6,11 @@ and re-read the clock; the first whose predicted total fits the time *remaining*
 when none fits, the coarsest. ``margin`` (a fraction, default 0 as in the paper) asks the
 stages predicted by per-frame fits (``pfe`` and ``sparse``) to fit with that much headroom:
 the fits predict the typical time, so on a host with jitter some frames run over them, while
-``dense`` and ``post`` are already predicted by their 99th percentiles. An
+``dense`` and ``post`` are already predicted by their 99th percentiles. A predictor with a
+``lower_bound(cloud, resolution)`` (its prediction without the costly part, so never more)
+lets a candidate that cannot fit be ruled out before that part is computed: the decision is
+the same, and at tight deadlines the scheduler no longer emulates the sparse CNN at every
+resolution before falling back to the coarsest (always predicted in full). An
 :class:`OverrunTracker` (optional) raises that margin to the largest overrun of the last few
 frames: a host that has turned slower than its calibration (another job, a warm chip, the
 allocator in a worse state) shows it in every stage at once and for many frames, and one
@@ -44,6 +48,9 @@ class Candidate:
     predicted: StageTimes
     remaining: float  # seconds left when its prediction was compared
     fits: bool
+    # ``predicted`` is only a lower bound (the predictor's ``lower_bound``: no sparse stage),
+    # which already did not fit, so the full prediction was never made
+    bound: bool = False
 
 
 @dataclass(frozen=True)
@@ -80,8 +87,8 @@ def _ms(seconds: float) -> str:
 
 def _reason(chosen: Candidate, tried: Sequence[Candidate], fallback: bool,
             margin: str = "") -> str:
-    misses = [f"{c.resolution.name} m predicted {_ms(c.predicted.total)} did not fit"
-              for c in tried if not c.fits]
+    misses = [f"{c.resolution.name} m {'at least' if c.bound else 'predicted'} "
+              f"{_ms(c.predicted.total)} did not fit" for c in tried if not c.fits]
     r = chosen.resolution.name
     if fallback:
         head = (f"{r} m (coarsest, nothing fit): predicted {_ms(chosen.predicted.total)} > "
@@ -167,7 +174,14 @@ class DynamicScheduler:
         margin = self.margin
         note = self._margin_note(margin)
         tried: list[Candidate] = []
+        bound = getattr(self.predictor, "lower_bound", None)
         for res in self.resolutions:
+            if bound is not None and res is not self.resolutions[-1]:
+                low = bound(cloud, res)
+                remaining = d - (self.clock() - start)
+                if self.needed(low, margin) > remaining:
+                    tried.append(Candidate(res, low, remaining, False, bound=True))
+                    continue
             predicted = self.predictor.predict(cloud, res)
             remaining = d - (self.clock() - start)
             c = Candidate(res, predicted, remaining, self.needed(predicted, margin) <= remaining)
