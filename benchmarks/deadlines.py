@@ -14,10 +14,11 @@ loses at most one deadline. Writes ``OUT.json`` (default
 Measured timing is this machine's clock: run it on an otherwise idle machine, or the
 latencies (and so the misses) include whatever else ran. The synth models take far longer on
 a 2-core CPU than the paper's on a Jetson, so by default (``--deadlines auto``) the sweep is
-placed on this machine's own scale: five deadlines from just over the median end-to-end time
-on val frames of the MURAL runtime held at its coarsest resolution (a synthesized one) to
-just over its finest trained one's, and the frame period is the largest deadline (at least the 250 ms default) so that
-no deadline exceeds it. The deadlines are kept in ``OUT/auto_deadlines.json`` per set of weights.
+placed on this machine's own scale: five deadlines from just over the 95th percentile of the
+end-to-end time on val frames of the MURAL runtime held at its coarsest resolution (a
+synthesized one) to just over the median of its finest trained one's
+(:func:`auto_deadlines_ms`), and the frame period is the largest deadline (at least the
+250 ms default) so that no deadline exceeds it. The deadlines are kept in ``OUT/auto_deadlines.json`` per set of weights.
 
     python benchmarks/deadlines.py --mural reference/mural_pp_synth.safetensors \\
         --fixed runs/pp_0.250/model.safetensors runs/pp_0.320/model.safetensors
