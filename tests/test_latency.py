@@ -160,6 +160,20 @@ def test_resume_measures_only_what_is_missing(
     assert len(jsonl.read_text().splitlines()) == 1 + 8 * len(SIZES)
 
 
+def test_resuming_a_finished_calibration_leaves_its_file_alone(
+    calibrated: tuple[Detector, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model, out = calibrated
+    for name in ("lat.json", "lat.samples.jsonl"):
+        (tmp_path / name).write_bytes((out.parent / name).read_bytes())
+    before = (tmp_path / "lat.json").read_bytes()
+    monkeypatch.setattr(calib, "_measure", lambda *a: pytest.fail("nothing is missing"))
+    lat = calibrate(model, None, frames(), num_samples=8, out_path=tmp_path / "lat.json",
+                    progress=False, plots=False, dense_width_samples=2)
+    assert (tmp_path / "lat.json").read_bytes() == before  # not rewritten with a new "created"
+    assert all(e.num_samples == 8 for e in lat.entries)
+
+
 def test_resume_from_another_model_is_refused(
     calibrated: tuple[Detector, Path], tmp_path: Path
 ) -> None:

@@ -33,6 +33,7 @@ from mural.anytime.heap import keep_freed_memory
 from mural.anytime.latency import (
     MIN_FIT_SAMPLES,
     FitError,
+    LatencyFileError,
     LatencyModel,
     LayerFit,
     LookupTable,
@@ -40,6 +41,7 @@ from mural.anytime.latency import (
     ResolutionLatency,
     device_description,
     fit_quadratic,
+    load_latency,
     model_hash,
     model_resolutions,
     now_iso,
@@ -304,6 +306,10 @@ def calibrate(
     done = {(s.sample, s.resolution) for s in samples}
     config = model.config  # type: ignore[attr-defined]
     todo = [(i, r) for i in range(num_samples) for r in res if (i, r.name) not in done]
+    finished = None if todo or plots else _finished(out_path, model, res)
+    if finished is not None:  # nothing new: the file stands as written (its "created" too)
+        apply_resolution(model, res[0])
+        return finished
     if todo and warmup > 0:
         _warm_up(model, res, sample_cloud(frames, 0, num_samples, config.point_range, seed,
                                           variation), warmup)
@@ -329,6 +335,16 @@ def calibrate(
     if plots:
         write_fit_plots(latency, wanted, fits_folder(out_path))
     return latency
+
+
+def _finished(path: Path, model: nn.Module, res: Sequence[Resolution]) -> LatencyModel | None:
+    """The latency file a finished run wrote, if it is there and fits ``model`` and ``res``."""
+    if not path.exists():
+        return None
+    try:
+        return load_latency(path, model, res)
+    except LatencyFileError:
+        return None
 
 
 def _warm_up(model: nn.Module, res: Sequence[Resolution], cloud: PointCloud, n: int) -> None:
