@@ -44,6 +44,7 @@ from mural.anytime.latency import LatencyModel
 from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
 from mural.anytime.scheduler import sort_finest_first
 from mural.atomic import atomic_write_json
+from mural.baselines.fixed import fixed_detector
 from mural.data.sim import iter_frames, load_recipe, recipe_seeds
 from mural.eval.deadline import (
     DEFAULT_PERIOD,
@@ -132,8 +133,7 @@ def auto_deadlines_ms(model: nn.Module, frames: list[Frame], others: list[nn.Mod
     coarsest = sort_finest_first(list(model.resolutions))[-1]  # type: ignore[attr-defined]
     finest = sort_finest_first([r for r in model.resolutions  # type: ignore[attr-defined]
                                 if not r.synthesized])[0]
-    rivals = [AnytimeDetector(m, None, resolutions=[r for r in m.resolutions  # type: ignore[attr-defined]
-                                                    if not r.synthesized]) for m in others]
+    rivals = [fixed_detector(m) for m in others]  # as the sweep runs them
     fine, coarse = (_runtime_latencies(AnytimeDetector(model, None, resolutions=[res]),
                                        frames, rivals) for res in (finest, coarsest))
     lo, hi = 1.1 * float(np.percentile(coarse, 95)), 1.15 * statistics.median(fine)

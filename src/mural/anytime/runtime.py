@@ -395,8 +395,9 @@ class AnytimeDetector:
         self.emulation = (EmulatedTiming(self.latency, model, options.noise_sigma, options.seed,
                                          dco=options.dense_opt)
                           if emulated and self.latency is not None else None)
+        dynamic = options.scheduler == "dynamic"
         self.overrun = (OverrunTracker(options.overrun_window)
-                        if options.overrun_window and not emulated else None)
+                        if options.overrun_window and dynamic and not emulated else None)
         self.scheduler = self._build_scheduler()
         self.forecaster = (forecaster or Forecaster()) if options.forecasting else None
         self._device = model_device(model)
@@ -524,7 +525,7 @@ class AnytimeDetector:
         are exact)."""
         if self.scheduler is None or decision is None:
             return
-        if self.overrun is not None and isinstance(self.scheduler, DynamicScheduler):
+        if self.overrun is not None:
             self.overrun.record(decision.predicted, run.times)
         res = decision.resolution
         counts = None
