@@ -152,8 +152,9 @@ def test_tracker_confirms_after_min_hits_and_drops_stale_tracks() -> None:
 # ---------------------------------------------------------------- planner
 
 
-def _car(x: float, y: float, vx: float = 0.0, vy: float = 0.0) -> TrackView:
-    return TrackView(0, x, y, vx, vy, 4.6, 1.9, 0.0, "car")
+def _car(x: float, y: float, vx: float = 0.0, vy: float = 0.0, length: float = 4.6,
+         width: float = 1.9, yaw: float = 0.0) -> TrackView:
+    return TrackView(0, x, y, vx, vy, length, width, yaw, "car")
 
 
 def test_planner_stops_for_the_corridor_not_beside_it() -> None:
@@ -178,6 +179,19 @@ def test_planner_holds_slow_tracks_still() -> None:
     ego = from_centre(0.0, EGO_Y, 0.0, 8.0)
     assert plan(ego, route, [_car(12.0, EGO_Y - 3.0, vy=0.4)], 8.0).reason == "cruise"
     assert plan(ego, route, [_car(12.0, EGO_Y - 3.0, vy=2.0)], 8.0).reason == "stop"
+
+
+def test_planner_ignores_a_still_box_beside_the_ego_but_not_one_ahead_or_moving() -> None:
+    """A van in the next lane whose box a yaw error turns into the corridor: beside the ego
+    (near end behind the front bumper) it does not stop it; ahead of the bumper, or moving,
+    it does."""
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    ego = from_centre(0.0, EGO_Y, 0.0, 2.0)
+    van = dict(length=5.5, width=2.1, yaw=0.8)
+    assert plan(ego, route, [_car(1.0, EGO_Y - 3.5, **van)], 8.0).reason == "cruise"
+    assert plan(ego, route, [_car(8.0, EGO_Y - 3.5, **van)], 8.0).reason == "stop"
+    moving = plan(ego, route, [_car(1.0, EGO_Y - 3.5, vx=1.0, **van)], 8.0)
+    assert moving.reason == "stop" and moving.accel == -7.0
 
 
 def test_planner_brakes_harder_the_closer_the_conflict() -> None:
@@ -441,3 +455,11 @@ def test_completion_check_is_undecided_when_the_finest_baseline_stalls() -> None
     assert done["mural_within_15pct_of_finest"] is True
     slow = _checks({"mural": dense(3, 40.0), "fixed:0.25": dense(2, 31.0)})
     assert slow["mural_within_15pct_of_finest"] is False
+    # MURAL stalled in most runs: its median is the time limit, not a completion time, even
+    # when that limit is within 15% of the finest baseline's median
+    safe_but_stalled = {**dense(1, 70.0), "hazard": {"runs": 30, "collisions": 0,
+                                                     "hazard_not_met": 0}}
+    mural_stalled = _checks({"mural": dense(1, 70.0), "fixed:0.25": dense(2, 64.0),
+                             "fixed:0.5": safe_but_stalled})
+    assert mural_stalled["mural_within_15pct_of_finest"] is False
+    assert mural_stalled["fixed_good_at_both"] == []  # its median is a stall, not quick

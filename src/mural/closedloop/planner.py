@@ -7,7 +7,11 @@ mostly its detections' jitter, and extrapolating it walks parked cars and poles 
 corridor, as a real stack's static-object filter prevents). A predicted
 box that overlaps the corridor (the ego's width plus ``corridor_margin`` on each side, along
 the route) ahead of the ego is a conflict: the ego must stop ``stop_gap`` metres before the
-nearest one. A pedestrian or cyclist predicted within ``caution_margin`` of the corridor ahead
+nearest one. A still track whose near end is already behind the front bumper is not one:
+stopping cannot keep clear of what stands beside the ego (if it really reaches into the
+corridor the two have touched), and a van beside the lane whose box a yaw error turns into
+the corridor would otherwise hold the ego there for good; as in Autoware's obstacle stop
+planner, only what lies ahead of the front bumper stops the ego. A pedestrian or cyclist predicted within ``caution_margin`` of the corridor ahead
 limits the speed to ``caution_speed`` (one standing at the kerb may step out). Speed limits are
 turned into allowed speeds with the comfortable deceleration; above the allowed speed for a
 stop, the ego brakes with the constant deceleration that stops it there, harder than comfort
@@ -65,13 +69,15 @@ class _Extents:
     d: np.ndarray  # (T, S) lateral offset
     half_s: np.ndarray  # (T,) half extent along the route
     half_d: np.ndarray  # (T,) half extent across it
+    still: np.ndarray  # (T,) bool: held where it is (slower than static_speed)
 
 
 def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Extents:
     taus = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
     xy0 = np.array([[t.x, t.y] for t in tracks])
     vel = np.array([[t.vx, t.vy] for t in tracks])
-    vel[np.hypot(vel[:, 0], vel[:, 1]) < cfg.static_speed] = 0.0
+    still = np.hypot(vel[:, 0], vel[:, 1]) < cfg.static_speed
+    vel[still] = 0.0
     pts = xy0[:, None, :] + vel[:, None, :] * taus[None, :, None]
     s, d = route.frenet(pts)
     heading = np.array([route.heading_at(float(v)) for v in s[:, 0]])
@@ -79,7 +85,7 @@ def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Exte
     ln, wd = np.array([t.length for t in tracks]), np.array([t.width for t in tracks])
     half_s = 0.5 * (ln * np.abs(np.cos(rel)) + wd * np.abs(np.sin(rel)))
     half_d = 0.5 * (ln * np.abs(np.sin(rel)) + wd * np.abs(np.cos(rel)))
-    return _Extents(s, d, half_s, half_d)
+    return _Extents(s, d, half_s, half_d, still)
 
 
 def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed: float,
@@ -95,7 +101,8 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         ahead = (ext.s + ext.half_s[:, None] > s_ego) & (near_end - front < cfg.lookahead)
         lateral = np.abs(ext.d) - ext.half_d[:, None]
         corridor = params.width / 2 + cfg.corridor_margin
-        conflict = ahead & (lateral <= corridor)
+        alongside = ext.still[:, None] & (near_end < front)
+        conflict = ahead & ~alongside & (lateral <= corridor)
         if conflict.any():
             gap_min = float(np.min(np.where(conflict, near_end - front, np.inf)))
             free = max(0.0, gap_min - cfg.stop_gap)

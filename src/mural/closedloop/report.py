@@ -118,6 +118,11 @@ def _shares(ms: Sequence[dict[str, Any]]) -> dict[str, float]:
     return {r: c / total for r, c in sorted(counts.items())} if total else {}
 
 
+def _mostly_completed(dense: dict[str, Any]) -> bool:
+    """More than half the runs reached the goal: the median is a completion time."""
+    return 2 * dense["completed"] > dense["runs"]
+
+
 def _checks(rows: dict[str, Any]) -> dict[str, Any]:
     fixed = sorted((p, m) for m in rows if (p := _pillar(m)) is not None)
     out: dict[str, Any] = {}
@@ -130,16 +135,21 @@ def _checks(rows: dict[str, Any]) -> dict[str, Any]:
         ratio = mural["dense"]["median_time_s"] / finest_row["median_time_s"]
         out["mural_over_finest_median_time"] = ratio
         # a stalled run counts with its time limit: when most of the finest baseline's runs
-        # stalled its median is that limit, and the comparison says nothing (None)
-        measurable = 2 * finest_row["completed"] > finest_row["runs"]
-        out["mural_within_15pct_of_finest"] = ratio <= 1 + FINEST_TOLERANCE if measurable else None
+        # stalled its median is that limit, and the comparison says nothing (None); when most
+        # of MURAL's did, its median is the limit too, which is no completion time (False)
+        if not _mostly_completed(finest_row):
+            out["mural_within_15pct_of_finest"] = None
+        else:
+            out["mural_within_15pct_of_finest"] = (_mostly_completed(mural["dense"])
+                                                   and ratio <= 1 + FINEST_TOLERANCE)
     if fixed:
         finest_t = min(rows[m]["dense"].get("median_time_s", math.inf) for _, m in fixed)
         good = []
         for _, m in fixed:
             d, h = rows[m]["dense"], rows[m]["hazard"]
             safe = h.get("runs", 0) > 0 and h["collisions"] == 0 and h["hazard_not_met"] == 0
-            quick = d.get("runs", 0) > 0 and d["median_time_s"] <= (1 + FINEST_TOLERANCE) * finest_t
+            quick = (d.get("runs", 0) > 0 and _mostly_completed(d)
+                     and d["median_time_s"] <= (1 + FINEST_TOLERANCE) * finest_t)
             if safe and quick:
                 good.append(m)
         out["fixed_good_at_both"] = good

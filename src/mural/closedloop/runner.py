@@ -26,7 +26,8 @@ from mural.closedloop.methods import (
 )
 from mural.closedloop.scenarios import build_scenario
 
-RECORD_VERSION = 1
+# 2: the planner ignores still tracks beside the ego (records of version 1 are run again)
+RECORD_VERSION = 2
 
 
 @dataclass
