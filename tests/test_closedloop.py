@@ -23,7 +23,7 @@ from mural.closedloop.methods import (
     parse_oracle,
 )
 from mural.closedloop.motion import Scripted
-from mural.closedloop.planner import plan
+from mural.closedloop.planner import PlannerConfig, plan
 from mural.closedloop.report import summarize, write_report
 from mural.closedloop.route import Route
 from mural.closedloop.scenarios import EGO_Y, Scenario, ScenarioError, build_scenario
@@ -149,12 +149,24 @@ def test_tracker_confirms_after_min_hits_and_drops_stale_tracks() -> None:
     assert tr.tracks == []
 
 
+def test_track_speed_sigma_shrinks_with_updates() -> None:
+    tr = Tracker(TrackerConfig(min_hits=1))
+    box = np.array([[10.0, -5.0, 0.0, 5.5, 2.1, 2.6, 0.0, 0.0, 0.0]])
+    sigmas = []
+    for k in range(8):
+        tr.update(Observation(box, ["truck"], np.ones(1), 0.15 * k, vel_sigma=2.5))
+        sigmas.append(tr.confirmed(0.15 * k)[0].speed_sigma)
+    assert sigmas[0] == pytest.approx(2.5) and sigmas[-1] < 0.5 * sigmas[0]
+    assert all(a >= b for a, b in zip(sigmas, sigmas[1:], strict=False))
+
+
 # ---------------------------------------------------------------- planner
 
 
 def _car(x: float, y: float, vx: float = 0.0, vy: float = 0.0, length: float = 4.6,
-         width: float = 1.9, yaw: float = 0.0) -> TrackView:
-    return TrackView(0, x, y, vx, vy, length, width, yaw, "car")
+         width: float = 1.9, yaw: float = 0.0, speed_sigma: float = 0.0,
+         name: str = "car") -> TrackView:
+    return TrackView(0, x, y, vx, vy, length, width, yaw, name, speed_sigma)
 
 
 def test_planner_stops_for_the_corridor_not_beside_it() -> None:
@@ -192,6 +204,23 @@ def test_planner_ignores_a_still_box_beside_the_ego_but_not_one_ahead_or_moving(
     assert plan(ego, route, [_car(8.0, EGO_Y - 3.5, **van)], 8.0).reason == "stop"
     moving = plan(ego, route, [_car(1.0, EGO_Y - 3.5, vx=1.0, **van)], 8.0)
     assert moving.reason == "stop" and moving.accel == -7.0
+
+
+def test_planner_holds_a_vehicle_whose_speed_is_within_its_noise() -> None:
+    """A parked van whose track drifts at 1.2 m/s toward the corridor: held still when that is
+    within still_sigmas of the track's speed noise, extrapolated when the filter is sure of
+    it; a pedestrian's walk is never held by its noise."""
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    ego = from_centre(0.0, EGO_Y, 0.0, 8.0)
+    cfg = PlannerConfig(still_sigmas=1.5)
+    noisy = _car(12.0, EGO_Y - 3.5, vy=1.2, speed_sigma=1.0)
+    assert plan(ego, route, [noisy], 8.0, cfg).reason == "cruise"
+    assert plan(ego, route, [noisy], 8.0, PlannerConfig(still_sigmas=0.0)).reason == "stop"
+    sure = _car(12.0, EGO_Y - 3.5, vy=1.2, speed_sigma=0.3)
+    assert plan(ego, route, [sure], 8.0, cfg).reason == "stop"
+    walker = _car(12.0, EGO_Y - 3.5, vy=1.2, length=0.7, width=0.7, speed_sigma=1.0,
+                  name="pedestrian")
+    assert plan(ego, route, [walker], 8.0, cfg).reason == "stop"
 
 
 def test_planner_brakes_harder_the_closer_the_conflict() -> None:

@@ -4,16 +4,20 @@ vulnerable road users at its edge, accelerate to the target speed otherwise.
 Every confirmed track is predicted at constant velocity over ``horizon`` seconds; one slower
 than ``static_speed`` is held where it is (at walking pace and below, a track's velocity is
 mostly its detections' jitter, and extrapolating it walks parked cars and poles into the
-corridor, as a real stack's static-object filter prevents). A predicted
+corridor, as a real stack's static-object filter prevents); nor is a vehicle whose speed is
+within ``still_sigmas`` standard deviations of the tracker's own speed noise (a parked van's
+box centre jumps with its yaw errors, and the small models' velocities are noisy: mAVE 2.6
+m/s; pedestrians are exempt, as their walk is within that noise). A predicted
 box that overlaps the corridor (the ego's width plus ``corridor_margin`` on each side, along
 the route) ahead of the ego is a conflict: the ego must stop ``stop_gap`` metres before the
 nearest one. A still track whose near end is already behind the front bumper is not one:
 stopping cannot keep clear of what stands beside the ego (if it really reaches into the
 corridor the two have touched), and a van beside the lane whose box a yaw error turns into
 the corridor would otherwise hold the ego there for good; as in Autoware's obstacle stop
-planner, only what lies ahead of the front bumper stops the ego. A pedestrian or cyclist predicted within ``caution_margin`` of the corridor ahead
-limits the speed to ``caution_speed`` (one standing at the kerb may step out). Speed limits are
-turned into allowed speeds with the comfortable deceleration; above the allowed speed for a
+planner, only what lies ahead of the front bumper stops the ego. A pedestrian or cyclist
+predicted within ``caution_margin`` of the corridor ahead limits the speed to
+``caution_speed`` (one standing at the kerb may step out). Speed limits are turned into
+allowed speeds with the comfortable deceleration; above the allowed speed for a
 stop, the ego brakes with the constant deceleration that stops it there, harder than comfort
 when the conflict is close, up to ``max_decel`` (the emergency brake).
 """
@@ -46,6 +50,7 @@ class PlannerConfig:
     stop_gap: float = 2.0  # m between the front bumper and a conflict when stopped
     lookahead: float = 45.0  # m: conflicts farther ahead are ignored
     static_speed: float = 0.5  # m/s: slower tracks are not extrapolated
+    still_sigmas: float = 1.5  # nor vehicles whose speed is within this many of its std (0: off)
     time_constant: float = 0.5  # s: speed tracking
 
     def __post_init__(self) -> None:
@@ -53,6 +58,8 @@ class PlannerConfig:
                      "time_constant"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PlannerConfig.{name} must be positive, got {getattr(self, name)}")
+        if not self.still_sigmas >= 0:
+            raise ValueError(f"PlannerConfig.still_sigmas must be >= 0, got {self.still_sigmas}")
 
 
 @dataclass(frozen=True)
@@ -69,14 +76,17 @@ class _Extents:
     d: np.ndarray  # (T, S) lateral offset
     half_s: np.ndarray  # (T,) half extent along the route
     half_d: np.ndarray  # (T,) half extent across it
-    still: np.ndarray  # (T,) bool: held where it is (slower than static_speed)
+    still: np.ndarray  # (T,) bool: held where it is (see the module doc)
 
 
 def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Extents:
     taus = np.arange(0.0, cfg.horizon + 1e-9, cfg.step)
     xy0 = np.array([[t.x, t.y] for t in tracks])
     vel = np.array([[t.vx, t.vy] for t in tracks])
-    still = np.hypot(vel[:, 0], vel[:, 1]) < cfg.static_speed
+    # vehicles only: a pedestrian's walk is slow enough to hide in its own noise, and missing
+    # a jaywalker's first steps costs more than slowing for a standing one
+    sigma = np.array([0.0 if t.name in VULNERABLE else t.speed_sigma for t in tracks])
+    still = np.hypot(vel[:, 0], vel[:, 1]) < np.maximum(cfg.static_speed, cfg.still_sigmas * sigma)
     vel[still] = 0.0
     pts = xy0[:, None, :] + vel[:, None, :] * taus[None, :, None]
     s, d = route.frenet(pts)

@@ -26,8 +26,9 @@ from mural.closedloop.methods import (
 )
 from mural.closedloop.scenarios import build_scenario
 
-# 2: the planner ignores still tracks beside the ego (records of version 1 are run again)
-RECORD_VERSION = 2
+# 2: the planner ignores still tracks beside the ego; 3: and holds vehicles whose speed is
+# within their noise (older records are run again)
+RECORD_VERSION = 3
 
 
 @dataclass

@@ -75,6 +75,18 @@ class TrackView:
     width: float
     yaw: float
     name: str
+    speed_sigma: float = 0.0  # m/s: the filter's standard deviation of the speed estimate
+
+
+def _speed_sigma(state: np.ndarray, p: np.ndarray) -> float:
+    """Standard deviation of the speed along the estimated velocity (the larger axis of the
+    velocity covariance when the speed is zero)."""
+    v, pv = state[2:4], p[2:4, 2:4]
+    speed = float(np.hypot(*v))
+    if speed < 1e-9:
+        return float(np.sqrt(np.linalg.eigvalsh(pv)[-1]))
+    u = v / speed
+    return float(np.sqrt(max(u @ pv @ u, 0.0)))
 
 
 def _transition(dt: float, accel_sigma: float) -> tuple[np.ndarray, np.ndarray]:
@@ -154,5 +166,6 @@ class Tracker:
                 continue
             s = tr.predicted(t)
             out.append(TrackView(tr.uid, float(s[0]), float(s[1]), float(s[2]), float(s[3]),
-                                 float(tr.size[0]), float(tr.size[1]), tr.yaw, tr.name))
+                                 float(tr.size[0]), float(tr.size[1]), tr.yaw, tr.name,
+                                 _speed_sigma(tr.x, tr.p)))
         return out
