@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -28,6 +27,9 @@ from mural.models.checkpoint import build_from_checkpoint
 from mural.train.log import read_training_log
 from mural.types import Frame
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import git_commit  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "benchmarks" / "results" / "baselines.json"
 MISMATCH_RUN = "pp_0.250"
@@ -35,11 +37,7 @@ MISMATCH_SIZES = (0.25, 0.32, 0.5)
 
 
 def machine() -> dict[str, object]:
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True,
-                                text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
+    commit = git_commit() or "unknown"
     return {"platform": platform.platform(), "processor": platform.processor(),
             "torch": torch.__version__, "threads": torch.get_num_threads(), "commit": commit,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S")}

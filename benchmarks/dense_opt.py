@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -37,6 +36,9 @@ from mural.models.checkpoint import build_from_checkpoint
 from mural.models.detector import Detector
 from mural.train.config import load_run_config
 from mural.types import Detections, Frame
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import git_commit  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "pointpillars_synth.yaml"
@@ -137,11 +139,7 @@ def accuracy(model: Detector, frames: list[Frame], bevs: list[torch.Tensor]) -> 
 
 
 def machine() -> dict[str, object]:
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
-                                text=True, check=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        commit = "unknown"
+    commit = git_commit() or "unknown"
     return {"platform": platform.platform(), "processor": platform.processor(),
             "python": sys.version.split()[0], "torch": torch.__version__,
             "threads": torch.get_num_threads(), "device": "cpu", "commit": commit}

@@ -57,6 +57,9 @@ from mural.data.sim.lidar import Lidar  # noqa: E402
 from mural.data.sim.recipe import load_recipe  # noqa: E402
 from mural.data.sim.scene import generate_world, iter_frames  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import git_commit  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "benchmarks" / "results" / "sim_speed.json"
 
@@ -67,15 +70,6 @@ def pin_one_core() -> str:
     cpu = min(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cpu})
     return f"pinned to cpu {cpu}"
-
-
-def commit() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
-                             text=True, timeout=10, check=True)  # fmt: skip
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
 
 
 def time_sweeps(recipe_name: str, seed: int, sweeps: int) -> dict[str, float]:
@@ -232,7 +226,7 @@ def main() -> None:
             "python": sys.version.split()[0],
             "numpy": np.__version__,
         },
-        "commit": commit(),
+        "commit": git_commit(),
         "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
     }
     atomic_write_json(args.out, payload)

@@ -16,7 +16,6 @@ import argparse
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -29,6 +28,9 @@ import torch.nn.functional as F
 from mural.atomic import atomic_write_json
 from mural.ops import sparse as sp
 from mural.ops.sparse import SparseTensor
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import git_commit  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results" / "sparse_conv.json"
 
@@ -192,20 +194,6 @@ def machine() -> dict[str, object]:
     except OSError:
         pass
     return info
-
-
-def git_commit() -> str | None:
-    try:
-        res = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            cwd=Path(__file__).resolve().parent,
-            timeout=10,
-        )
-    except (OSError, subprocess.TimeoutExpired):
-        return None
-    return res.stdout.strip() if res.returncode == 0 else None
 
 
 def print_table(rows: list[Timing]) -> None:

@@ -17,7 +17,6 @@ import argparse
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -31,6 +30,9 @@ import torch
 from mural.atomic import atomic_write_json
 from mural.ops.voxelize import voxelize
 from mural.types import GridSpec
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import git_commit  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SCAN = ROOT.parent / "shared" / "data" / "real" / "nuscenes_n015_LIDAR_TOP_1532402927647951.pcd.bin"
@@ -119,16 +121,6 @@ def run_case(case: Case, pts: torch.Tensor, repeats: int) -> dict[str, object]:
     return out
 
 
-def git_head() -> str | None:
-    try:
-        res = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return res.stdout.strip() if res.returncode == 0 else None
-
-
 def machine_info() -> dict[str, object]:
     import spconv
 
@@ -168,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         {
             "benchmark": "voxelize",
             "timestamp": datetime.now(UTC).isoformat(),
-            "git_head": git_head(),
+            "git_head": git_commit(),
             "machine": machine_info(),
             "points": args.points,
             "point_source": source,
