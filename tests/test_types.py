@@ -46,6 +46,12 @@ def test_four_columns_get_zero_time_lag_and_empty_is_valid() -> None:
     assert PointCloud.from_array(np.zeros((0, 5), np.float32)).num_points == 0
 
 
+def test_x_extent_of_a_cloud_and_of_an_empty_one() -> None:
+    cloud = PointCloud.from_array(np.array([[3.0, 0, 0, 0], [-2.5, 1, 0, 0], [7.0, 2, 0, 0]]))
+    assert cloud.x_extent == (-2.5, 7.0)
+    assert PointCloud.from_array(np.zeros((0, 5), np.float32)).x_extent is None
+
+
 @pytest.mark.parametrize("size", [0.0, -0.25, float("nan"), float("inf")])
 def test_zero_negative_or_nonfinite_cell_size_is_refused(size: float) -> None:
     with pytest.raises(GridError, match="positive and finite"):

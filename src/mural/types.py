@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -55,6 +56,15 @@ class PointCloud:
     @property
     def num_points(self) -> int:
         return int(self.points.shape[0])
+
+    @cached_property
+    def x_extent(self) -> tuple[float, float] | None:
+        """(min, max) of x, None when empty; kept, as the scheduler asks once per candidate
+        resolution and the cloud does not change."""
+        if self.num_points == 0:
+            return None
+        x = self.points[:, 0]
+        return float(x.min()), float(x.max())
 
     @staticmethod
     def from_array(

@@ -169,13 +169,13 @@ def predicted_crop(model: nn.Module, cloud: PointCloud, resolution: Resolution,
     """The dense crop the points' x extent will give (a superset of the BEV's occupied
     columns, plus the margin), before anything runs."""
     width = bev_width(model, resolution)
-    if cloud.num_points == 0:
+    extent = cloud.x_extent
+    if extent is None:
         return plan_crop(width, None, crop_alignment(model), margin_cells)  # type: ignore[arg-type]
     g = resolution.grid
     col = g.cell_size[0] * int(model.sparse_stride)  # type: ignore[attr-defined]
-    x = cloud.points[:, 0]
-    lo = int(np.clip((float(x.min()) - g.point_range[0]) // col, 0, width - 1))
-    hi = int(np.clip((float(x.max()) - g.point_range[0]) // col, 0, width - 1))
+    lo = int(np.clip((extent[0] - g.point_range[0]) // col, 0, width - 1))
+    hi = int(np.clip((extent[1] - g.point_range[0]) // col, 0, width - 1))
     return plan_crop(width, (lo, hi), crop_alignment(model), margin_cells)  # type: ignore[arg-type]
 
 
