@@ -181,7 +181,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the multi-resolution checkpoint (trained + synthesized slots)")
     p.add_argument("--fixed", type=Path, nargs="*", default=None,
                    help="separately trained single-resolution checkpoints (default: "
-                   "runs/pp_0.250, pp_0.320, pp_0.500 where they exist)")
+                   "runs/pp_0.250, pp_0.320, pp_0.500 where they exist; with none, the MURAL "
+                   "checkpoint held at each trained slot)")
     p.add_argument("--deadlines", default="auto",
                    help="ms, start:stop:step (inclusive), or auto (see above)")
     p.add_argument("--scenes", type=int, default=10,
@@ -223,7 +224,10 @@ def main(argv: list[str] | None = None) -> int:
     period = max(DEFAULT_PERIOD, max(deadlines))
     ds = check_deadlines(deadlines, period)
     print("deadlines (ms):", [round(1e3 * d) for d in ds], f"period {1e3 * period:.0f} ms")
-    names = list(args.methods) + (["fixed"] if fixed_models else [])
+    # Without separately trained checkpoints, "fixed" is the MURAL model held at each trained
+    # slot: the same network at the same size, so the same time, and more accurate than a
+    # separate model at 0.25 and 0.32 m here (docs/RESULTS.md), a harder rival, not an easier one.
+    names = [*args.methods, "fixed"]
     methods = build_methods(model, latency, names, "measured", fixed_models=fixed_models)
     done = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points", shas)
     finest = fixed_models[0][1] if fixed_models else model
@@ -231,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         done, ds, val, "measured", period, reference_map(finest, val, model_max_dist(model)),
         arch=model.config.arch, mural_checkpoint=str(args.mural),
         fixed_checkpoints=[str(c) for c in fixed],
+        fixed_source="separately trained checkpoints" if fixed else
+        "the MURAL checkpoint held at each trained slot (no separate checkpoints given)",
         # paths get new weights when a model is re-shipped; the hashes say which were measured
         checkpoint_sha256=shas,
         calibration={"scenes": args.calib_scenes, "samples": args.calib_samples,

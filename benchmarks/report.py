@@ -233,7 +233,8 @@ def deadlines_section(d: dict, folder: str) -> list[str]:
              f"{d['num_frames']} simulated val keyframes in drive order, one every "
              f"{1e3 * d['period_s']:.0f} ms of scene time, {d['timing']} timing; a late result "
              "is discarded and the last on-time one (forecast where forecasting is on) stands "
-             f"in. Reference (100): {ref['method']} with no deadline, mAP {_f(ref['mean_ap'])}.",
+             f"in. Reference (100): {ref['method']} with no deadline, mAP {_f(ref['mean_ap'])}."
+             + (f" Fixed baselines: {d['fixed_source']}." if d.get("fixed_source") else ""),
              "", "mAP per deadline:", "", "| method | " + " | ".join(ds) + " |",
              "|---" * (len(ds) + 1) + "|"]
     for m in d["methods"]:

@@ -100,6 +100,23 @@ def test_counts_equal_recording_on_a_simulated_frame(model: Detector) -> None:
     _assert_exact(model, _sim_cloud())
 
 
+def test_a_subset_of_the_points_bounds_every_layer_from_below(model: Detector) -> None:
+    """What MuralPredictor.lower_bound relies on: the counts of every k-th point are at most
+    the counts of all of them, on every layer, and the counts at most the layer's cells."""
+    emulator = MaxPoolEmulator.from_detector(model)
+    points = _sim_cloud()
+    for size in SIZES:
+        grid = model.config.grid_for(size)
+        full = Occupancy(points, emulator.ndim).grid(grid)
+        cells = emulator.input_cells(tuple(full.shape))
+        every = emulator.counts(full)
+        for step in (2, 8, 64):
+            sub = emulator.counts(Occupancy(points[::step], emulator.ndim).grid(grid))
+            assert all(s.num_in <= f.num_in for s, f in zip(sub, every, strict=True))
+        assert all(c.num_in <= cells[c.name] for c in every)
+        assert len(set(cells.values())) > 1  # the strided layers shrink the grid
+
+
 def test_counts_equal_recording_on_the_real_scan(model: Detector) -> None:
     _assert_exact(model, _real_cloud())
 

@@ -272,8 +272,39 @@ def test_predict_sparse_attributes_matches_dense():
     sparse = head.predict(feats, g, 2, sparse_attributes=True)
     for a, b in zip(dense, sparse, strict=True):
         assert len(a) > 0 and len(a) == len(b)
-        np.testing.assert_allclose(a.boxes, b.boxes, atol=1e-4)
+        # float32 noise: the patch path sums the convs in another order, and random weights
+        # make sizes of a few hundred metres, whose last bits differ by ~1e-6 relative
+        np.testing.assert_allclose(a.boxes, b.boxes, rtol=1e-5, atol=1e-4)
         np.testing.assert_array_equal(a.labels, b.labels)
+
+
+def test_fused_branches_with_resolution_aware_bn_equal_the_full_map():
+    """The patch path runs a task's branches as one (stacked first convs, block-diagonal
+    later ones, BN as scale and shift) with the active BN slot, and only in eval mode."""
+    from mural.models.heads import _fusable
+    from mural.models.norm import make_resolution_aware, set_resolution
+
+    head = make_head()
+    randomise_bn(head)
+    make_resolution_aware(head, 3)
+    for i, (_, m) in enumerate(sorted(head.named_modules())):
+        if isinstance(m, nn.BatchNorm2d):
+            with torch.no_grad():
+                m.running_mean.add_(0.1 * i)  # slots differ
+    set_resolution(head, 2)
+    head.eval()
+    branches = list(head.attribute_heads[0].values())
+    assert _fusable(branches)
+    shared = head.forward_shared(torch.randn(1, IN_CH, 10, 13))
+    full = head.forward_attributes(shared)
+    peaks = torch.tensor([[0, 0, 0], [0, 9, 12], [0, 4, 6], [0, 9, 0]])
+    for task in range(len(head.config.tasks)):
+        got = head.attributes_at(shared, task, peaks)
+        want = full[task][peaks[:, 0], :, peaks[:, 1], peaks[:, 2]]
+        # outputs of tens: 1e-4 is float32 noise of sums of that size
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-4), (got - want).abs().max()
+    head.train()
+    assert not _fusable(branches)
 
 
 def test_train_step_at_two_grid_sizes_with_same_weights():

@@ -81,6 +81,19 @@ def test_quadratic_fit_recovers_coefficients_and_residuals() -> None:
     assert (fit.x_min, fit.x_max) == (x.min(), x.max())
 
 
+@pytest.mark.parametrize("coeffs", [(2e-9, -4e-5, 0.3), (-1e-9, 3e-5, 0.01), (0.0, 1e-6, 0.0),
+                                    (1e-9, 1e-5, -0.2)])
+def test_quadratic_minimum_over_a_range_is_the_smallest_value_there(
+        coeffs: tuple[float, float, float]) -> None:
+    """Convex with its vertex inside, concave, linear, and one clamped at zero."""
+    fit = fit_quadratic([0, 1, 2], [0, 0, 0], "q")
+    fit = type(fit)(coeffs, 0.0, 0.0, 3, 0.0, 1.0)
+    for lo, hi in [(0, 30000), (5000, 12000), (15000, 15000), (100, 40000)]:
+        grid = min(fit(x) for x in np.linspace(lo, hi, 4001))
+        assert fit.min_over(lo, hi) == pytest.approx(grid, rel=1e-4, abs=1e-12)
+        assert fit.min_over(lo, hi) <= grid + 1e-15
+
+
 def test_too_few_samples_is_a_clear_error() -> None:
     with pytest.raises(FitError, match="at least 3 samples, got 2"):
         fit_quadratic([1, 2], [0.1, 0.2], "layer x")

@@ -176,7 +176,7 @@ def test_the_lower_bound_never_exceeds_the_prediction_nor_changes_a_decision(
     predictor = det.scheduler.predictor
     for res in det.resolutions:
         low, full = predictor.lower_bound(cloud, res), predictor.predict(cloud, res)
-        assert low.sparse == 0 < full.sparse and low.total <= full.total
+        assert 0 < low.sparse <= full.sparse and low.total <= full.total
     totals = [predictor.predict(cloud, r).total for r in det.resolutions]
     deadlines = [1e-4, *(t * f for t in totals for f in (0.99, 1.2, 1.5))]
     with_bound = [det.detect(cloud, d, now=0.0).resolution.name for d in deadlines]
@@ -276,3 +276,26 @@ def test_dco_times_replace_plain_ones_only_when_calibrated(tiny: tuple[Detector,
     back = type(e).from_json(dco.to_json())
     assert back.dco_dense_p99 == pytest.approx(dco.dco_dense_p99)
     assert back.dco_post_p99 == pytest.approx(dco.dco_post_p99)
+
+
+def test_patch_path_only_where_its_calibration_says_it_pays(tiny: tuple[Detector, LatencyModel]) -> None:
+    """DCO's attribute convs at peaks cost a fixed gather in post; where the calibration says
+    that costs more than the convs it saves, the runtime predicts and runs the plain path."""
+    model, lat = tiny
+    res = [r for r in model.resolutions if r.name == "0.400"]
+
+    def run(dco_post_factor: float) -> tuple[float, float, float]:
+        entries = [dataclasses.replace(e, dco_dense_p99=0.8 * e.dense_p99,
+                                       dco_post_p99=dco_post_factor * e.post_p99)
+                   for e in lat.entries]
+        det = AnytimeDetector(model, dataclasses.replace(lat, entries=entries),
+                              emulated(noise_sigma=0.0, margin_cells=0, forecasting=False),
+                              resolutions=res)
+        r = det.detect(random_cloud(2500, 9), 1.0, now=0)
+        assert r.predicted is not None
+        return r.predicted.post, r.times.post, det.latency.entry(res[0]).post_p99
+
+    predicted, ran, plain = run(1000.0)
+    assert predicted == pytest.approx(plain) and ran == pytest.approx(plain)
+    predicted, _, plain = run(1.5)
+    assert predicted == pytest.approx(1.5 * plain)

@@ -185,9 +185,10 @@ class GridSpec:
                 f"({hi} cells) or {ex / lo:.6g} m ({lo} cells)"
             )
 
-    @property
+    @cached_property
     def shape(self) -> tuple[int, int, int]:
-        """Cells along (x, y, z)."""
+        """Cells along (x, y, z). Cached: the scheduler asks for it per candidate and layer
+        (cached_property writes the instance dict, which a frozen dataclass allows)."""
         r, c = self.point_range, self.cell_size
         return tuple(int(round((r[i + 3] - r[i]) / c[i])) for i in range(3))  # type: ignore[return-value]
 

@@ -101,6 +101,22 @@ class MaxPoolEmulator:
     def layer_names(self) -> list[str]:
         return [layer.name for layer in self.layers]
 
+    def input_cells(self, shape: tuple[int, ...]) -> dict[str, int]:
+        """Cells of each layer's input grid for an occupancy grid of ``shape``: the most
+        sites a layer can ever see (an upper bound for :meth:`counts`' ``num_in``)."""
+        saved: dict[str, tuple[int, ...]] = {}
+        out: dict[str, int] = {}
+        for layer in self.layers:
+            out[layer.name] = math.prod(shape)
+            if layer.kind == "inverse":
+                assert layer.indice_key is not None
+                shape = saved[layer.indice_key]
+            elif layer.kind == "strided":
+                if layer.indice_key is not None:
+                    saved[layer.indice_key] = shape
+                shape = layer.geometry.output_shape(shape)
+        return out
+
     def counts(self, occupancy: torch.Tensor) -> list[LayerCounts]:
         """Counts of every layer for one sample's occupancy grid.
 

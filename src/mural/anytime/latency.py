@@ -14,6 +14,7 @@ list or another schema, and a stale one (weights changed since calibration) unle
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -67,6 +68,14 @@ class Quadratic:
     def __call__(self, x: float) -> float:
         c2, c1, c0 = self.coeffs
         return max(0.0, (c2 * x + c1) * x + c0)
+
+    def min_over(self, lo: float, hi: float) -> float:
+        """The smallest value on ``[lo, hi]``: at an end, or at the vertex of a convex fit."""
+        c2, c1, _ = self.coeffs
+        xs = [lo, max(lo, hi)]
+        if c2 > 0 and lo < -c1 / (2 * c2) < hi:
+            xs.append(-c1 / (2 * c2))
+        return min(self(x) for x in xs)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -182,6 +191,21 @@ class ResolutionLatency:
         """Predicted post seconds (the DCO path's, with attribute convs, when asked and known)."""
         return self.dco_post_p99 if dco and self.dco_post_p99 is not None else self.post_p99
 
+    def patches_pay(self, width: int, full_width: int) -> bool:
+        """Whether the attribute convs at heatmap peaks (DCO) are predicted to make dense +
+        post faster on ``width`` columns than the full attribute maps. On a small map the
+        patch gathering costs more than the convs it saves (PillarNet at 0.615 m here), so
+        the runtime takes the patch path only where this calibration says it pays; without
+        a DCO calibration it cannot tell and keeps the patch path."""
+        if self.dco_dense_p99 is None or self.dco_post_p99 is None:
+            return True
+        patches = self.dense_time(width, full_width, dco=True) + self.post_time(dco=True)
+        return patches < self.dense_time(width, full_width) + self.post_time()
+
+    def back_time(self, width: int, full_width: int, patches: bool) -> tuple[float, float]:
+        """Predicted (dense, post) seconds on ``width`` columns, on the patch path or not."""
+        return self.dense_time(width, full_width, dco=patches), self.post_time(dco=patches)
+
     def sparse_time(self, counts: Sequence[LayerCounts]) -> float:
         """Sum of the per-layer quadratics at ``counts`` (one per layer, matched by name)."""
         by_name = {c.name: c for c in counts}
@@ -191,6 +215,16 @@ class ResolutionLatency:
                 f"resolution {self.resolution.name}: no counts for sparse layers {missing}"
             )
         return self.sparse_time_from_inputs([by_name[lf.name].num_in for lf in self.layers])
+
+    def sparse_time_at_least(self, low: Sequence[LayerCounts], cells: dict[str, int]) -> float:
+        """A lower bound of :meth:`sparse_time` for any counts of at least ``low``'s inputs
+        and at most ``cells`` (by layer name): each fit's minimum between the two."""
+        by_name = {c.name: c.num_in for c in low}
+        if not self.layers:
+            return self.stage_p99.sparse
+        ranges = [(by_name.get(lf.name, 0), cells[lf.name]) for lf in self.layers]
+        t = sum(lf.fit.min_over(*r) for lf, r in zip(self.layers, ranges, strict=True))
+        return t + (self.sparse_other.min_over(*ranges[0]) if self.sparse_other is not None else 0.0)
 
     def sparse_time_from_inputs(self, inputs: Sequence[float]) -> float:
         """Sparse-stage seconds from each layer's input count, in :attr:`layers` order."""
@@ -266,8 +300,10 @@ def resolution_from_json(d: dict[str, Any]) -> Resolution:
     return Resolution(grid, bool(d["synthesized"]))
 
 
+@functools.lru_cache(maxsize=1024)
 def resolution_key(r: Resolution) -> tuple[Any, ...]:
-    """What identifies a resolution across files: its grid and its BN slot kind."""
+    """What identifies a resolution across files: its grid and its BN slot kind. Memoised
+    (resolutions are frozen): the scheduler looks entries up per candidate, every frame."""
     g = r.grid
     return (
         g.shape,

@@ -199,9 +199,10 @@ class CropAwarePredictor:
 
     def _cropped(self, p: StageTimes, cloud: PointCloud, resolution: Resolution) -> StageTimes:
         entry = self.latency.entry(resolution)
+        full = bev_width(self.model, resolution)
         width = predicted_crop(self.model, cloud, resolution, self.margin).width
-        dense = entry.dense_time(width, bev_width(self.model, resolution), dco=True)
-        return dataclasses.replace(p, dense=min(p.dense, dense), post=entry.post_time(dco=True))
+        dense, post = entry.back_time(width, full, entry.patches_pay(width, full))
+        return dataclasses.replace(p, dense=min(p.dense, dense), post=post)
 
     def observe(self, measured, counts, resolution, cloud=None) -> None:  # type: ignore[no-untyped-def]
         self.base.observe(measured, counts, resolution, cloud)
@@ -257,10 +258,8 @@ class EmulatedTiming:
     """Stage times from the latency profile: MURAL's prediction for the cloud, resolution and
     crop that ran, times a seeded lognormal factor per stage."""
 
-    def __init__(self, latency: LatencyModel, model: nn.Module, sigma: float, seed: int,
-                 dco: bool = False) -> None:
+    def __init__(self, latency: LatencyModel, model: nn.Module, sigma: float, seed: int) -> None:
         self.latency = latency
-        self.dco = dco  # the dense-CNN optimisation runs: its dense and post times
         self.model = model
         self.truth = MuralPredictor(latency, make_emulator(model))
         self.sigma = sigma
@@ -279,10 +278,11 @@ class EmulatedTiming:
         p = self.truth.predict(cloud, res)
         return float(p.pfe * noise[0]), float(p.sparse * noise[1])
 
-    def back(self, res: Resolution, width: int, full: int, noise: np.ndarray) -> tuple[float, float]:
-        entry = self.latency.entry(res)
-        return (float(entry.dense_time(width, full, self.dco) * noise[2]),
-                float(entry.post_time(self.dco) * noise[3]))
+    def back(self, res: Resolution, width: int, full: int, patches: bool,
+             noise: np.ndarray) -> tuple[float, float]:
+        """Dense and post on ``width`` columns, on the attribute path that ran."""
+        dense, post = self.latency.entry(res).back_time(width, full, patches)
+        return float(dense * noise[2]), float(post * noise[3])
 
 
 # --------------------------------------------------------------------------- input checks
@@ -326,7 +326,7 @@ def prepare_cloud(cloud: object, point_range: Sequence[float]) -> Prepared:
     if not inside.any():
         return Prepared(None, f"no points in range ({len(pts)} points all outside {tuple(r)})")
     if not inside.all():
-        pts = pts[inside]
+        pts = np.compress(inside, pts, axis=0)  # 3x faster than pts[inside] on (N, 5) rows
     return Prepared(PointCloud(np.ascontiguousarray(pts)), "")
 
 
@@ -392,8 +392,7 @@ class AnytimeDetector:
         self.clock: Clock = _FrozenClock() if emulated else clock
         if not emulated:
             keep_freed_memory()  # steady frame times; changes malloc for the process
-        self.emulation = (EmulatedTiming(self.latency, model, options.noise_sigma, options.seed,
-                                         dco=options.dense_opt)
+        self.emulation = (EmulatedTiming(self.latency, model, options.noise_sigma, options.seed)
                           if emulated and self.latency is not None else None)
         dynamic = options.scheduler == "dynamic"
         self.overrun = (OverrunTracker(options.overrun_window)
@@ -554,8 +553,9 @@ class AnytimeDetector:
         full = int(bev.shape[-1])
         window = self._region_window(bev, res, cloud, remaining - pfe_t - sparse_t)
         o = self.options
+        patches = self._use_patches(res, cloud, full, window)
         t2 = clock()
-        out = dense_stage(model, bev, crop=o.dense_opt, sparse_attributes=o.dense_opt,
+        out = dense_stage(model, bev, crop=o.dense_opt, sparse_attributes=patches,
                           margin_cells=o.margin_cells, window=window)
         sync()
         t3 = clock()
@@ -564,10 +564,23 @@ class AnytimeDetector:
         t4 = clock()
         dense_t, post_t = t3 - t2, t4 - t3
         if self.emulation is not None:
-            dense_t, post_t = self.emulation.back(res, out.info.crop_width, full, noise)
+            dense_t, post_t = self.emulation.back(res, out.info.crop_width, full,
+                                                  out.info.sparse_attributes, noise)
         drop = window.x0 if window is not None else 0
         return StageRun(cloud, dets, StageTimes(pfe_t, sparse_t, dense_t, post_t), out.info.crop_width,
                     full, drop)
+
+    def _use_patches(self, res: Resolution, cloud: PointCloud, full: int,
+                     window: CropPlan | None) -> bool:
+        """DCO's attribute convs at peaks, where the calibration says they pay on the
+        columns this frame keeps (the same width the crop-aware predictor priced)."""
+        if not self.options.dense_opt:
+            return False
+        if self.latency is None:
+            return True
+        width = window.width if window is not None else \
+            predicted_crop(self.model, cloud, res, self.options.margin_cells).width
+        return self.latency.entry(res).patches_pay(width, full)
 
     def _region_window(self, bev: torch.Tensor, res: Resolution, cloud: PointCloud,
                        left: float) -> CropPlan | None:
@@ -577,7 +590,8 @@ class AnytimeDetector:
         full = int(bev.shape[-1])
         occupied = predicted_crop(self.model, cloud, res, self.options.margin_cells) if dco else None
         plan = plan_region_drop(
-            full, max(0.0, left), lambda w: entry.dense_time(w, full, dco) + entry.post_time(dco),
+            full, max(0.0, left),
+            lambda w: sum(entry.back_time(w, full, dco and entry.patches_pay(w, full))),
             crop_alignment(self.model), occupied=occupied,  # type: ignore[arg-type]
         )
         return plan.window(full) if plan.drop_per_side > 0 else None

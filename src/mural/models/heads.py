@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mural.models.norm import ResolutionAwareBatchNorm
 from mural.ops.nms import circle_nms, rotated_nms
 from mural.types import Detections, GridSpec
 
@@ -294,6 +295,76 @@ def _run_unpadded(branch: nn.Sequential, x: torch.Tensor, valid: torch.Tensor) -
     return x
 
 
+def _layers(branches: Sequence[nn.Sequential]) -> list[list[nn.Module]]:
+    """The branches' modules depth by depth, a resolution-aware BN as its active slot."""
+    def plain(m: nn.Module) -> nn.Module:
+        return m.active if isinstance(m, ResolutionAwareBatchNorm) else m
+
+    return [[plain(m) for m in mods] for mods in zip(*branches, strict=True)]
+
+
+def _fusable(branches: Sequence[nn.Sequential]) -> bool:
+    """Whether :func:`_run_fused` computes what the branches do one by one: the same layer
+    kinds at every depth, plain convs of one geometry, BatchNorm in eval mode."""
+    if any(b.training for b in branches) or len({len(b) for b in branches}) != 1:
+        return False
+    for mods in _layers(branches):
+        kinds = {type(m) for m in mods}
+        if len(kinds) != 1 or kinds.pop() not in (nn.Conv2d, nn.BatchNorm2d, nn.ReLU):
+            return False
+        if isinstance(mods[0], nn.Conv2d) and len(
+                {(m.kernel_size, m.dilation, m.groups, m.bias is None) for m in mods}) != 1:
+            return False
+        if isinstance(mods[0], nn.Conv2d) and mods[0].groups != 1:
+            return False
+        if isinstance(mods[0], nn.BatchNorm2d) and not all(
+                m.affine and m.running_var is not None for m in mods):
+            return False
+    return True
+
+
+def _block_diagonal(weights: Sequence[torch.Tensor]) -> torch.Tensor:
+    """(sum out, sum in, k, k) with each branch's conv weight on the diagonal."""
+    out = weights[0].new_zeros(sum(w.shape[0] for w in weights), sum(w.shape[1] for w in weights),
+                               *weights[0].shape[2:])
+    o = i = 0
+    for w in weights:
+        out[o : o + w.shape[0], i : i + w.shape[1]] = w
+        o, i = o + w.shape[0], i + w.shape[1]
+    return out
+
+
+def _run_fused(branches: Sequence[nn.Sequential], x: torch.Tensor,
+               valid: torch.Tensor) -> torch.Tensor:
+    """All of a task's attribute branches on patches as one branch: the first convs read the
+    same features, so their weights stack along the output channels; later convs each read
+    their own branch's channels, so their weights sit on a block diagonal; BatchNorm (eval)
+    is a per-channel scale and shift. One conv call per depth instead of one per branch and
+    depth: on the patch path the calls, not the arithmetic, were the cost (60 small convs a
+    frame for 6 tasks, about 8 of PillarNet's 17 ms of post at 0.615 m here)."""
+    first = True
+    for mods in _layers(branches):
+        m0 = mods[0]
+        if isinstance(m0, nn.Conv2d):
+            if first:
+                w = torch.cat([m.weight for m in mods])
+            else:
+                w = _block_diagonal([m.weight for m in mods])
+                crop = (valid.shape[-1] - x.shape[-1]) // 2
+                x = x * valid[..., crop : valid.shape[-2] - crop, crop : valid.shape[-1] - crop]
+            bias = None if m0.bias is None else torch.cat([m.bias for m in mods])
+            x = F.conv2d(x, w, bias, 1, 0, m0.dilation)
+            first = False
+        elif isinstance(m0, nn.BatchNorm2d):
+            scale = torch.cat([m.weight * torch.rsqrt(m.running_var + m.eps) for m in mods])
+            shift = torch.cat([m.bias for m in mods]) - torch.cat(
+                [m.running_mean for m in mods]) * scale
+            x = torch.addcmul(shift[:, None, None], x, scale[:, None, None])
+        else:
+            x = F.relu(x)
+    return x
+
+
 class CenterHead(nn.Module):
     """CenterPoint head: shared 3x3 conv-BN-ReLU, then per class group a heatmap branch and
     attribute branches (offset, z, log size, sin/cos yaw, velocity), each conv-BN-ReLU-conv."""
@@ -391,7 +462,10 @@ class CenterHead(nn.Module):
         padded = F.pad(shared, (radius, radius, radius, radius))
         patches = padded[b[:, None, None], :, ys + radius, xs + radius].permute(0, 3, 1, 2)
         valid = ((ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)).unsqueeze(1).to(shared.dtype)
-        outs = [_run_unpadded(branch, patches, valid) for branch in heads.values()]
+        branches = list(heads.values())
+        if _fusable(branches):
+            return _run_fused(branches, patches, valid).flatten(1)
+        outs = [_run_unpadded(branch, patches, valid) for branch in branches]
         return torch.cat(outs, dim=1).flatten(1)
 
     # ----- targets and losses ----------------------------------------------------------------
