@@ -101,7 +101,7 @@ def test_counts_equal_recording_on_a_simulated_frame(model: Detector) -> None:
 
 
 def test_a_subset_of_the_points_bounds_every_layer_from_below(model: Detector) -> None:
-    """What MuralPredictor.lower_bound relies on: the counts of every k-th point are at most
+    """What MuralPredictor.lower_bounds relies on: the counts of every k-th point are at most
     the counts of all of them, on every layer, and the counts at most the layer's cells."""
     emulator = MaxPoolEmulator.from_detector(model)
     points = _sim_cloud()

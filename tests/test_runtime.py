@@ -175,12 +175,14 @@ def test_the_lower_bound_never_exceeds_the_prediction_nor_changes_a_decision(
     det = AnytimeDetector(model, lat, emulated(forecasting=False))
     predictor = det.scheduler.predictor
     for res in det.resolutions:
-        low, full = predictor.lower_bound(cloud, res), predictor.predict(cloud, res)
-        assert 0 < low.sparse <= full.sparse and low.total <= full.total
+        cheap, low = predictor.lower_bounds(cloud, res)
+        full = predictor.predict(cloud, res)
+        assert cheap.sparse == 0 < low.sparse <= full.sparse
+        assert cheap.total <= low.total <= full.total
     totals = [predictor.predict(cloud, r).total for r in det.resolutions]
     deadlines = [1e-4, *(t * f for t in totals for f in (0.99, 1.2, 1.5))]
     with_bound = [det.detect(cloud, d, now=0.0).resolution.name for d in deadlines]
-    monkeypatch.setattr(CropAwarePredictor, "lower_bound", None)
+    monkeypatch.setattr(CropAwarePredictor, "lower_bounds", None)
     plain = AnytimeDetector(model, lat, emulated(forecasting=False))
     assert [plain.detect(cloud, d, now=0.0).resolution.name for d in deadlines] == with_bound
     assert len(set(with_bound)) >= 2

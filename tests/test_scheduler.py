@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 import pytest
@@ -118,7 +118,8 @@ def test_a_margin_asks_for_headroom() -> None:
 
 
 class BoundedPredictor(FixedPredictor):
-    """Half of each total in pfe, half in sparse; the lower bound is the pfe half."""
+    """Half of each total in pfe, half in sparse; the lower bounds are a quarter of the
+    total, then the pfe half."""
 
     def __init__(self, totals: dict[str, float]) -> None:
         super().__init__(totals)
@@ -129,9 +130,11 @@ class BoundedPredictor(FixedPredictor):
         t = self.totals[resolution.name]
         return StageTimes(pfe=t / 2, sparse=t / 2)
 
-    def lower_bound(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+    def lower_bounds(self, cloud: PointCloud, resolution: Resolution) -> Iterator[StageTimes]:
         self.bounded.append(resolution.name)
-        return StageTimes(pfe=self.totals[resolution.name] / 2)
+        yield StageTimes(pfe=self.totals[resolution.name] / 4)
+        self.bounded.append(resolution.name + " tighter")
+        yield StageTimes(pfe=self.totals[resolution.name] / 2)
 
 
 def test_a_lower_bound_rules_out_candidates_without_their_full_prediction() -> None:
@@ -142,12 +145,15 @@ def test_a_lower_bound_rules_out_candidates_without_their_full_prediction() -> N
     d = DynamicScheduler(RESOLUTIONS, p, FakeClock()).choose(CLOUD, 0.040)
     plain = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock()).choose(CLOUD, 0.040)
     assert d.resolution.name == plain.resolution.name == "0.500"
-    assert p.bounded == ["0.250", "0.400"] and p.asked == ["0.400", "0.500"]
+    assert p.bounded == ["0.250", "0.250 tighter", "0.400", "0.400 tighter"]
+    assert p.asked == ["0.400", "0.500"]
     assert [c.bound for c in d.candidates] == [True, False, False]
     assert "0.250 m at least 45.0 ms did not fit; 0.400 m predicted 60.0 ms did not fit" in d.reason
     # nothing fits: the fallback still carries the coarsest's full prediction
-    f = DynamicScheduler(RESOLUTIONS, BoundedPredictor(TOTALS), FakeClock()).choose(CLOUD, 0.001)
+    p = BoundedPredictor(TOTALS)
+    f = DynamicScheduler(RESOLUTIONS, p, FakeClock()).choose(CLOUD, 0.001)
     assert f.fallback and not f.candidates[-1].bound and f.predicted.sparse > 0
+    assert p.bounded == ["0.250", "0.400"]  # the cheapest bound was enough: no tighter one
 
 
 def test_a_recent_overrun_raises_the_margin_for_the_window_then_lets_go() -> None:

@@ -13,7 +13,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -51,7 +51,7 @@ class MuralPredictor:
     stopping at the first fit pays for the candidates it tried and no more.
     Without an emulator (PointPillars: no sparse CNN) the sparse stage is its p99.
 
-    :meth:`lower_bound` emulates every ``bound_step``-th point only: the sites a subset of
+    :meth:`lower_bounds` ends with the emulation of every ``bound_step``-th point only: the sites a subset of
     the points makes active are a subset of the sites, layer by layer (a submanifold conv
     keeps its input sites and a max-pool is monotone in its input), so each layer's count is
     at least the subset's and at most its grid's cells, and each layer's fit at its minimum
@@ -103,16 +103,20 @@ class MuralPredictor:
             return _stages(entry, cloud, entry.stage_p99.sparse)
         return _stages(entry, cloud, entry.sparse_time(self.counts(cloud, resolution)))
 
-    def lower_bound(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
-        """:meth:`predict` with the sparse stage bounded from every ``bound_step``-th point:
-        never more than the prediction, for the scheduler to rule out what cannot fit."""
+    def lower_bounds(self, cloud: PointCloud, resolution: Resolution) -> Iterator[StageTimes]:
+        """Lower bounds of :meth:`predict`, cheapest and loosest first, for the scheduler to
+        rule out what cannot fit before paying for the next: the prediction without the
+        sparse stage (nothing to compute), then with the sparse stage bounded from every
+        ``bound_step``-th point."""
         entry = self.latency.entry(resolution)
         if self.emulator is None:
-            return _stages(entry, cloud, entry.stage_p99.sparse)
+            yield _stages(entry, cloud, entry.stage_p99.sparse)
+            return
+        yield _stages(entry, cloud, 0.0)
         grid = self._occupancies(cloud)[1].grid(resolution.grid)
         low = self.emulator.counts(grid)
         cells = self.emulator.input_cells(tuple(grid.shape))
-        return _stages(entry, cloud, entry.sparse_time_at_least(low, cells))
+        yield _stages(entry, cloud, entry.sparse_time_at_least(low, cells))
 
     def observe(
         self,

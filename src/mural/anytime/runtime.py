@@ -29,7 +29,7 @@ import dataclasses
 import math
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -190,12 +190,12 @@ class CropAwarePredictor:
         return self._cropped(self.base.predict(cloud, resolution), cloud, resolution)
 
     @property
-    def lower_bound(self) -> Callable[[PointCloud, Resolution], StageTimes] | None:
-        """The base predictor's lower bound with the crop's dense time, where it has one."""
-        base = getattr(self.base, "lower_bound", None)
+    def lower_bounds(self) -> Callable[[PointCloud, Resolution], Iterator[StageTimes]] | None:
+        """The base predictor's lower bounds with the crop's dense time, where it has them."""
+        base = getattr(self.base, "lower_bounds", None)
         if base is None:
             return None
-        return lambda cloud, res: self._cropped(base(cloud, res), cloud, res)
+        return lambda cloud, res: (self._cropped(b, cloud, res) for b in base(cloud, res))
 
     def _cropped(self, p: StageTimes, cloud: PointCloud, resolution: Resolution) -> StageTimes:
         entry = self.latency.entry(resolution)

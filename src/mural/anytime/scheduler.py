@@ -6,11 +6,12 @@ and re-read the clock; the first whose predicted total fits the time *remaining*
 when none fits, the coarsest. ``margin`` (a fraction, default 0 as in the paper) asks the
 stages predicted by per-frame fits (``pfe`` and ``sparse``) to fit with that much headroom:
 the fits predict the typical time, so on a host with jitter some frames run over them, while
-``dense`` and ``post`` are already predicted by their 99th percentiles. A predictor with a
-``lower_bound(cloud, resolution)`` (its prediction without the costly part, so never more)
-lets a candidate that cannot fit be ruled out before that part is computed: the decision is
-the same, and at tight deadlines the scheduler no longer emulates the sparse CNN at every
-resolution before falling back to the coarsest (always predicted in full). An
+``dense`` and ``post`` are already predicted by their 99th percentiles. A predictor with
+``lower_bounds(cloud, resolution)`` (ever tighter and costlier bounds of its prediction,
+never more than it) lets a candidate that cannot fit be ruled out by the first bound that
+shows it, before the costly part is computed: the decision is the same, and at tight
+deadlines the scheduler no longer emulates the sparse CNN at every resolution before
+falling back to the coarsest (always predicted in full). An
 :class:`OverrunTracker` (optional) raises that margin to the largest overrun of the last few
 frames: a host that has turned slower than its calibration (another job, a warm chip, the
 allocator in a worse state) shows it in every stage at once and for many frames, and one
@@ -26,7 +27,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 from mural.anytime.latency import LatencyModel
@@ -48,8 +49,8 @@ class Candidate:
     predicted: StageTimes
     remaining: float  # seconds left when its prediction was compared
     fits: bool
-    # ``predicted`` is only a lower bound (the predictor's ``lower_bound``: no sparse stage),
-    # which already did not fit, so the full prediction was never made
+    # ``predicted`` is only a lower bound (one of the predictor's ``lower_bounds``), which
+    # already did not fit, so the full prediction was never made
     bound: bool = False
 
 
@@ -174,13 +175,12 @@ class DynamicScheduler:
         margin = self.margin
         note = self._margin_note(margin)
         tried: list[Candidate] = []
-        bound = getattr(self.predictor, "lower_bound", None)
+        bounds = getattr(self.predictor, "lower_bounds", None)
         for res in self.resolutions:
-            if bound is not None and res is not self.resolutions[-1]:
-                low = bound(cloud, res)
-                remaining = d - (self.clock() - start)
-                if self.needed(low, margin) > remaining:
-                    tried.append(Candidate(res, low, remaining, False, bound=True))
+            if bounds is not None and res is not self.resolutions[-1]:
+                out = self._ruled_out(bounds(cloud, res), res, d, start, margin)
+                if out is not None:
+                    tried.append(out)
                     continue
             predicted = self.predictor.predict(cloud, res)
             remaining = d - (self.clock() - start)
@@ -192,6 +192,16 @@ class DynamicScheduler:
         last = tried[-1]
         return Decision(last.resolution, last.predicted, last.remaining, tuple(tried), True,
                         _reason(last, tried, True, note))
+
+
+    def _ruled_out(self, bounds: Iterable[StageTimes], res: Resolution, deadline: float,
+                   start: float, margin: float) -> Candidate | None:
+        """The first bound that does not fit the time left, as a candidate; None if all fit."""
+        for low in bounds:
+            remaining = deadline - (self.clock() - start)
+            if self.needed(low, margin) > remaining:
+                return Candidate(res, low, remaining, False, bound=True)
+        return None
 
 
 class StaticScheduler:
