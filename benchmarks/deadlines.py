@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from provenance import git_commit
 from torch import nn
 
 from mural.anytime.calibrate import calibrate
@@ -233,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     finest = fixed_models[0][1] if fixed_models else model
     results = results_document(
         done, ds, val, "measured", period, reference_map(finest, val, model_max_dist(model)),
-        arch=model.config.arch, mural_checkpoint=str(args.mural),
+        arch=model.config.arch, commit=git_commit(), mural_checkpoint=str(args.mural),
         fixed_checkpoints=[str(c) for c in fixed],
         fixed_source="separately trained checkpoints" if fixed else
         "the MURAL checkpoint held at each trained slot (no separate checkpoints given)",

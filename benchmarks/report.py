@@ -228,7 +228,9 @@ def deadlines_section(d: dict, folder: str) -> list[str]:
     ds = [f"{x:.0f} ms" for x in d["deadlines_ms"]]
     ref = d["reference"]
     lines = [f"## Open loop under deadlines, {d['arch']} (`benchmarks/deadlines.py`)", "",
-             f"_Measured {d['created']} on {d['machine'].get('platform', '?')}, "
+             f"_Measured {d['created']}"
+             + (f" at commit `{d['commit'][:10]}`" if d.get("commit") else "")
+             + f" on {d['machine'].get('platform', '?')}, "
              f"{d['machine'].get('torch_threads')} torch threads._", "",
              f"{d['num_frames']} simulated val keyframes in drive order, one every "
              f"{1e3 * d['period_s']:.0f} ms of scene time, {d['timing']} timing; a late result "

@@ -193,10 +193,11 @@ class ResolutionLatency:
 
     def patches_pay(self, width: int, full_width: int) -> bool:
         """Whether the attribute convs at heatmap peaks (DCO) are predicted to make dense +
-        post faster on ``width`` columns than the full attribute maps. On a small map the
-        patch gathering costs more than the convs it saves (PillarNet at 0.615 m here), so
-        the runtime takes the patch path only where this calibration says it pays; without
-        a DCO calibration it cannot tell and keeps the patch path."""
+        post faster on ``width`` columns than the full attribute maps. On a small or
+        narrow map the patch gathering can cost more than the convs it saves (PillarNet at
+        0.4 and 0.615 m in the calibration of 2026-12-15, before a task's branches ran as
+        one), so the runtime takes the patch path only where this calibration says it pays;
+        without a DCO calibration it cannot tell and keeps the patch path."""
         if self.dco_dense_p99 is None or self.dco_post_p99 is None:
             return True
         patches = self.dense_time(width, full_width, dco=True) + self.post_time(dco=True)

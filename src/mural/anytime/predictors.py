@@ -51,14 +51,15 @@ class MuralPredictor:
     stopping at the first fit pays for the candidates it tried and no more.
     Without an emulator (PointPillars: no sparse CNN) the sparse stage is its p99.
 
-    :meth:`lower_bounds` ends with the emulation of every ``bound_step``-th point only: the sites a subset of
-    the points makes active are a subset of the sites, layer by layer (a submanifold conv
-    keeps its input sites and a max-pool is monotone in its input), so each layer's count is
-    at least the subset's and at most its grid's cells, and each layer's fit at its minimum
-    between the two never exceeds the prediction. Binning an eighth of the points costs about
-    a quarter of binning them all here, and the bound comes to 0.7-0.9 of the predicted
-    sparse time on simulated frames (10 sweeps pile many points in each pillar), which is
-    enough to rule out the fine resolutions at tight deadlines without emulating them.
+    :meth:`lower_bounds` ends with the emulation of every ``bound_step``-th point only: the
+    sites a subset of the points makes active are a subset of the sites, layer by layer (a
+    submanifold conv keeps its input sites and a max-pool is monotone in its input), so each
+    layer's count is at least the subset's and at most its grid's cells, and each layer's fit
+    at its minimum between the two never exceeds the prediction. Binning an eighth of the
+    points costs about a quarter of binning them all here, and the bound comes to 0.7-0.9 of
+    the predicted sparse time on simulated frames (10 sweeps pile many points in each
+    pillar): enough to rule out the fine resolutions at tight deadlines without emulating
+    them in full.
     """
 
     def __init__(
@@ -75,25 +76,25 @@ class MuralPredictor:
         self.device = torch.device(device)
         self.bound_step = bound_step
         self._cloud: PointCloud | None = None
-        self._occupancy: tuple[Occupancy, Occupancy] | None = None  # all points, every k-th
+        self._occupancy: dict[int, Occupancy] = {}  # this cloud's, by point step (1: all)
         self.last_counts: dict[str, list[LayerCounts]] = {}  # by resolution name, this cloud
 
-    def _occupancies(self, cloud: PointCloud) -> tuple[Occupancy, Occupancy]:
+    def _occupancy_of(self, cloud: PointCloud, step: int = 1) -> Occupancy:
         assert self.emulator is not None
-        if cloud is not self._cloud or self._occupancy is None:
-            pts = torch.from_numpy(cloud.points).to(self.device)
-            ndim = self.emulator.ndim
-            self._occupancy = (Occupancy(pts, ndim), Occupancy(pts[:: self.bound_step], ndim))
-            self._cloud = cloud
-            self.last_counts = {}
-        return self._occupancy
+        if cloud is not self._cloud:
+            self._cloud, self._occupancy, self.last_counts = cloud, {}, {}
+        occ = self._occupancy.get(step)
+        if occ is None:
+            pts = torch.from_numpy(cloud.points[::step]).to(self.device)
+            occ = self._occupancy[step] = Occupancy(pts, self.emulator.ndim)
+        return occ
 
     def counts(self, cloud: PointCloud, resolution: Resolution) -> list[LayerCounts]:
         """Emulated per-layer counts of ``cloud`` at ``resolution``."""
         if self.emulator is None:
             return []
         self.latency.entry(resolution)  # KeyError naming it if it is not in the latency model
-        counts = self.emulator.counts(self._occupancies(cloud)[0].grid(resolution.grid))
+        counts = self.emulator.counts(self._occupancy_of(cloud).grid(resolution.grid))
         self.last_counts[resolution.name] = counts
         return counts
 
@@ -113,7 +114,7 @@ class MuralPredictor:
             yield _stages(entry, cloud, entry.stage_p99.sparse)
             return
         yield _stages(entry, cloud, 0.0)
-        grid = self._occupancies(cloud)[1].grid(resolution.grid)
+        grid = self._occupancy_of(cloud, self.bound_step).grid(resolution.grid)
         low = self.emulator.counts(grid)
         cells = self.emulator.input_cells(tuple(grid.shape))
         yield _stages(entry, cloud, entry.sparse_time_at_least(low, cells))

@@ -27,8 +27,9 @@ from mural.closedloop.methods import (
 from mural.closedloop.scenarios import build_scenario
 
 # 2: the planner ignores still tracks beside the ego; 3: and holds vehicles whose speed is
-# within their noise (older records are run again)
-RECORD_VERSION = 3
+# within their noise; 4: emulated dense and post follow the attribute path that ran, which
+# the runtime takes only where its calibration says it pays (older records are run again)
+RECORD_VERSION = 4
 
 
 @dataclass
