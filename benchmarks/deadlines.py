@@ -57,6 +57,7 @@ from mural.eval.deadline import (
     reference_map,
     results_document,
     run_deadline_benchmarks,
+    spread_ms,
     warm_up,
 )
 from mural.eval.plots import write_outputs
@@ -138,7 +139,8 @@ def auto_deadlines_ms(model: nn.Module, frames: list[Frame], others: list[nn.Mod
     fine, coarse = (_runtime_latencies(AnytimeDetector(model, None, resolutions=[res]),
                                        frames, rivals) for res in (finest, coarsest))
     lo, hi = 1.1 * float(np.percentile(coarse, 95)), 1.15 * statistics.median(fine)
-    return [round(100 * (lo + (hi - lo) * i / (count - 1))) * 10.0 for i in range(count)]
+    return spread_ms(lo, hi, count)
+
 
 
 def _runtime_latencies(runtime: AnytimeDetector, frames: list[Frame],

@@ -210,3 +210,13 @@ def test_ablation_table_finds_the_full_runtime_by_its_options() -> None:
     table = ablation_table(results)
     assert "| DS-APS-DCO-FRC | 50.0 |" in table
     assert "| SS |" not in table  # a fixed model is not the static-scheduler variant
+
+
+def test_spread_deadlines_never_repeat_one() -> None:
+    from mural.eval.deadline import spread_ms
+
+    assert spread_ms(0.100, 0.220, 5) == [100.0, 130.0, 160.0, 190.0, 220.0]
+    # 10 ms steps would give 130 twice (the PointPillars sweep of 2026-12-17): 5 ms instead
+    assert spread_ms(0.110, 0.140, 5) == [110.0, 120.0, 125.0, 130.0, 140.0]
+    narrow = spread_ms(0.100, 0.104, 5)
+    assert len(set(narrow)) == len(narrow) < 5

@@ -98,6 +98,19 @@ def check_deadlines(deadlines: Sequence[float], period: float) -> list[float]:
     return out
 
 
+def spread_ms(lo: float, hi: float, count: int) -> list[float]:
+    """``count`` deadlines (ms) evenly from ``lo`` to ``hi`` seconds, rounded to 10 ms, or to
+    5 ms where 10 would repeat one (a narrow range: PointPillars' pillar encoder, the same
+    at every resolution, brought its coarsest and finest within 30 ms here); a range too
+    narrow even for 5 gives fewer deadlines, never the same one twice."""
+    raw = [1e3 * (lo + (hi - lo) * i / max(1, count - 1)) for i in range(count)]
+    for step in (10.0, 5.0):
+        out = sorted({round(v / step) * step for v in raw})
+        if len(out) == count:
+            return out
+    return out
+
+
 def parse_deadlines_ms(spec: str | Sequence[float]) -> list[float]:
     """``"60:240:30"`` (start:stop:step, stop inclusive) or a list, in ms; returns seconds."""
     if not isinstance(spec, str):
