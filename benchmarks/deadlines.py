@@ -142,7 +142,6 @@ def auto_deadlines_ms(model: nn.Module, frames: list[Frame], others: list[nn.Mod
     return spread_ms(lo, hi, count)
 
 
-
 def _runtime_latencies(runtime: AnytimeDetector, frames: list[Frame],
                        others: list[AnytimeDetector]) -> list[float]:
     def run(r: AnytimeDetector, f: Frame) -> float:

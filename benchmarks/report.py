@@ -190,14 +190,21 @@ def latency_section(d: dict) -> list[str]:
              _machine_line(d), "", f"Model: {d['model']} ({d['arch']}); calibration "
              f"{d['calibration']['samples_per_resolution']} samples per resolution on train "
              f"frames; {d['val_frames']} val frames per resolution. p95 of |predicted - "
-             "measured| in ms (`benchmarks/results/latency_error_cdf.png`).", "",
+             "measured| in ms (`benchmarks/results/latency_error_cdf.png`). Dense error: median of "
+             "predicted (the stage's calibration p99) - measured, how far the p99 stands above "
+             "the typical dense time; noise floor: p95 of |rerun - run| / sqrt 2 of one frame's "
+             "end-to-end time, what even a perfect predictor would miss by.", "",
              "| resolution | sparse MURAL | sparse history | e2e MURAL | e2e history "
-             "| median e2e ms | e2e MURAL p95 / median e2e |", "|---|---|---|---|---|---|---|"]
+             "| median e2e ms | e2e MURAL p95 / median e2e | dense error ms | noise floor ms |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, r in d["resolutions"].items():
         e = r["p95_abs_error_ms"]
+        dense = r.get("median_stage_error_ms", {}).get("dense")
+        floor = r.get("e2e_noise_floor_p95_ms")
         lines.append(f"| {name} | {e['sparse_mural']:.1f} | {e['sparse_history']:.1f} "
                      f"| {e['e2e_mural']:.1f} | {e['e2e_history']:.1f} | {r['median_e2e_ms']:.0f} "
-                     f"| {r['e2e_mural_p95_over_median_e2e']:.3f} |")
+                     f"| {r['e2e_mural_p95_over_median_e2e']:.3f} | {_f(dense, '.1f')} "
+                     f"| {_f(floor, '.1f')} |")
     lines += ["", "| scheduler variant | median ms per frame | share of finest median e2e |",
               "|---|---|---|"]
     for k, v in d["overhead_ms"].items():
