@@ -246,6 +246,26 @@ def test_measured_mode_uses_the_injected_clock(tiny: tuple[Detector, LatencyMode
         assert t == pytest.approx(round(t / 1e-3) * 1e-3) and t > 0
 
 
+def test_merging_forecasts_counts_in_the_measured_latency(tiny: tuple[Detector, LatencyModel]) -> None:
+    """The result is ready only once merged with the forecasts: a merge that takes 10 ms of
+    the clock makes the latency 10 ms longer than scheduling + stages."""
+    from mural.anytime.forecast import Forecaster
+
+    model, lat = tiny
+    clock = Tick()
+
+    class SlowMerge(Forecaster):
+        def merge(self, current, forecast):  # type: ignore[no-untyped-def]
+            clock.t += 0.010
+            return super().merge(current, forecast)
+
+    det = AnytimeDetector(model, lat, RuntimeOptions(predictor="wcet"), clock=clock,
+                          forecaster=SlowMerge())
+    r = det.detect(random_cloud(1000), 5.0, now=0.0)
+    assert r.standin is not None  # an (empty) forecast is merged on every frame
+    assert r.latency == pytest.approx(r.overhead + r.times.total + 0.010 + 1e-3)
+
+
 def test_ablation_is_five_options() -> None:
     assert list(ABLATION) == ["SS", "DS", "DS-APS", "DS-APS-DCO", "DS-APS-DCO-FRC"]
     assert ABLATION["SS"].scheduler == "static"

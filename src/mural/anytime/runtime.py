@@ -141,7 +141,7 @@ class Result:
     deadline: float
     deadline_met: bool
     reason: str
-    latency: float  # end to end: scheduling + stages, seconds
+    latency: float  # end to end: scheduling + stages + merging forecasts, seconds
     overhead: float = 0.0  # scheduling seconds
     resolution: Resolution | None = None
     ran: bool = True  # the model ran to the end
@@ -185,6 +185,10 @@ class CropAwarePredictor:
     def __init__(self, base: Predictor, latency: LatencyModel, model: nn.Module,
                  margin_cells: int) -> None:
         self.base, self.latency, self.model, self.margin = base, latency, model, margin_cells
+        # this cloud's (dense, post) per resolution: the bounds and the prediction of one
+        # candidate share them, and the crop and the path choice cost ~0.1 ms each time
+        self._cloud: PointCloud | None = None
+        self._back: dict[str, tuple[float, float]] = {}
 
     def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
         return self._cropped(self.base.predict(cloud, resolution), cloud, resolution)
@@ -198,11 +202,16 @@ class CropAwarePredictor:
         return lambda cloud, res: (self._cropped(b, cloud, res) for b in base(cloud, res))
 
     def _cropped(self, p: StageTimes, cloud: PointCloud, resolution: Resolution) -> StageTimes:
-        entry = self.latency.entry(resolution)
-        full = bev_width(self.model, resolution)
-        width = predicted_crop(self.model, cloud, resolution, self.margin).width
-        dense, post = entry.back_time(width, full, entry.patches_pay(width, full))
-        return dataclasses.replace(p, dense=min(p.dense, dense), post=post)
+        if cloud is not self._cloud:
+            self._cloud, self._back = cloud, {}
+        back = self._back.get(resolution.name)
+        if back is None:
+            entry = self.latency.entry(resolution)
+            full = bev_width(self.model, resolution)
+            width = predicted_crop(self.model, cloud, resolution, self.margin).width
+            back = self._back[resolution.name] = entry.back_time(
+                width, full, entry.patches_pay(width, full))
+        return dataclasses.replace(p, dense=min(p.dense, back[0]), post=back[1])
 
     def observe(self, measured, counts, resolution, cloud=None) -> None:  # type: ignore[no-untyped-def]
         self.base.observe(measured, counts, resolution, cloud)
@@ -497,16 +506,20 @@ class AnytimeDetector:
 
     def _finish(self, run: StageRun, decision: Decision | None, overhead: float, deadline: float,
                 now: float, pose: np.ndarray, standin: Detections | None, why: str) -> Result:
-        latency = overhead + run.times.total
-        met = latency <= deadline
         dets, used = run.detections, 0
-        if self.forecaster is not None:
+        merge_start = self.clock()
+        if self.forecaster is not None and standin is not None:
             try:
-                if standin is not None:
-                    dets = self.forecaster.merge(run.detections, standin)
-                    used = len(dets) - len(run.detections)
-                if met:  # a late job is aborted: its output never enters the history
-                    self.forecaster.update(run.detections, now, pose)
+                dets = self.forecaster.merge(run.detections, standin)
+                used = len(dets) - len(run.detections)
+            except Exception as err:  # noqa: BLE001
+                why = "; ".join(x for x in (why, f"forecast skipped: {err}") if x)
+        # the result is ready once merged, so the merge counts against the deadline
+        latency = overhead + run.times.total + (self.clock() - merge_start)
+        met = latency <= deadline
+        if self.forecaster is not None and met:  # a late job is aborted: never in the history
+            try:
+                self.forecaster.update(run.detections, now, pose)
             except Exception as err:  # noqa: BLE001
                 why = "; ".join(x for x in (why, f"forecast skipped: {err}") if x)
         if self.emulation is not None:

@@ -205,15 +205,17 @@ class Valo:
                           standin=forecast)
         self.last_tile = plan.tiles[-1]
         self.predictor.observe(counts, plan.cloud.num_points)
-        latency = overhead + run.times.total
-        met = latency <= d
         dets, used = run.detections, 0
+        merge_start = self.clock()
         if forecast is not None:
             fill = self._in_skipped(forecast, plan.tiles)
             dets = self.forecaster.merge(run.detections, fill)
             used = len(dets) - len(run.detections)
-            if met:  # a late job is aborted: its output never enters the history
-                self.forecaster.update(run.detections, now, pose)
+        # ready once merged, as in the MURAL runtime: the merge counts against the deadline
+        latency = overhead + run.times.total + (self.clock() - merge_start)
+        met = latency <= d
+        if forecast is not None and met:  # a late job is aborted: never in the history
+            self.forecaster.update(run.detections, now, pose)
         if self.inner.emulation is not None:
             self._virtual_now = now + latency
         cand = Candidate(self.resolution, plan.predicted, d - overhead, plan.fits)
