@@ -15,6 +15,7 @@ from mural.anytime.latency import (
     SCHEMA_VERSION,
     FitError,
     LatencyFileError,
+    Quadratic,
     StaleLatencyError,
     fit_quadratic,
     load_latency,
@@ -86,8 +87,7 @@ def test_quadratic_fit_recovers_coefficients_and_residuals() -> None:
 def test_quadratic_minimum_over_a_range_is_the_smallest_value_there(
         coeffs: tuple[float, float, float]) -> None:
     """Convex with its vertex inside, concave, linear, and one clamped at zero."""
-    fit = fit_quadratic([0, 1, 2], [0, 0, 0], "q")
-    fit = type(fit)(coeffs, 0.0, 0.0, 3, 0.0, 1.0)
+    fit = Quadratic(coeffs, 0.0, 0.0, 3, 0.0, 1.0)
     for lo, hi in [(0, 30000), (5000, 12000), (15000, 15000), (100, 40000)]:
         grid = min(fit(x) for x in np.linspace(lo, hi, 4001))
         assert fit.min_over(lo, hi) == pytest.approx(grid, rel=1e-4, abs=1e-12)
