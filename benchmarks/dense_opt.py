@@ -43,6 +43,7 @@ from provenance import git_commit  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "pointpillars_synth.yaml"
 RUN = ROOT / "runs" / "pp_0.250"
+SHIPPED = ROOT / "reference" / "mural_pp_synth.safetensors"
 OUT = ROOT / "benchmarks" / "results" / "dense_opt.json"
 FRONT = (-10.0, 40.0)  # x range of the front-facing cut
 #: name -> (crop, sparse_attributes); None is the plain run_dense + run_post.
@@ -55,11 +56,24 @@ VARIANTS: dict[str, tuple[bool, bool] | None] = {
 
 
 def find_checkpoint() -> tuple[Path | None, str]:
+    """runs/pp_0.250's final weights, else its latest intermediate checkpoint, else the shipped
+    MURAL PointPillars reference (run at its 0.25 m slot: the same network and BEV size)."""
     final = RUN / "model.safetensors"
     if final.exists():
         return final, "final"
     steps = sorted((RUN / "checkpoints").glob("step_*/model.safetensors"))
-    return (steps[-1], f"intermediate {steps[-1].parent.name}") if steps else (None, "none")
+    if steps:
+        return steps[-1], f"intermediate {steps[-1].parent.name}"
+    return (SHIPPED, "shipped MURAL reference at 0.25 m") if SHIPPED.exists() else (None, "none")
+
+
+def at_quarter_metre(model: Detector) -> Detector:
+    """``model`` at its 0.25 m slot (a multi-resolution checkpoint may load at another)."""
+    from mural.anytime.timing import apply_resolution
+
+    (res,) = [r for r in model.resolutions if abs(r.pillar_size - 0.25) < 1e-9]
+    apply_resolution(model, res)
+    return model
 
 
 def front_cut(frame: Frame) -> torch.Tensor:
@@ -177,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     ckpt, kind = find_checkpoint()
     results["checkpoint"] = {"path": str(ckpt) if ckpt else None, "kind": kind}
     if ckpt is not None:
-        trained = build_from_checkpoint(ckpt)
+        trained = at_quarter_metre(build_from_checkpoint(ckpt).eval())
         results["trained_weights"] = run_model(trained, frames, args.repeats, with_map=True)
     results["machine"] = machine()
     results["timestamp"] = datetime.now(UTC).isoformat()

@@ -125,10 +125,19 @@ def dense_opt_section(d: dict) -> list[str]:
                         f"| {r['ratio_patches_over_base']:.2f} "
                         f"| {r['ratio_crop+patches_over_base']:.2f} | {width:.2f} |")
     ckpt = d.get("checkpoint", {}).get("kind", "none")
+    accuracy = ["| input | mAP without | mAP with both | difference | frames with identical "
+                "detections |", "|---|---|---|---|---|"]
+    for name, r in d.get("trained_weights", {}).items():
+        if name.startswith("accuracy_"):
+            accuracy.append(f"| {name.removeprefix('accuracy_')} | {r['map_base']:.4f} "
+                            f"| {r['map_optimised']:.4f} | {r['map_difference']:+.2g} "
+                            f"| {r['frames_with_identical_detections']}/{d['frames']} |")
+    acc = ["Trained weights, devkit mAP with and without both optimisations (target: within "
+           "0.005):", "", *accuracy, ""] if len(accuracy) > 2 else []
     return ["## Dense-CNN optimisations (`benchmarks/dense_opt.py`)", "", _machine_line(d), "",
             f"Dense + post time with each optimisation over without, PointPillars-synth at "
-            f"0.25 m, {d['frames']} simulated val frames; 'trained' weights: {ckpt} "
-            "(rerun with the final model for the accuracy check).", "", *rows, ""]
+            f"0.25 m, {d['frames']} simulated val frames; 'trained' weights: {ckpt}.", "",
+            *rows, "", *acc]
 
 
 def _f(x: float | None, fmt: str = ".3f") -> str:
