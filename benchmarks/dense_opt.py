@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from mural.anytime.dense_opt import run_dense_optimised
+from mural.anytime.timing import apply_resolution
 from mural.atomic import atomic_write_json
 from mural.data.sim import iter_frames, load_recipe, recipe_seeds
 from mural.eval.metrics import evaluate
@@ -69,8 +70,6 @@ def find_checkpoint() -> tuple[Path | None, str]:
 
 def at_quarter_metre(model: Detector) -> Detector:
     """``model`` at its 0.25 m slot (a multi-resolution checkpoint may load at another)."""
-    from mural.anytime.timing import apply_resolution
-
     (res,) = [r for r in model.resolutions if abs(r.pillar_size - 0.25) < 1e-9]
     apply_resolution(model, res)
     return model

@@ -207,6 +207,11 @@ class ResolutionLatency:
         """Predicted (dense, post) seconds on ``width`` columns, on the patch path or not."""
         return self.dense_time(width, full_width, dco=patches), self.post_time(dco=patches)
 
+    def planned_back_time(self, width: int, full_width: int, dco: bool) -> tuple[float, float]:
+        """:meth:`back_time` on the path the runtime plans: with ``dco``, patches where they
+        pay (:meth:`patches_pay`), else the full attribute maps."""
+        return self.back_time(width, full_width, dco and self.patches_pay(width, full_width))
+
     def sparse_time(self, counts: Sequence[LayerCounts]) -> float:
         """Sum of the per-layer quadratics at ``counts`` (one per layer, matched by name)."""
         by_name = {c.name: c for c in counts}

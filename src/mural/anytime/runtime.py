@@ -209,8 +209,7 @@ class CropAwarePredictor:
             entry = self.latency.entry(resolution)
             full = bev_width(self.model, resolution)
             width = predicted_crop(self.model, cloud, resolution, self.margin).width
-            back = self._back[resolution.name] = entry.back_time(
-                width, full, entry.patches_pay(width, full))
+            back = self._back[resolution.name] = entry.planned_back_time(width, full, True)
         return dataclasses.replace(p, dense=min(p.dense, back[0]), post=back[1])
 
     def observe(self, measured, counts, resolution, cloud=None) -> None:  # type: ignore[no-untyped-def]
@@ -604,7 +603,7 @@ class AnytimeDetector:
         occupied = predicted_crop(self.model, cloud, res, self.options.margin_cells) if dco else None
         plan = plan_region_drop(
             full, max(0.0, left),
-            lambda w: sum(entry.back_time(w, full, dco and entry.patches_pay(w, full))),
+            lambda w: sum(entry.planned_back_time(w, full, dco)),
             crop_alignment(self.model), occupied=occupied,  # type: ignore[arg-type]
         )
         return plan.window(full) if plan.drop_per_side > 0 else None

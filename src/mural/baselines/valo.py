@@ -93,7 +93,7 @@ class TileHistoryPredictor:
         full = bev_width(self.model, self.resolution)
         width = predicted_crop(self.model, cloud, self.resolution, self.margin).width \
             if self.dense_opt else full
-        dense, post = e.back_time(width, full, self.dense_opt and e.patches_pay(width, full))
+        dense, post = e.planned_back_time(width, full, self.dense_opt)
         return StageTimes(e.pfe(n), e.sparse_time_from_inputs(inputs), dense, post)
 
     def observe(self, counts: Sequence[LayerCounts], num_points: int) -> None:

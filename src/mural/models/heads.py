@@ -303,22 +303,24 @@ def _layers(branches: Sequence[nn.Sequential]) -> list[list[nn.Module]]:
     return [[plain(m) for m in mods] for mods in zip(*branches, strict=True)]
 
 
-def _fusable(branches: Sequence[nn.Sequential]) -> bool:
-    """Whether :func:`_run_fused` computes what the branches do one by one: the same layer
-    kinds at every depth, plain convs of one geometry, BatchNorm in eval mode."""
+def _fusable(branches: Sequence[nn.Sequential]) -> list[list[nn.Module]] | None:
+    """The branches' layers (:func:`_layers`) where :func:`_run_fused` computes what the
+    branches do one by one: the same layer kinds at every depth, plain convs of one geometry,
+    BatchNorm in eval mode; else None."""
     if any(b.training for b in branches) or len({len(b) for b in branches}) != 1:
-        return False
-    for mods in _layers(branches):
+        return None
+    layers = _layers(branches)
+    for mods in layers:
         kinds = {type(m) for m in mods}
         if len(kinds) != 1 or kinds.pop() not in (nn.Conv2d, nn.BatchNorm2d, nn.ReLU):
-            return False
+            return None
         if isinstance(mods[0], nn.Conv2d) and (mods[0].groups != 1 or len(
                 {(m.kernel_size, m.dilation, m.groups, m.bias is None) for m in mods}) != 1):
-            return False
+            return None
         if isinstance(mods[0], nn.BatchNorm2d) and not all(
                 m.affine and m.running_var is not None for m in mods):
-            return False
-    return True
+            return None
+    return layers
 
 
 def _block_diagonal(weights: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -332,7 +334,7 @@ def _block_diagonal(weights: Sequence[torch.Tensor]) -> torch.Tensor:
     return out
 
 
-def _run_fused(branches: Sequence[nn.Sequential], x: torch.Tensor,
+def _run_fused(layers: Sequence[Sequence[nn.Module]], x: torch.Tensor,
                valid: torch.Tensor) -> torch.Tensor:
     """All of a task's attribute branches on patches as one branch: the first convs read the
     same features, so their weights stack along the output channels; later convs each read
@@ -341,7 +343,7 @@ def _run_fused(branches: Sequence[nn.Sequential], x: torch.Tensor,
     depth: on the patch path the calls, not the arithmetic, were much of the cost (60 small
     convs a frame for 6 tasks; PillarNet's post at 0.615 m went from 18.5 to 12.9 ms here)."""
     first = True
-    for mods in _layers(branches):
+    for mods in layers:
         m0 = mods[0]
         if isinstance(m0, nn.Conv2d):
             if first:
@@ -461,8 +463,9 @@ class CenterHead(nn.Module):
         patches = padded[b[:, None, None], :, ys + radius, xs + radius].permute(0, 3, 1, 2)
         valid = ((ys >= 0) & (ys < h) & (xs >= 0) & (xs < w)).unsqueeze(1).to(shared.dtype)
         branches = list(heads.values())
-        if _fusable(branches):
-            return _run_fused(branches, patches, valid).flatten(1)
+        layers = _fusable(branches)
+        if layers is not None:
+            return _run_fused(layers, patches, valid).flatten(1)
         outs = [_run_unpadded(branch, patches, valid) for branch in branches]
         return torch.cat(outs, dim=1).flatten(1)
 
