@@ -61,6 +61,7 @@ from mural.eval.deadline import (
     warm_up,
 )
 from mural.eval.plots import write_outputs
+from mural.eval.trace import TraceWriter
 from mural.models.checkpoint import build_from_checkpoint, sha256_file
 from mural.types import Frame
 
@@ -86,7 +87,8 @@ def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: fl
           max_dist: float, folder: Path, checkpoints: dict[str, str]) -> list[dict]:
     """Every method at every deadline, interleaved frame by frame so that all of them see the
     same machine load; each deadline's points are saved as it finishes and skipped on a
-    rerun with the same methods, options and weights (``checkpoints``: path -> sha256)."""
+    rerun with the same methods, options and weights (``checkpoints``: path -> sha256); the
+    per-frame traces of every method go to ``traces/`` beside ``folder``."""
     names = [m.name for m in methods]
     path = {d: folder / f"{1e3 * d:.0f}ms.json" for d in deadlines}
     options = {m.name: empty_result(m, period).options for m in methods}
@@ -102,9 +104,11 @@ def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: fl
         kept = json.loads(path[d].read_text())
         return all(kept.get(k) == v for k, v in same.items())
 
-    todo = [d for d in deadlines if not saved(d)]
-    if todo:
-        run_deadline_benchmarks(methods, frames, todo, period, max_dist=max_dist, on_deadline=save)
+    for d in [d for d in deadlines if not saved(d)]:
+        # the per-frame trace says which stage ran over on a miss (traces/ is not committed)
+        with TraceWriter(folder.parent / "traces" / f"{1e3 * d:.0f}ms.jsonl") as trace:
+            run_deadline_benchmarks(methods, frames, [d], period, max_dist=max_dist,
+                                    trace=trace, on_deadline=save)
     out = []
     for i, m in enumerate(methods):
         head = empty_result(m, period).to_dict()

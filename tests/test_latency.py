@@ -187,6 +187,26 @@ def test_resuming_a_finished_calibration_leaves_its_file_alone(
     assert all(e.num_samples == 8 for e in lat.entries)
 
 
+def test_a_finished_file_without_its_samples_stands_for_as_many_samples(
+    calibrated: tuple[Detector, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model, out = calibrated
+    (tmp_path / "lat.json").write_bytes(out.read_bytes())  # the samples file is not copied
+    before = (tmp_path / "lat.json").read_bytes()
+    real = calib._measure
+    monkeypatch.setattr(calib, "_measure", lambda *a: pytest.fail("the fits stand"))
+    calibrate(model, None, frames(), num_samples=8, out_path=tmp_path / "lat.json",
+              progress=False, plots=False, dense_width_samples=2)
+    assert (tmp_path / "lat.json").read_bytes() == before
+    # asked for another number of samples, it measures afresh
+    measured: list[int] = []
+    monkeypatch.setattr(calib, "_measure", lambda *a: measured.append(a[3]) or real(*a))
+    lat = calibrate(model, None, frames(), num_samples=4, out_path=tmp_path / "lat.json",
+                    progress=False, plots=False, dense_width_samples=2)
+    assert sorted(set(measured)) == [0, 1, 2, 3]
+    assert all(e.num_samples == 4 for e in lat.entries)
+
+
 def test_resume_from_another_model_is_refused(
     calibrated: tuple[Detector, Path], tmp_path: Path
 ) -> None:

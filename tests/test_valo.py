@@ -71,6 +71,8 @@ def test_plan_crops_the_cloud_to_the_chosen_tiles(tiny: tuple[Detector, LatencyM
     inside = np.isin(tile_index(cloud.points[:, 0], RANGE[0], RANGE[3], DEFAULT_TILES),
                      plan.tiles)
     assert plan.cloud.num_points == int(inside.sum()) < cloud.num_points
+    # planned from per-tile sums, predicted as the cropped cloud itself would be
+    assert plan.predicted == valo.predictor.predict(plan.cloud, cloud.num_points)
 
 
 def test_empty_tiles_are_skipped_over(tiny: tuple[Detector, LatencyModel]) -> None:

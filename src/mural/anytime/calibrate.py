@@ -301,15 +301,19 @@ def calibrate(
     header = _header(model, res, seed, variation)
     jsonl = samples_path(out_path)
     samples = _read_resume(jsonl, header) if resume and jsonl.exists() else []
-    if not samples:
-        jsonl.write_text(json.dumps(header) + "\n")
     done = {(s.sample, s.resolution) for s in samples}
     config = model.config  # type: ignore[attr-defined]
     todo = [(i, r) for i in range(num_samples) for r in res if (i, r.name) not in done]
     finished = None if todo or plots else _finished(out_path, model, res)
+    if finished is None and resume and not plots and not jsonl.exists():
+        # the raw samples were deleted (they are not committed); a finished file of as many
+        # samples still stands, rather than minutes of measuring again
+        finished = _finished(out_path, model, res, num_samples)
     if finished is not None:  # nothing new: the file stands as written (its "created" too)
         apply_resolution(model, res[0])
         return finished
+    if not samples:
+        jsonl.write_text(json.dumps(header) + "\n")
     if todo and warmup > 0:
         _warm_up(model, res, sample_cloud(frames, 0, num_samples, config.point_range, seed,
                                           variation), warmup)
@@ -337,14 +341,22 @@ def calibrate(
     return latency
 
 
-def _finished(path: Path, model: nn.Module, res: Sequence[Resolution]) -> LatencyModel | None:
-    """The latency file a finished run wrote, if it is there and fits ``model`` and ``res``."""
+def _finished(path: Path, model: nn.Module, res: Sequence[Resolution],
+              num_samples: int | None = None) -> LatencyModel | None:
+    """The latency file a finished run wrote, if it is there and fits ``model`` and ``res``
+    (and, where ``num_samples`` is given, fitted on that many samples per resolution with
+    this process's torch thread count)."""
     if not path.exists():
         return None
     try:
-        return load_latency(path, model, res)
+        latency = load_latency(path, model, res)
     except LatencyFileError:
         return None
+    if num_samples is None:
+        return latency
+    same = (latency.torch_threads == torch.get_num_threads()
+            and all(e.num_samples == num_samples for e in latency.entries))
+    return latency if same else None
 
 
 def _warm_up(model: nn.Module, res: Sequence[Resolution], cloud: PointCloud, n: int) -> None:

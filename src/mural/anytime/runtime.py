@@ -168,8 +168,13 @@ def predicted_crop(model: nn.Module, cloud: PointCloud, resolution: Resolution,
                    margin_cells: int) -> CropPlan:
     """The dense crop the points' x extent will give (a superset of the BEV's occupied
     columns, plus the margin), before anything runs."""
+    return crop_for_extent(model, cloud.x_extent, resolution, margin_cells)
+
+
+def crop_for_extent(model: nn.Module, extent: tuple[float, float] | None,
+                    resolution: Resolution, margin_cells: int) -> CropPlan:
+    """:func:`predicted_crop` of points whose x lies in ``extent`` (None: no points)."""
     width = bev_width(model, resolution)
-    extent = cloud.x_extent
     if extent is None:
         return plan_crop(width, None, crop_alignment(model), margin_cells)  # type: ignore[arg-type]
     g = resolution.grid
@@ -549,10 +554,10 @@ class AnytimeDetector:
     def run_stages(self, cloud: PointCloud, res: Resolution, remaining: float) -> StageRun:
         """Run the four stages at ``res``; ``remaining``: seconds left after scheduling."""
         model, sync, clock = self.model, self._sync, self.clock
-        apply_resolution(model, res)
         noise = self.emulation.draw() if self.emulation is not None else None
         sync()
         t0 = clock()
+        apply_resolution(model, res)  # timed: a deployed detector switches too (0.4 ms here)
         pfe = model.run_pfe([cloud_tensor(cloud, self._device)])
         sync()
         t1 = clock()

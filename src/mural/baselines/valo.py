@@ -34,7 +34,7 @@ from mural.anytime.runtime import (
     Result,
     RuntimeOptions,
     bev_width,
-    predicted_crop,
+    crop_for_extent,
     prepare_cloud,
 )
 from mural.anytime.scheduler import Candidate, Decision, check_deadline
@@ -84,14 +84,19 @@ class TileHistoryPredictor:
         self._inputs, self._points = None, 0
 
     def predict(self, cloud: PointCloud, full_points: int) -> StageTimes:
-        e, n = self.entry, cloud.num_points
+        return self.predict_for(cloud.num_points, cloud.x_extent, full_points)
+
+    def predict_for(self, n: int, x_extent: tuple[float, float] | None,
+                    full_points: int) -> StageTimes:
+        """The prediction for ``n`` points with x in ``x_extent``, out of ``full_points``."""
+        e = self.entry
         if self._inputs is not None and self._points > 0:
             inputs = [x * n / self._points for x in self._inputs]
         else:
             share = n / max(1, full_points)
             inputs = [lf.fit.x_max * share for lf in e.layers]
         full = bev_width(self.model, self.resolution)
-        width = predicted_crop(self.model, cloud, self.resolution, self.margin).width \
+        width = crop_for_extent(self.model, x_extent, self.resolution, self.margin).width \
             if self.dense_opt else full
         dense, post = e.planned_back_time(width, full, self.dense_opt)
         return StageTimes(e.pfe(n), e.sparse_time_from_inputs(inputs), dense, post)
@@ -161,17 +166,28 @@ class Valo:
         """The largest prefix of non-empty tiles predicted to fit ``remaining`` seconds (one
         tile when none does)."""
         r = self.model.config.point_range  # type: ignore[attr-defined]
-        tiles = tile_index(cloud.points[:, 0], r[0], r[3], self.num_tiles)
-        occupied = np.bincount(tiles, minlength=self.num_tiles) > 0
-        best: TilePlan | None = None
-        for chosen in tile_prefixes(occupied, self.last_tile):
-            sub = PointCloud(np.ascontiguousarray(cloud.points[np.isin(tiles, chosen)]))
-            p = self.predictor.predict(sub, cloud.num_points)
-            best = TilePlan(chosen, sub, p, p.total <= remaining)
-            if best.fits:
-                return best
-        assert best is not None  # the cloud is non-empty, so one tile is occupied
-        return best
+        x = cloud.points[:, 0]
+        tiles = tile_index(x, r[0], r[3], self.num_tiles)
+        # each candidate's point count and x extent from per-tile sums, so that a candidate
+        # costs microseconds; cropping the cloud for each took 3-5 ms (60 ms a frame here).
+        # lo and hi take x's dtype: ufunc.at with a cast is 20x slower (numpy 1.26)
+        count = np.bincount(tiles, minlength=self.num_tiles)
+        lo = np.full(self.num_tiles, np.inf, dtype=x.dtype)
+        hi = np.full(self.num_tiles, -np.inf, dtype=x.dtype)
+        np.minimum.at(lo, tiles, x)
+        np.maximum.at(hi, tiles, x)
+        chosen, p = (), StageTimes()
+        for chosen in tile_prefixes(count > 0, self.last_tile):
+            sel = list(chosen)
+            p = self.predictor.predict_for(int(count[sel].sum()),
+                                           (float(lo[sel].min()), float(hi[sel].max())),
+                                           cloud.num_points)
+            if p.total <= remaining:
+                break
+        # the last candidate is the smallest, one tile: taken when none fits
+        assert chosen  # the cloud is non-empty, so one tile is occupied
+        sub = PointCloud(np.ascontiguousarray(cloud.points[np.isin(tiles, chosen)]))
+        return TilePlan(chosen, sub, p, p.total <= remaining)
 
     def detect(self, cloud: PointCloud | np.ndarray, deadline: float, now: float | None = None,
                ego_pose: np.ndarray | None = None) -> Result:

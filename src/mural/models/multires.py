@@ -19,8 +19,12 @@ from collections.abc import Sequence
 from torch import nn
 
 from mural.models.config import ModelConfig
-from mural.models.norm import is_resolution_aware, make_resolution_aware, num_slots
-from mural.models.norm import set_resolution as set_norm_slot
+from mural.models.norm import (
+    is_resolution_aware,
+    make_resolution_aware,
+    num_slots,
+    resolution_norms,
+)
 from mural.types import Resolution
 
 
@@ -93,13 +97,15 @@ def set_resolution(detector: nn.Module, resolution: float | Resolution) -> Resol
     """Run ``detector`` at ``resolution`` from now on; returns the slot's Resolution."""
     index = resolution_index(detector, resolution)
     chosen = resolutions_of(detector)[index]
-    if is_resolution_aware(detector):
-        have = num_slots(detector)
+    norms = [m for _, m in resolution_norms(detector)]  # one walk a call: this runs per frame
+    if norms:
+        have = min(m.num_slots for m in norms)
         if index >= have:
             raise ResolutionError(
                 f"resolution {chosen.name} is slot {index}, but the BatchNorms hold {have} slots"
             )
-        set_norm_slot(detector, index)
+        for m in norms:
+            m.set_resolution(index)
     detector.set_grid(chosen.grid)
     return chosen
 
