@@ -175,6 +175,20 @@ def _auto_deadlines_kept(model: nn.Module, others: list[nn.Module], frames: list
     return deadlines
 
 
+def late_frames(trace: Path, method: str = "mural") -> dict:
+    """What ran over on ``method``'s late frames in one deadline's trace: how many, how many
+    ran the coarsest resolution because nothing fit, and per stage the median of measured -
+    predicted ms over them (host slow-downs show as every stage over; a bad fit as one)."""
+    rows = [json.loads(line) for line in trace.read_text().splitlines() if line.strip()]
+    late = [r for r in rows if r["method"] == method and not r["met"] and r["predicted"]]
+    over = {st: [r["measured"][f"{st}_ms"] - r["predicted"][f"{st}_ms"] for r in late]
+            for st in ("pfe", "sparse", "dense", "post")}
+    return {"late": len(late), "nothing_fit": sum("nothing fit" in r["reason"] for r in late),
+            "median_over_ms": {st: statistics.median(v) if v else None for st, v in over.items()},
+            "median_late_by_ms": statistics.median([r["latency_ms"] - r["deadline_ms"]
+                                                    for r in late]) if late else None}
+
+
 def _fixed_label(model: nn.Module) -> str:
     (res,) = [r for r in model.resolutions if not r.synthesized]  # type: ignore[attr-defined]
     return f"fixed-{res.name}"
@@ -248,6 +262,8 @@ def main(argv: list[str] | None = None) -> int:
         calibration={"scenes": args.calib_scenes, "samples": args.calib_samples,
                      "recipe": "train"},
         time_margin=RuntimeOptions().time_margin,
+        mural_late_frames={f"{1e3 * d:.0f}": late_frames(t) for d in ds
+                           if (t := args.out / "traces" / f"{1e3 * d:.0f}ms.jsonl").exists()},
     )
     atomic_write_json(args.out.with_suffix(".json"), results)
     for path in write_outputs(results, args.out):

@@ -269,10 +269,29 @@ def deadlines_section(d: dict, folder: str) -> list[str]:
         for p in mural["points"]:
             sel = ", ".join(f"{k} m {100 * v:.0f}%" for k, v in sorted(p["selection"].items()))
             lines.append(f"- {1e3 * p['deadline_s']:.0f} ms: {sel}")
+    lines += late_frames_table(d.get("mural_late_frames") or {})
     lines += ["", "Ablation (paper: SS, DS, DS-APS, DS-APS-DCO, DS-APS-DCO-FRC):", "",
               ablation_table(d).strip()]
     return [*lines, "", f"Figures: `benchmarks/results/{folder}/accuracy_vs_deadline.png`, "
             "`selection_rates.png`; tables `ablation.md`, `miss_rates.md` beside them.", ""]
+
+
+def late_frames_table(late: dict) -> list[str]:
+    """MURAL's late frames per deadline, from the sweep's per-frame traces."""
+    if not late:
+        return []
+    lines = ["", "MURAL's late frames (from the per-frame traces): median measured - predicted "
+             "ms per stage over them; 'nothing fit': the coarsest ran as no resolution was "
+             "predicted to fit.", "",
+             "| deadline | late | nothing fit | median ms late | pfe | sparse | dense | post |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for ms, x in late.items():
+        over = x["median_over_ms"]
+        lines.append(f"| {ms} ms | {x['late']} | {x['nothing_fit']} | "
+                     f"{_f(x['median_late_by_ms'], '.1f')} | "
+                     + " | ".join(_f(over[st], "+.1f") for st in ("pfe", "sparse", "dense", "post"))
+                     + " |")
+    return lines
 
 
 def closed_loop_section(d: dict) -> list[str]:
