@@ -77,22 +77,26 @@ def _frames(recipe: str, scenes: int, per_scene: int) -> list[Frame]:
 
 
 def _latency(model: nn.Module, checkpoint: Path, frames: list[Frame], samples: int,
-             folder: Path) -> LatencyModel:
+             folder: Path, passes: int) -> LatencyModel:
     # keyed by the weights' hash: a retrained model is recalibrated, not mixed up
     path = folder / f"{sha256_file(checkpoint.with_suffix('.safetensors'))[:12]}.json"
-    return calibrate(model, None, frames, samples, path, resume=True, plots=False)
+    return calibrate(model, None, frames, samples, path, resume=True, plots=False,
+                     passes=passes)
 
 
 def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: float,
-          max_dist: float, folder: Path, checkpoints: dict[str, str]) -> list[dict]:
+          max_dist: float, folder: Path, checkpoints: dict[str, str],
+          calibrated: list[str]) -> list[dict]:
     """Every method at every deadline, interleaved frame by frame so that all of them see the
     same machine load; each deadline's points are saved as it finishes and skipped on a
-    rerun with the same methods, options and weights (``checkpoints``: path -> sha256); the
-    per-frame traces of every method go to ``traces/`` beside ``folder``."""
+    rerun with the same methods, options, weights (``checkpoints``: path -> sha256) and
+    latency files (``calibrated``: their creation times); the per-frame traces of every
+    method go to ``traces/`` beside ``folder``."""
     names = [m.name for m in methods]
     path = {d: folder / f"{1e3 * d:.0f}ms.json" for d in deadlines}
     options = {m.name: empty_result(m, period).options for m in methods}
-    same = {"methods": names, "checkpoints": checkpoints, "options": options}
+    same = {"methods": names, "checkpoints": checkpoints, "options": options,
+            "calibrated": calibrated}
 
     def save(d: float, points: list) -> None:
         atomic_write_json(path[d], {**same, "points": [p.to_dict() for p in points]})
@@ -213,6 +217,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calib-samples", type=int, default=40,
                    help="calibration samples per resolution (default 40; the p99s of so few "
                    "are close to their maximum, so on a noisy host use more)")
+    p.add_argument("--calib-passes", type=int, default=2,
+                   help="calibration passes; dense and post times are each sample's minimum "
+                   "over them (default 2, see mural calibrate --passes)")
     p.add_argument("--out", type=Path, default=RESULTS / "deadlines_pp",
                    help="folder for per-method results, latency files, figures and tables")
     p.add_argument("--methods", nargs="+", default=list(METHODS),
@@ -230,12 +237,14 @@ def main(argv: list[str] | None = None) -> int:
     model = build_from_checkpoint(args.mural)
     val = _frames("val", args.scenes, args.frames)
     calib = _frames("train", args.calib_scenes, args.frames)
-    latency = _latency(model, args.mural, calib, args.calib_samples, args.out / "latency")
+    latency = _latency(model, args.mural, calib, args.calib_samples, args.out / "latency",
+                       args.calib_passes)
     fixed_models = []
     for ck in fixed:
         m = build_from_checkpoint(ck)
         fixed_models.append((_fixed_label(m), m, _latency(m, ck, calib, args.calib_samples,
-                                                          args.out / "latency")))
+                                                          args.out / "latency",
+                                                          args.calib_passes)))
     shas = {str(c): sha256_file(Path(c)) for c in [args.mural, *fixed]}
     spec = (_auto_deadlines_kept(model, [m for _, m, _ in fixed_models], val[: 2 * args.frames],
                                  args.out / "auto_deadlines.json", shas)
@@ -249,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
     # separate model at 0.25 and 0.32 m here (docs/RESULTS.md), a harder rival, not an easier one.
     names = [*args.methods, "fixed"]
     methods = build_methods(model, latency, names, "measured", fixed_models=fixed_models)
-    done = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points", shas)
+    done = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points", shas,
+                 [latency.created, *(lat.created for _, _, lat in fixed_models)])
     finest = fixed_models[0][1] if fixed_models else model
     results = results_document(
         done, ds, val, "measured", period, reference_map(finest, val, model_max_dist(model)),
@@ -260,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         # paths get new weights when a model is re-shipped; the hashes say which were measured
         checkpoint_sha256=shas,
         calibration={"scenes": args.calib_scenes, "samples": args.calib_samples,
-                     "recipe": "train"},
+                     "passes": args.calib_passes, "recipe": "train"},
         time_margin=RuntimeOptions().time_margin,
         mural_late_frames={f"{1e3 * d:.0f}": late_frames(t) for d in ds
                            if (t := args.out / "traces" / f"{1e3 * d:.0f}ms.jsonl").exists()},

@@ -155,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default="configs/pillarnet_synth.yaml",
                    help="used with random weights when the checkpoint does not exist")
     p.add_argument("--calib-samples", type=int, default=60)
+    p.add_argument("--calib-passes", type=int, default=2,
+                   help="calibration passes (dense and post: each sample's minimum over them)")
     p.add_argument("--calib-scenes", type=int, default=3)
     p.add_argument("--val-scenes", type=int, default=2)
     p.add_argument("--frames", type=int, default=10, help="keyframes per scene")
@@ -166,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     calib_frames = list(iter_frames(train, recipe_seeds(train, args.calib_scenes), args.frames))
     val_frames = list(iter_frames(val, recipe_seeds(val, args.val_scenes), args.frames))
     latency = calibrate(model, None, calib_frames, args.calib_samples,
-                        args.out / "latency_model" / "latency.json", resume=False)
+                        args.out / "latency_model" / "latency.json", resume=False,
+                        passes=args.calib_passes)
     emulator = MaxPoolEmulator.from_detector(model)
     results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency))
     over = overhead(model, val_frames, latency, emulator)
@@ -176,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(args.out / "latency.json", {
         "machine": machine(), "model": source, "arch": model.config.arch,
         "model_sha256": sha256_file(Path(args.checkpoint)) if Path(args.checkpoint).is_file() else None,
-        "calibration": {"samples_per_resolution": args.calib_samples, "frames": len(calib_frames)},
+        "calibration": {"samples_per_resolution": args.calib_samples, "passes": args.calib_passes,
+                        "frames": len(calib_frames)},
         "val_frames": len(val_frames), "resolutions": results,
         "overhead_ms": over, "overhead_share_of_finest_median_e2e": share,
     })

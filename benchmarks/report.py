@@ -198,7 +198,8 @@ def latency_section(d: dict) -> list[str]:
     lines = ["## Latency prediction and scheduling overhead (`benchmarks/latency.py`)", "",
              _machine_line(d), "", f"Model: {d['model']} ({d['arch']}); calibration "
              f"{d['calibration']['samples_per_resolution']} samples per resolution on train "
-             f"frames; {d['val_frames']} val frames per resolution. p95 of |predicted - "
+             f"frames in {d['calibration'].get('passes', 1)} pass(es) (dense and post: each "
+             f"sample's minimum over them); {d['val_frames']} val frames per resolution. p95 of |predicted - "
              "measured| in ms (`benchmarks/results/latency_error_cdf.png`). Dense error: median of "
              "predicted (the stage's calibration p99) - measured, how far the p99 stands above "
              "the typical dense time; noise floor: p95 of |rerun - run| / sqrt 2 of one frame's "

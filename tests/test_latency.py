@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -346,3 +347,39 @@ def test_demo_cache_remeasures_a_profile_from_another_version(
     lat, _, hit = demo.calibrated_latency(model, frames(), 8, folder, progress=False)
     assert not hit and len(measured) == 8 * len(SIZES)  # all measured again, none resumed
     assert lat.mural_version != "0.0.1"
+
+
+def test_passes_take_each_samples_fastest_dense_and_post(
+    calibrated: tuple[Detector, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model, _ = calibrated
+    real = calib._measure
+    slow = {(3, "0.400")}  # one sample hit by another program's load in the first pass
+
+    def measure(model, cloud, res, index, widths, dco):  # type: ignore[no-untyped-def]
+        s = real(model, cloud, res, index, widths, dco)
+        if (index, res.name) in slow:
+            slow.discard((index, res.name))
+            s = replace(s, times=replace(s.times, dense=10.0, post=10.0))
+        return s
+
+    monkeypatch.setattr(calib, "_measure", measure)
+    out = tmp_path / "lat.json"
+    lat = calibrate(model, None, frames(), num_samples=8, out_path=out, progress=False,
+                    plots=False, dense_width_samples=2, passes=2)
+    assert lat.passes == 2 and load_latency(out, model).passes == 2
+    entry = next(e for e in lat.entries if e.resolution.name == "0.400")
+    assert entry.stage_p99.dense < 1.0 and entry.stage_p99.post < 1.0  # the 10 s run is gone
+    lines = (tmp_path / "lat.samples.jsonl").read_text().splitlines()
+    assert len(lines) == 1 + 2 * 8 * len(SIZES)
+    # one pass asked of the same file: the first pass's samples alone, the slow one included
+    one = calibrate(model, None, frames(), num_samples=8, out_path=out, progress=False,
+                    plots=False, dense_width_samples=2, passes=1)
+    assert one.passes == 1
+    assert next(e for e in one.entries if e.resolution.name == "0.400").stage_p99.dense > 1.0
+
+
+def test_zero_passes_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(CalibrationError, match="pass"):
+        calibrate(Detector(tiny_config()).eval(), None, frames(), 8, tmp_path / "l.json",
+                  progress=False, passes=0)

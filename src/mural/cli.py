@@ -155,6 +155,7 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
     model = calibrate_checkpoint(
         args.checkpoint, args.data, args.out, args.samples, split=args.split,
         device=args.device, progress=not args.no_progress, resume=not args.no_resume,
+        passes=args.passes,
     )
     print(f"wrote {args.out} ({len(model.resolutions)} resolutions)")
 
@@ -351,6 +352,10 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--split", default=None, help="nuScenes split")
     cal.add_argument("--out", required=True, help="latency JSON to write")
     cal.add_argument("--samples", type=int, default=200, help="samples per resolution (default 200)")
+    cal.add_argument("--passes", type=int, default=2,
+                     help="passes over the samples; dense and post times are each sample's "
+                     "minimum over them, so that another program's burst of load does not "
+                     "set their p99 (default 2; 1: one pass, as the paper)")
     cal.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     cal.add_argument("--no-resume", action="store_true", help="start over instead of resuming")
     cal.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -19,7 +19,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -89,6 +89,7 @@ class Sample:
     layers: tuple[LayerTiming, ...]
     dense_by_width: dict[int, float] = field(default_factory=dict)  # BEV columns -> s
     dco: tuple[float, float] | None = None  # (dense, post) s on the dense-CNN optimisation's path
+    repeat: int = 0  # the calibration pass that measured it
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -99,6 +100,7 @@ class Sample:
             "layers": [[t.name, t.num_in, t.num_out, 1e3 * t.seconds] for t in self.layers],
             "dense_by_width_ms": {str(w): 1e3 * s for w, s in self.dense_by_width.items()},
             "dco_ms": None if self.dco is None else [1e3 * t for t in self.dco],
+            "repeat": self.repeat,
         }
 
     @staticmethod
@@ -112,6 +114,7 @@ class Sample:
             {int(w): float(t) * 1e-3 for w, t in d.get("dense_by_width_ms", {}).items()},
             None if d.get("dco_ms") is None else (float(d["dco_ms"][0]) * 1e-3,
                                                   float(d["dco_ms"][1]) * 1e-3),
+            int(d.get("repeat", 0)),
         )
 
 
@@ -274,17 +277,22 @@ def calibrate(
     dco: bool = True,
     plots: bool = True,
     variation: LoadVariation = LoadVariation(),
+    passes: int = 1,
 ) -> LatencyModel:
     """Measure ``model`` at every resolution and write the latency model to ``out_path``.
 
     ``resolutions`` default to :func:`model_resolutions`. ``dense_widths`` crop widths are
     timed on the first ``dense_width_samples`` samples; with ``dco`` every sample also times
-    the dense-CNN optimisation's dense and post stages. The model is left in eval mode at
-    its first resolution.
+    the dense-CNN optimisation's dense and post stages. With ``passes`` > 1 every sample is
+    measured again in later passes over all of them, and its dense and post times (all
+    their variants) are the minimum over the passes (:func:`merge_passes`). The model is
+    left in eval mode at its first resolution.
     """
     from tqdm import tqdm
 
     keep_freed_memory()  # the runtime's malloc policy, so that its frames time as these
+    if passes < 1:
+        raise CalibrationError(f"passes={passes}: at least one calibration pass is needed")
     if num_samples < MIN_FIT_SAMPLES:
         raise CalibrationError(
             f"num_samples={num_samples}: the quadratic fits need at least {MIN_FIT_SAMPLES} "
@@ -301,14 +309,15 @@ def calibrate(
     header = _header(model, res, seed, variation)
     jsonl = samples_path(out_path)
     samples = _read_resume(jsonl, header) if resume and jsonl.exists() else []
-    done = {(s.sample, s.resolution) for s in samples}
+    done = {(s.repeat, s.sample, s.resolution) for s in samples}
     config = model.config  # type: ignore[attr-defined]
-    todo = [(i, r) for i in range(num_samples) for r in res if (i, r.name) not in done]
-    finished = None if todo or plots else _finished(out_path, model, res)
+    todo = [(k, i, r) for k in range(passes) for i in range(num_samples) for r in res
+            if (k, i, r.name) not in done]
+    finished = None if todo or plots else _finished(out_path, model, res, passes=passes)
     if finished is None and resume and not plots and not jsonl.exists():
         # the raw samples were deleted (they are not committed); a finished file of as many
         # samples still stands, rather than minutes of measuring again
-        finished = _finished(out_path, model, res, num_samples)
+        finished = _finished(out_path, model, res, num_samples, passes)
     if finished is not None:  # nothing new: the file stands as written (its "created" too)
         apply_resolution(model, res[0])
         return finished
@@ -317,24 +326,26 @@ def calibrate(
     if todo and warmup > 0:
         _warm_up(model, res, sample_cloud(frames, 0, num_samples, config.point_range, seed,
                                           variation), warmup)
-    bar = tqdm(total=num_samples * len(res), initial=num_samples * len(res) - len(todo),
-               disable=not progress, desc="calibrate", unit="run")
+    total = passes * num_samples * len(res)
+    bar = tqdm(total=total, initial=total - len(todo), disable=not progress, desc="calibrate",
+               unit="run")
     with bar, jsonl.open("a") as f:
-        cloud_index, cloud = -1, None
-        for i, r in todo:
-            if i != cloud_index:
-                cloud_index = i
+        cloud_index, cloud = (-1, -1), None
+        for k, i, r in todo:
+            if (k, i) != cloud_index:
+                cloud_index = (k, i)
                 cloud = sample_cloud(frames, i, num_samples, config.point_range, seed, variation)
             assert cloud is not None
             apply_resolution(model, r)
             s = _measure(model, cloud, r, i, dense_widths if i < dense_width_samples else 0, dco)
+            s = replace(s, repeat=k)
             f.write(json.dumps(s.to_json()) + "\n")
             f.flush()
             samples.append(s)
             bar.update(1)
     apply_resolution(model, res[0])
-    wanted = [s for s in samples if s.sample < num_samples]
-    latency = fit_latency(model, res, wanted)
+    wanted = merge_passes([s for s in samples if s.sample < num_samples and s.repeat < passes])
+    latency = replace(fit_latency(model, res, wanted), passes=passes)
     save_latency(out_path, latency)
     if plots:
         write_fit_plots(latency, wanted, fits_folder(out_path))
@@ -342,21 +353,54 @@ def calibrate(
 
 
 def _finished(path: Path, model: nn.Module, res: Sequence[Resolution],
-              num_samples: int | None = None) -> LatencyModel | None:
-    """The latency file a finished run wrote, if it is there and fits ``model`` and ``res``
-    (and, where ``num_samples`` is given, fitted on that many samples per resolution with
-    this process's torch thread count)."""
+              num_samples: int | None = None, passes: int = 1) -> LatencyModel | None:
+    """The latency file a finished run of ``passes`` wrote, if it is there and fits ``model``
+    and ``res`` (and, where ``num_samples`` is given, was fitted on that many samples per
+    resolution with this process's torch thread count)."""
     if not path.exists():
         return None
     try:
         latency = load_latency(path, model, res)
     except LatencyFileError:
         return None
+    if latency.passes != passes:
+        return None
     if num_samples is None:
         return latency
     same = (latency.torch_threads == torch.get_num_threads()
             and all(e.num_samples == num_samples for e in latency.entries))
     return latency if same else None
+
+
+def merge_passes(samples: Sequence[Sample]) -> list[Sample]:
+    """One sample per (sample, resolution): the first pass's, with its dense and post times
+    (full width, per crop width, and on the dense-CNN optimisation's path) the minimum over
+    the passes that measured it.
+
+    Why the minimum: those stages run the same convolutions whatever the cloud (at one crop
+    width), so their spread across samples on a shared host is mostly other programs taking
+    the cores; their p99, the scheduler's bound, is then set by one or two interrupted
+    samples (15 ms above the typical dense time at PillarNet's 0.25 m, 2026-12-17).
+    Passes run minutes apart, so a burst of load rarely hits one sample in both. PFE and the
+    sparse layers keep the first pass's times: their fits are least squares, and the runtime's
+    margin covers their noise."""
+    groups: dict[tuple[int, str], list[Sample]] = {}
+    for s in samples:
+        groups.setdefault((s.sample, s.resolution), []).append(s)
+    out = []
+    for group in groups.values():
+        first = min(group, key=lambda s: s.repeat)
+        if len(group) == 1:
+            out.append(first)
+            continue
+        times = replace(first.times, dense=min(s.times.dense for s in group),
+                        post=min(s.times.post for s in group))
+        widths = {w: min(s.dense_by_width[w] for s in group if w in s.dense_by_width)
+                  for w in first.dense_by_width}
+        dcos = [s.dco for s in group if s.dco is not None]
+        dco = (min(d[0] for d in dcos), min(d[1] for d in dcos)) if dcos else None
+        out.append(replace(first, times=times, dense_by_width=widths, dco=dco))
+    return out
 
 
 def _warm_up(model: nn.Module, res: Sequence[Resolution], cloud: PointCloud, n: int) -> None:
@@ -547,11 +591,13 @@ def calibrate_checkpoint(
     device: str = "cpu",
     progress: bool = True,
     resume: bool = True,
+    passes: int = 2,
 ) -> LatencyModel:
-    """``mural calibrate CKPT --data D --out latency.json [--samples N]``."""
+    """``mural calibrate CKPT --data D --out latency.json [--samples N] [--passes K]``."""
     from mural.data.sources import open_source
     from mural.models.checkpoint import build_from_checkpoint
 
     model = build_from_checkpoint(checkpoint, device)
     frames = open_source(data, split)
-    return calibrate(model, None, frames, samples, out, progress=progress, resume=resume)
+    return calibrate(model, None, frames, samples, out, progress=progress, resume=resume,
+                     passes=passes)

@@ -390,6 +390,7 @@ class LatencyModel:
     created: str = ""
     schema_version: int = SCHEMA_VERSION
     mural_version: str = ""  # of the code that measured it ("" in files from before 0.1.0)
+    passes: int = 1  # calibration passes whose minimum gave the dense and post times
 
     @property
     def resolutions(self) -> list[Resolution]:
@@ -413,6 +414,7 @@ class LatencyModel:
             "torch_threads": self.torch_threads,
             "created": self.created,
             "mural_version": self.mural_version,
+            "passes": self.passes,
             "resolutions": [e.to_json() for e in self.entries],
             "lookup_table": self.lookup.to_json() if self.lookup is not None else None,
         }
@@ -431,6 +433,7 @@ class LatencyModel:
             created=str(d.get("created", "")),
             schema_version=int(d["schema_version"]),
             mural_version=str(d.get("mural_version", "")),
+            passes=int(d.get("passes", 1)),  # files from before passes were single-pass
         )
 
 
