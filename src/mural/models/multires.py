@@ -24,6 +24,7 @@ from mural.models.norm import (
     make_resolution_aware,
     num_slots,
     resolution_norms,
+    shared_slot_count,
 )
 from mural.types import Resolution
 
@@ -99,7 +100,7 @@ def set_resolution(detector: nn.Module, resolution: float | Resolution) -> Resol
     chosen = resolutions_of(detector)[index]
     norms = [m for _, m in resolution_norms(detector)]  # one walk a call: this runs per frame
     if norms:
-        have = min(m.num_slots for m in norms)
+        have = shared_slot_count(norms)
         if index >= have:
             raise ResolutionError(
                 f"resolution {chosen.name} is slot {index}, but the BatchNorms hold {have} slots"

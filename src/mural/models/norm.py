@@ -118,7 +118,12 @@ def is_resolution_aware(module: nn.Module) -> bool:
 
 def num_slots(module: nn.Module) -> int:
     """The slot count shared by every resolution-aware norm of ``module`` (0 if none)."""
-    counts = {m.num_slots for _, m in resolution_norms(module)}
+    return shared_slot_count([m for _, m in resolution_norms(module)])
+
+
+def shared_slot_count(norms: list[ResolutionAwareBatchNorm]) -> int:
+    """The slot count ``norms`` share (0 if there are none); they must agree."""
+    counts = {m.num_slots for m in norms}
     if len(counts) > 1:
         raise ValueError(
             f"resolution-aware norms disagree on the number of slots: {sorted(counts)}"
