@@ -21,7 +21,7 @@ from mural.anytime.runtime import (
 from mural.anytime.scheduler import DeadlineError
 from mural.baselines.fixed import fixed_detector
 from mural.models.detector import Detector
-from mural.types import PointCloud
+from mural.types import PointCloud, PointCloudError
 
 
 @pytest.fixture(scope="module")
@@ -321,3 +321,20 @@ def test_patch_path_only_where_its_calibration_says_it_pays(tiny: tuple[Detector
     assert predicted == pytest.approx(plain) and ran == pytest.approx(plain)
     predicted, _, plain = run(1.5)
     assert predicted == pytest.approx(1.5 * plain)
+
+
+def test_warm_up_runs_every_resolution_and_records_nothing(
+        tiny: tuple[Detector, LatencyModel], monkeypatch: pytest.MonkeyPatch) -> None:
+    model, lat = tiny
+    det = AnytimeDetector(model, lat, RuntimeOptions(overrun_window=3), clock=Tick(0.02))
+    ran: list[str] = []
+    inner = det.run_stages
+    monkeypatch.setattr(det, "run_stages", lambda c, res, left: ran.append(res.name) or inner(c, res, left))
+    assert det.warm_up(random_cloud(2000, 3), repeats=2) == 2 * len(det.resolutions)
+    assert ran == [r.name for r in det.resolutions for _ in range(2)]
+    # the clock ran 50x slow, yet no overrun was recorded and nothing is forecast
+    assert det.scheduler.margin == pytest.approx(det.options.time_margin)
+    assert det.forecaster is not None and not det.forecaster._history
+    with pytest.raises(PointCloudError, match="warm_up needs a cloud"):
+        det.warm_up(np.zeros((0, 5), np.float32))
+    assert AnytimeDetector(model, lat, emulated()).warm_up(random_cloud(2000, 3)) == 0

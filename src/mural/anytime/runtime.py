@@ -449,6 +449,23 @@ class AnytimeDetector:
             if self.overrun is not None:
                 self.overrun.clear()
 
+    def warm_up(self, cloud: PointCloud | np.ndarray, repeats: int = 1) -> int:
+        """Run ``cloud`` through every candidate resolution ``repeats`` times, untimed and
+        unrecorded (no scheduler, forecaster or overrun history changes); the number of runs
+        made. Call it once before the first timed frame: in measured timing a process's first
+        run at a resolution is slower than the next ones, as the convolution backend builds
+        kernels for that resolution's map sizes and the heap grows, and a deadline scheduler
+        would count that as a miss. Emulated timing measures nothing: no runs."""
+        if self.emulation is not None:
+            return 0
+        prep = prepare_cloud(cloud, self.model.config.point_range)  # type: ignore[attr-defined]
+        if prep.cloud is None:
+            raise PointCloudError(f"warm_up needs a cloud with points in range: {prep.reason}")
+        for res in self.resolutions:
+            for _ in range(repeats):
+                self.run_stages(prep.cloud, res, math.inf)
+        return len(self.resolutions) * repeats
+
     # ----- one frame ---------------------------------------------------------------------
 
     def detect(

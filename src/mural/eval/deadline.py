@@ -212,11 +212,16 @@ def run_protocols(
 
 def warm_up(methods: Sequence[Method], frames: Sequence[Frame], deadline: float) -> None:
     """Run every method on ``frames`` once, untimed, before anything is measured (each
-    protocol resets its method's state before it starts). In measured timing a process's
+    protocol resets its method's state before it starts); a method with a ``warm_up``
+    (:meth:`~mural.anytime.runtime.AnytimeDetector.warm_up`) first runs every resolution it
+    may choose, which ``deadline`` alone would not reach. In measured timing a process's
     first frames run slower than the rest, until its heap holds the blocks a frame needs (see
     :mod:`mural.anytime.heap`): the first PointPillars frames here took 45-70 ms in the pillar
     encoder where later ones took 31-37 (2026-12-15), which a deadline sweep would count as
     misses of the scheduler."""
+    for m in methods:
+        if frames and hasattr(m, "warm_up"):
+            m.warm_up(frames[0].cloud)
     for frame in frames:
         for m in methods:
             m.detect(frame.cloud, deadline, now=frame.timestamp, ego_pose=frame.ego_pose)
