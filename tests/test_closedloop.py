@@ -359,8 +359,12 @@ def test_runtime_method_is_deterministic_in_emulated_mode(tmp_path) -> None:  # 
     assert det.detect(cloud, 1.0, now=0.0).latency == pytest.approx(0.080, rel=1e-6)
     # measured timing: this machine's clock, no latency file needed for a fixed resolution
     measured = build_method("fixed:0.25", model, None, timing="measured")
+    warm_ups = []
+    inner_warm_up = measured.detector.warm_up
+    measured.detector.warm_up = lambda cloud: warm_ups.append(inner_warm_up(cloud))
     m, tr = run_closed_loop(blocked_lane(time_limit=1.5), measured, config)
-    assert m.frames >= 1 and all(f.latency_ms > 0 for f in tr.frames)
+    assert m.frames >= 2 and all(f.latency_ms > 0 for f in tr.frames)
+    assert warm_ups == [1]  # once, before the first job: its one resolution ran untimed
     with pytest.raises(MethodError, match="latency file"):
         build_method("mural", model, None)
     with pytest.raises(MethodError, match="fixed:SIZE"):

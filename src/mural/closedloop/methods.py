@@ -18,6 +18,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from mural.closedloop.sensing import Keyframe
+from mural.types import PointCloudError
 
 DEFAULT_ORACLE_MS = 50.0
 # the synth PointPillars at 0.25 m: 40 % of its detections at 0.3 in dense_urban are false,
@@ -76,11 +77,20 @@ class RuntimeMethod:
     name: str
     score_threshold: float = DEFAULT_SCORE
     vel_sigma: float | None = None  # m/s: the model's measured velocity error (see velocity_sigma)
+    warmed: bool = False  # every resolution has run once in this process (measured timing)
 
     def reset(self, seed: int) -> None:
         self.detector.reset(seed=seed)
 
     def run(self, job: DetectionJob) -> JobOutcome:
+        if not self.warmed:
+            # before the first timed job, off the sim clock: a cold resolution runs slower
+            # (AnytimeDetector.warm_up; a no-op in emulated timing)
+            try:
+                self.detector.warm_up(job.keyframe.cloud)
+                self.warmed = True
+            except PointCloudError:
+                pass  # nothing in range to warm up on: the next job tries again
         r = self.detector.detect(job.keyframe.cloud, job.deadline, now=job.time, ego_pose=job.pose)
         d = r.detections
         keep = d.scores >= self.score_threshold
