@@ -104,6 +104,10 @@ def test_methods_warm_up_on_the_first_frames_before_anything_counts() -> None:
     assert method.script == []  # 2 + 4 calls: nothing more, nothing less
     assert method.resets >= 1  # the protocol starts from a clean state after the warm-up
     assert result.points[0].num_missed == 0  # the warm-up's late frames are not counted
+    # again before every deadline
+    method = Scripted(([(False, 7)] * 2 + [(True, k) for k in range(4)]) * 2)
+    result, = run_deadline_benchmarks([method], frames, [0.1, 0.2], 0.25, warmup_frames=2)
+    assert method.script == [] and [p.num_missed for p in result.points] == [0, 0]
 
 
 def test_forecasting_methods_stand_in_with_their_forecast() -> None:

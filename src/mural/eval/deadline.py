@@ -288,14 +288,17 @@ def run_deadline_benchmarks(
     warmup_frames: int = 3,
 ) -> list[DeadlineResult]:
     """Every method under each deadline, interleaved frame by frame (:func:`run_protocols`),
-    after :func:`warm_up` on the first ``warmup_frames`` frames; ``on_deadline(deadline,
+    each deadline after :func:`warm_up` on the first ``warmup_frames`` frames (again before
+    every deadline, for a few seconds: the evaluation between two deadlines works through
+    other memory; the first frame after it was late at two of five deadlines on 2026-12-17,
+    though in a slow phase of the host, so the cause is not settled); ``on_deadline(deadline,
     points)`` is called as each deadline finishes (to checkpoint)."""
     if not frames:
         raise ValueError("run_deadline_benchmarks: no frames")
     ds = check_deadlines(deadlines, period)
     results = [empty_result(m, period) for m in methods]
-    warm_up(methods, frames[:warmup_frames], period)
     for d in ds:
+        warm_up(methods, frames[:warmup_frames], period)
         runs = run_protocols(methods, frames, d, seed=seed, trace=trace)
         points = [point_of(m, frames, d, r, max_dist) for m, r in zip(methods, runs, strict=True)]
         for res, point in zip(results, points, strict=True):
