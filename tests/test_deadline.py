@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from mural.eval.deadline import (
 from mural.eval.plots import ablation_table, miss_rate_table, write_outputs
 from mural.eval.trace import REQUIRED_FIELDS, TraceWriter, read_trace
 from mural.models.detector import Detector
-from mural.types import Boxes, Detections, Frame, PointCloud, StageTimes
+from mural.types import Boxes, Detections, Frame, PointCloud, PointCloudError, StageTimes
 
 
 @pytest.fixture(scope="module")
@@ -108,6 +109,24 @@ def test_methods_warm_up_on_the_first_frames_before_anything_counts() -> None:
     method = Scripted(([(False, 7)] * 2 + [(True, k) for k in range(4)]) * 2)
     result, = run_deadline_benchmarks([method], frames, [0.1, 0.2], 0.25, warmup_frames=2)
     assert method.script == [] and [p.num_missed for p in result.points] == [0, 0]
+
+
+def test_resolution_warm_up_skips_frames_with_nothing_in_range() -> None:
+    frames = make_frames(scenes=1, per_scene=2)
+    empty = dataclasses.replace(frames[0], cloud=PointCloud(np.zeros((0, 5), np.float32)))
+
+    class Warmable(Scripted):
+        warmed: list[int]
+
+        def warm_up(self, cloud):  # type: ignore[no-untyped-def]
+            if cloud.num_points == 0:
+                raise PointCloudError("warm_up needs a cloud with points in range: empty")
+            self.warmed.append(cloud.num_points)
+
+    method = Warmable([(True, 1)] * 4)
+    method.warmed = []
+    run_deadline_benchmarks([method], [empty, frames[1]], [0.1], 0.25, warmup_frames=2)
+    assert method.warmed == [frames[1].cloud.num_points]  # the empty frame was passed over
 
 
 def test_forecasting_methods_stand_in_with_their_forecast() -> None:

@@ -77,7 +77,7 @@ class RuntimeMethod:
     name: str
     score_threshold: float = DEFAULT_SCORE
     vel_sigma: float | None = None  # m/s: the model's measured velocity error (see velocity_sigma)
-    warmed: bool = False  # every resolution has run once in this process (measured timing)
+    warmed: bool = False  # the detector has run each of its resolutions once (measured timing)
 
     def reset(self, seed: int) -> None:
         self.detector.reset(seed=seed)

@@ -30,7 +30,7 @@ from mural.anytime.runtime import ABLATION, AnytimeDetector, Result, RuntimeOpti
 from mural.atomic import atomic_write_json
 from mural.eval.metrics import evaluate
 from mural.eval.trace import TraceWriter, trace_record
-from mural.types import Detections, Frame
+from mural.types import Detections, Frame, PointCloudError
 
 DEFAULT_PERIOD = 0.25
 
@@ -220,11 +220,21 @@ def warm_up(methods: Sequence[Method], frames: Sequence[Frame], deadline: float)
     encoder where later ones took 31-37 (2026-12-15), which a deadline sweep would count as
     misses of the scheduler."""
     for m in methods:
-        if frames and hasattr(m, "warm_up"):
-            m.warm_up(frames[0].cloud)
+        if hasattr(m, "warm_up"):
+            _warm_up_resolutions(m, frames)
     for frame in frames:
         for m in methods:
             m.detect(frame.cloud, deadline, now=frame.timestamp, ego_pose=frame.ego_pose)
+
+
+def _warm_up_resolutions(method: AnytimeDetector, frames: Sequence[Frame]) -> None:
+    """On the first of ``frames`` with points in range (none: no warm-up beyond the frames)."""
+    for frame in frames:
+        try:
+            method.warm_up(frame.cloud)
+            return
+        except PointCloudError:
+            continue
 
 
 def point_of(method: Method, frames: Sequence[Frame], deadline: float, run: ProtocolRun,
