@@ -15,12 +15,14 @@ from __future__ import annotations
 import argparse
 import sys
 from collections import Counter
+from collections.abc import Iterator
 
 from tqdm import tqdm
 
 from mural.closedloop.recording import FIRST_TRAINING_SEED, record_drive
 from mural.closedloop.scenarios import HAZARD_SCENARIOS
 from mural.data.dataset import cache_frames, cache_key
+from mural.types import Frame
 
 SCENARIOS = (*HAZARD_SCENARIOS, "dense_urban")
 
@@ -48,13 +50,19 @@ def main(argv: list[str] | None = None) -> int:
     if cache_key(args.out) == key:
         print(f"{args.out}: already holds these drives")
         return 0
-    frames = []
-    for name, seed in tqdm([(s, k) for s in scenarios for k in seeds], desc="drives"):
-        every = args.dense_every if name == "dense_urban" and args.dense_every else args.every
-        frames += record_drive(name, seed, every, min(args.near_every, every))
-    cache_frames(frames, args.out, key)
-    per = Counter(f.scene.rsplit("_", 1)[0].removeprefix("drive_") for f in frames)
-    print(f"wrote {len(frames)} keyframes to {args.out}: {dict(per)}")
+    per: Counter[str] = Counter()
+
+    def drives() -> Iterator[Frame]:
+        # one drive's keyframes in memory at a time: 36 hazard drives kept every 0.1 s near
+        # the hazard filled the 24 GB of RAM here before the first was written
+        for name, seed in tqdm([(s, k) for s in scenarios for k in seeds], desc="drives"):
+            every = args.dense_every if name == "dense_urban" and args.dense_every else args.every
+            for frame in record_drive(name, seed, every, min(args.near_every, every)):
+                per[name] += 1
+                yield frame
+
+    cache_frames(drives(), args.out, key)
+    print(f"wrote {sum(per.values())} keyframes to {args.out}: {dict(per)}")
     return 0
 
 
