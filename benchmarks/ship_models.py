@@ -162,14 +162,21 @@ def recipe_of(run: str, run_dir: Path, meta: CheckpointMeta,
                                           "extra_caches")},
         "train_seconds": round(log.train_seconds, 1),
         "elapsed_seconds": round(log.elapsed_seconds, 1),
-        "command": ("python benchmarks/drive_frames.py && " if data.get("extra_caches") else "")
-        + "python benchmarks/train_baselines.py --runs " + " ".join(run_chain(run, recipes)),
+        "command": retrain_command(run, recipes),
     }
     init_log = run_dir.parent / str(init_from) / "log.jsonl"
     if init_from and init_log.is_file():
         # a fine-tuned model's cost includes the run it started from
         out["init_train_seconds"] = round(_training_log(init_log).train_seconds, 1)
     return out
+
+
+def retrain_command(run: str, recipes: dict[str, Run]) -> str:
+    """The shell line that rebuilds ``run``: the recordings of its chain's frame caches, then
+    the chain's training runs."""
+    chain = run_chain(run, recipes)
+    records = [c for name in chain if name in recipes for c in recipes[name].record_commands()]
+    return " && ".join([*records, "python benchmarks/train_baselines.py --runs " + " ".join(chain)])
 
 
 def run_chain(run: str, recipes: dict[str, Run]) -> list[str]:

@@ -35,6 +35,10 @@ class Run:
     lr: float | None = None  # peak of the one-cycle schedule; None: the config's
     extra_caches: tuple[str, ...] = ()  # frame caches added to the data (repo-relative)
     code_weights: tuple[float, ...] | None = None  # the head's regression weights; None: config's
+    record: tuple[str, ...] = ()  # the drive_frames.py arguments that write its extra caches
+
+    def record_commands(self) -> list[str]:
+        return [f"python benchmarks/drive_frames.py {a}" for a in self.record]
 
     def train_overrides(self, runs_dir: Path) -> dict[str, object]:
         out: dict[str, object] = {}
@@ -80,15 +84,28 @@ RUNS: dict[str, Run] = {
     # keyframes of oracle drives through the closed-loop scenarios at seeds 1000-1005
     # (evaluation uses 0-9), recorded by benchmarks/drive_frames.py first.
     "mural_pp_drive": Run(PP, ALL, epochs=1, init_from="mural_pp_ft", lr=0.001,
-                          extra_caches=("cache/drive_train",)),
+                          extra_caches=("cache/drive_train",), record=("--out cache/drive_train",)),
     # mural_pp_drive with velocity weighted as much as the box (CenterPoint's 0.2 left the
     # small model's velocities near zero for crossing traffic: devkit mAVE 2.6 m/s), two more
     # gentle cycles, for the closed loop's crossing truck; the drives are recorded again with
     # dense_urban kept every 0.5 s (its double-parked vans, seen from close behind, got yaws
-    # 45 degrees off that stalled the ego):
-    #     python benchmarks/drive_frames.py --out cache/drive_train2 --dense-every 0.5
+    # 45 degrees off that stalled the ego).
     "mural_pp_vel": Run(PP, ALL, epochs=2, init_from="mural_pp_drive", lr=0.001,
-                        extra_caches=("cache/drive_train2",), code_weights=(1.0,) * 10),
+                        extra_caches=("cache/drive_train2",), code_weights=(1.0,) * 10,
+                        record=("--out cache/drive_train2 --dense-every 0.5",)),
+    # mural_pp_drive, one more gentle cycle with the hazards' first moments kept densely: the
+    # closed loop's collisions come from late, low-score first detections of the emerging
+    # truck / pedestrian, not from latency. Sixteen truck and jaywalker drives (seeds
+    # 1000-1015) kept every 0.2 s while the hazard is near (merge left out: its car is seen
+    # from the start, and its 1283 keyframes would have made the cycle 2 h here), and dense
+    # urban every second (8 drives). It starts from the shipped model where that run is gone:
+    # copy reference/mural_pp_drive.{safetensors,json} to runs/mural_pp_drive/model.*.
+    "mural_pp_drive3": Run(PP, ALL, epochs=1, init_from="mural_pp_drive", lr=0.001,
+                           extra_caches=("cache/drive_hazards", "cache/drive_dense"),
+                           record=("--out cache/drive_hazards --scenarios truck,jaywalker "
+                                   "--seeds 16 --near-every 0.2",
+                                   "--out cache/drive_dense --scenarios dense_urban --seeds 8 "
+                                   "--dense-every 1")),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.

@@ -496,3 +496,33 @@ def test_completion_check_is_undecided_when_the_finest_baseline_stalls() -> None
                              "fixed:0.5": safe_but_stalled})
     assert mural_stalled["mural_within_15pct_of_finest"] is False
     assert mural_stalled["fixed_good_at_both"] == []  # its median is a stall, not quick
+
+
+def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> None:  # noqa: ANN001
+    from mural.closedloop.runner import (
+        RECORD_VERSION,
+        SimSetup,
+        StaleRunError,
+        _loop_dict,
+        run_file,
+        run_many,
+        stale_reason,
+    )
+
+    setup = SimSetup(checkpoint="a.safetensors", checkpoint_sha256="aaa", vel_sigma=2.0)
+    rec = {"version": RECORD_VERSION, "setup": setup.describe(),
+           "loop": _loop_dict(dataclasses.replace(DEFAULT_LOOP, snapshot_every=8))}
+    assert stale_reason(rec, setup, DEFAULT_LOOP, "mural") is None  # pictures do not count
+    other = dataclasses.replace(setup, checkpoint_sha256="bbb")
+    assert "checkpoint_sha256 'aaa', not 'bbb'" in stale_reason(rec, other, DEFAULT_LOOP, "mural")
+    assert stale_reason(rec, other, DEFAULT_LOOP, "oracle:50") is None  # no model reaches it
+    slower = dataclasses.replace(setup, device_factor=2.0)
+    assert "device_factor" in stale_reason(rec, slower, DEFAULT_LOOP, "fixed:0.25")
+    tracker = dataclasses.replace(DEFAULT_LOOP.tracker, gate=5.0)
+    looser = dataclasses.replace(DEFAULT_LOOP, tracker=tracker)
+    assert "loop settings" in stale_reason(rec, setup, looser, "oracle:50")
+    path = run_file(tmp_path, "truck", "oracle:50", 0)
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(rec))
+    with pytest.raises(StaleRunError, match="truck__oracle_50__000.json.*another output folder"):
+        run_many(setup, ["truck"], ["oracle:50"], [0], tmp_path, looser, progress=False)

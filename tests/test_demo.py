@@ -144,6 +144,19 @@ def test_a_model_over_the_size_limit_is_refused(shipped: tuple[Path, dict],
     assert not (tmp_path / "ref" / "mural_pp_synth.safetensors").exists()
 
 
+def test_retrain_command_records_the_chains_caches_before_training() -> None:
+    runs = {"base": ship_models.Run("c.yaml", [0.25]),
+            "drive": ship_models.Run("c.yaml", [0.25], init_from="base", extra_caches=("cache/a",),
+                                     record=("--out cache/a",)),
+            "more": ship_models.Run("c.yaml", [0.25], init_from="drive", extra_caches=("cache/b",),
+                                    record=("--out cache/b --seeds 3",))}
+    assert ship_models.retrain_command("more", runs) == (
+        "python benchmarks/drive_frames.py --out cache/a && "
+        "python benchmarks/drive_frames.py --out cache/b --seeds 3 && "
+        "python benchmarks/train_baselines.py --runs base drive more")
+    assert ship_models.retrain_command("base", runs) == "python benchmarks/train_baselines.py --runs base"
+
+
 def test_missing_required_run_says_how_to_train_it(tmp_path: Path, capsys) -> None:
     (tmp_path / "runs").mkdir()
     with pytest.raises(ship_models.ShipError, match="train_baselines.py --runs mural_pp"):

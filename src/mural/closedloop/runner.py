@@ -130,10 +130,35 @@ def _loop_dict(config: LoopConfig) -> dict[str, Any]:
     return json.loads(json.dumps(asdict(config), default=str))
 
 
+class StaleRunError(ValueError):
+    """A finished run in the folder was made with another setup than the one asked for."""
+
+
+#: The setup fields a detector run's result depends on. An oracle depends on none of them:
+#: its boxes are the truth, at its own latency, into the loop's tracker.
+_DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoint_sha256",
+                   "device_factor", "latency_device")
+
+
+def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig,
+                 method: str) -> str | None:  # fmt: skip
+    """Why a finished run does not answer this setup and loop config (None: it does)."""
+    have, want = rec.get("setup", {}), setup.describe()
+    for key in () if method.startswith("oracle") else _DETECTOR_SETUP:
+        if have.get(key) != want.get(key):
+            return f"{key} {have.get(key)!r}, not {want.get(key)!r}"
+    loops = [dict(rec.get("loop", {})), _loop_dict(config)]
+    for loop in loops:
+        loop.pop("snapshot_every", None)  # pictures only
+    return None if loops[0] == loops[1] else "other loop settings (tracker, planner, vehicle)"
+
+
 def run_many(setup: SimSetup, scenarios: Sequence[str], methods: Sequence[str],
              seeds: Sequence[int], out_dir: str | Path, config: LoopConfig = DEFAULT_LOOP,
              progress: bool = True, snapshot_every: int = 8) -> list[dict[str, Any]]:
-    """Every (scenario, method, seed); finished runs are read back, not run again."""
+    """Every (scenario, method, seed); finished runs are read back, not run again. A finished
+    run made with another checkpoint, latency profile or loop config raises
+    :class:`StaleRunError` (mixing them would report numbers of no one setup)."""
     for s in scenarios:
         build_scenario(s, 0)  # fail on a bad name before any work
     built = {m: setup.method(m) for m in methods}
@@ -148,6 +173,9 @@ def run_many(setup: SimSetup, scenarios: Sequence[str], methods: Sequence[str],
     for s, m, seed in jobs:
         path = run_file(out_dir, s, m, seed)
         rec = load_record(path)
+        if rec is not None and (why := stale_reason(rec, setup, config, m)):
+            raise StaleRunError(f"{path}: a finished run made with {why}; give another output "
+                                "folder, or delete the file to run it again")
         if rec is None:
             cfg = config if seed != first else _with_snapshots(config, snapshot_every)
             rec = run_record(setup, s, built[m], seed, cfg)
