@@ -25,6 +25,7 @@ time is in each run's JSON (``metrics.wall_s``, ``metrics.detector_wall_s``).
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -35,7 +36,7 @@ from mural.atomic import atomic_write
 from mural.closedloop.cli import parse_vel_sigma  # noqa: E402
 from mural.closedloop.methods import DEFAULT_SCORE  # noqa: E402
 from mural.closedloop.report import method_order, write_report  # noqa: E402
-from mural.closedloop.runner import load_sim_setup, run_many  # noqa: E402
+from mural.closedloop.runner import StaleRunError, load_sim_setup, run_many  # noqa: E402
 from mural.closedloop.scenarios import SCENARIOS  # noqa: E402
 from mural.eval.deadline import machine_info  # noqa: E402
 
@@ -107,9 +108,12 @@ def main() -> None:
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()
     dense_seeds = args.seeds if args.dense_seeds is None else args.dense_seeds
-    records = [r for name in scenarios for r in run_many(
-        setup, [name], methods, range(dense_seeds if name == "dense_urban" else args.seeds),
-        args.work)]
+    try:
+        records = [r for name in scenarios for r in run_many(
+            setup, [name], methods, range(dense_seeds if name == "dense_urban" else args.seeds),
+            args.work)]
+    except StaleRunError as err:
+        sys.exit(f"closed_loop: error: {err}")
     pictured = [r for r in records if r["trace"]["snapshots"]]
     strip = next((r for r in pictured if r["metrics"]["method"] == "mural"
                   and r["metrics"]["kind"] == "hazard"), pictured[0] if pictured else None)
