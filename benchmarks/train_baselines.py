@@ -100,6 +100,8 @@ RUNS: dict[str, Run] = {
     # from the start, and its 1283 keyframes would have made the cycle 2 h here), and dense
     # urban every second (8 drives). It starts from the shipped model where that run is gone:
     # copy reference/mural_pp_drive.{safetensors,json} to runs/mural_pp_drive/model.*.
+    # Not shipped (2026-12-17): in the closed loop MURAL collided as often (13/30: truck 8,
+    # merge 4, jaywalker 1) and stalled once in dense urban, while the fixed sizes gained.
     "mural_pp_drive3": Run(PP, ALL, epochs=1, init_from="mural_pp_drive", lr=0.001,
                            extra_caches=("cache/drive_hazards", "cache/drive_dense"),
                            record=("--out cache/drive_hazards --scenarios truck,jaywalker "
