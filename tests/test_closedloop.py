@@ -498,6 +498,21 @@ def test_completion_check_is_undecided_when_the_finest_baseline_stalls() -> None
     assert mural_stalled["fixed_good_at_both"] == []  # its median is a stall, not quick
 
 
+def test_a_fixed_size_no_worse_than_mural_anywhere_is_named() -> None:
+    from mural.closedloop.report import _checks
+
+    def row(collisions: int, completed: int, median: float) -> dict:
+        return {"dense": {"runs": 10, "completed": completed, "median_time_s": median},
+                "hazard": {"runs": 30, "collisions": collisions, "hazard_not_met": 0}}
+
+    checks = _checks({"mural": row(13, 9, 33.9), "fixed:0.25": row(17, 10, 32.8),
+                      "fixed:0.32": row(13, 9, 33.0), "fixed:0.5": row(10, 6, 43.2)})
+    assert checks["no_fixed_good_at_both"] is True  # every one collides
+    assert checks["fixed_at_least_as_good_as_mural"] == ["fixed:0.32"]
+    beaten = _checks({"mural": row(13, 10, 38.5), "fixed:0.32": row(12, 3, 70.0)})
+    assert beaten["fixed_at_least_as_good_as_mural"] == []
+
+
 def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> None:  # noqa: ANN001
     from mural.closedloop.runner import (
         RECORD_VERSION,

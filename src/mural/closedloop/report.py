@@ -154,7 +154,21 @@ def _checks(rows: dict[str, Any]) -> dict[str, Any]:
                 good.append(m)
         out["fixed_good_at_both"] = good
         out["no_fixed_good_at_both"] = not good
+        if mural and mural["hazard"].get("runs") and mural["dense"].get("runs"):
+            out["fixed_at_least_as_good_as_mural"] = [
+                m for _, m in fixed if _at_least_as_good(rows[m], mural)]
     return out
+
+
+def _at_least_as_good(row: dict[str, Any], mural: dict[str, Any]) -> bool:
+    """No more hazard collisions, as many dense runs completed, a median no slower: while
+    every method collides, ``fixed_good_at_both`` is empty for any model, and this says
+    whether MURAL still beats each fixed size somewhere."""
+    d, h, md, mh = row["dense"], row["hazard"], mural["dense"], mural["hazard"]
+    if not (d.get("runs") and h.get("runs")):
+        return False
+    return (h["collisions"] <= mh["collisions"] and d["completed"] >= md["completed"]
+            and d["median_time_s"] <= md["median_time_s"])
 
 
 # ---------------------------------------------------------------- tables
