@@ -7,6 +7,7 @@ import argparse
 import dataclasses
 import json
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -195,8 +196,8 @@ def test_planner_holds_slow_tracks_still() -> None:
 
 def test_planner_ignores_a_still_box_beside_the_ego_but_not_one_ahead_or_moving() -> None:
     """A van in the next lane whose box a yaw error turns into the corridor: beside the ego
-    (near end behind the front bumper) it does not stop it; ahead of the bumper, or moving,
-    it does."""
+    (near end behind the front bumper) it does not stop it; ahead of the bumper, moving, or
+    centred in the corridor, it does."""
     route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
     ego = from_centre(0.0, EGO_Y, 0.0, 2.0)
     van = dict(length=5.5, width=2.1, yaw=0.8)
@@ -204,6 +205,13 @@ def test_planner_ignores_a_still_box_beside_the_ego_but_not_one_ahead_or_moving(
     assert plan(ego, route, [_car(8.0, EGO_Y - 3.5, **van)], 8.0).reason == "stop"
     moving = plan(ego, route, [_car(1.0, EGO_Y - 3.5, vx=1.0, **van)], 8.0)
     assert moving.reason == "stop" and moving.accel == -7.0
+    # a truck across the ego's lane, 2 m ahead of the stopped ego's bumper but boxed along the
+    # road (a yaw error), so its box reaches behind the bumper: it is ahead, not beside
+    stopped = dataclasses.replace(ego, v=0.0)
+    truck = _car(DEFAULT_PARAMS.length / 2 + 2.0 + 1.25, EGO_Y - 0.3, length=6.8, width=2.5,
+                 yaw=math.pi)
+    held = plan(stopped, route, [truck], 8.0)
+    assert held.reason == "stop" and held.accel <= 0.0 and held.v_allowed == 0.0
 
 
 def test_planner_holds_a_vehicle_whose_speed_is_within_its_noise() -> None:
@@ -382,6 +390,18 @@ def test_jaywalker_needs_a_fast_reaction() -> None:
     assert slow.collided and slow.collision_kind == "pedestrian" and slow.hazard_collision
 
 
+def test_truck_tests_latency_once_a_detector_sees_it() -> None:
+    # an oracle that needs 200 points of the truck (an early detector): MURAL's budget at
+    # 8 m/s stops, the finest fixed model's time does not (seed 2)
+    def run(ms: float) -> Any:
+        sc = dataclasses.replace(build_scenario("truck", 2), time_limit=8.0)
+        return run_closed_loop(sc, Oracle(ms / 1e3, min_points=200))[0]
+
+    fast, slow = run(150.0), run(250.0)
+    assert fast.hazard_triggered and not fast.collided
+    assert slow.hazard_collision and slow.collision_kind == "truck"
+
+
 # ---------------------------------------------------------------- CLI and report
 
 
@@ -523,21 +543,29 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
         run_many,
         stale_reason,
     )
+    from mural.closedloop.scenarios import scenario_sha256
 
     setup = SimSetup(checkpoint="a.safetensors", checkpoint_sha256="aaa", vel_sigma=2.0)
-    rec = {"version": RECORD_VERSION, "setup": setup.describe(),
+    truck = scenario_sha256("truck", 0)
+    rec = {"version": RECORD_VERSION, "setup": setup.describe(), "scenario_sha256": truck,
            "loop": _loop_dict(dataclasses.replace(DEFAULT_LOOP, snapshot_every=8))}
-    assert stale_reason(rec, setup, DEFAULT_LOOP, "mural") is None  # pictures do not count
+    assert stale_reason(rec, setup, DEFAULT_LOOP, "mural", truck) is None  # pictures do not count
     other = dataclasses.replace(setup, checkpoint_sha256="bbb")
-    assert "checkpoint_sha256 'aaa', not 'bbb'" in stale_reason(rec, other, DEFAULT_LOOP, "mural")
-    assert stale_reason(rec, other, DEFAULT_LOOP, "oracle:50") is None  # no model reaches it
+    assert "checkpoint_sha256 'aaa', not 'bbb'" in stale_reason(rec, other, DEFAULT_LOOP, "mural", truck)
+    assert stale_reason(rec, other, DEFAULT_LOOP, "oracle:50", truck) is None  # no model reaches it
     slower = dataclasses.replace(setup, device_factor=2.0)
-    assert "device_factor" in stale_reason(rec, slower, DEFAULT_LOOP, "fixed:0.25")
+    assert "device_factor" in stale_reason(rec, slower, DEFAULT_LOOP, "fixed:0.25", truck)
     tracker = dataclasses.replace(DEFAULT_LOOP.tracker, gate=5.0)
     looser = dataclasses.replace(DEFAULT_LOOP, tracker=tracker)
-    assert "loop settings" in stale_reason(rec, setup, looser, "oracle:50")
+    assert "loop settings" in stale_reason(rec, setup, looser, "oracle:50", truck)
+    # another seed's world (or an edited scenario) has another digest; oracles too
+    assert truck != scenario_sha256("truck", 1) == scenario_sha256("truck", 1)
+    moved = stale_reason(rec, setup, DEFAULT_LOOP, "oracle:50", scenario_sha256("truck", 1))
+    assert moved is not None and "the scenario changed" in moved
     path = run_file(tmp_path, "truck", "oracle:50", 0)
     path.parent.mkdir(parents=True)
     path.write_text(json.dumps(rec))
     with pytest.raises(StaleRunError, match="truck__oracle_50__000.json.*another output folder"):
         run_many(setup, ["truck"], ["oracle:50"], [0], tmp_path, looser, progress=False)
+    fresh = run_many(setup, ["truck"], ["oracle:50"], [0], tmp_path, progress=False)
+    assert fresh[0] == rec  # the same setup and scenario: read back, not run again

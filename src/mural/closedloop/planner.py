@@ -10,11 +10,14 @@ box centre jumps with its yaw errors, and the small models' velocities are noisy
 m/s; pedestrians are exempt, as their walk is within that noise). A predicted
 box that overlaps the corridor (the ego's width plus ``corridor_margin`` on each side, along
 the route) ahead of the ego is a conflict: the ego must stop ``stop_gap`` metres before the
-nearest one. A still track whose near end is already behind the front bumper is not one:
-stopping cannot keep clear of what stands beside the ego (if it really reaches into the
-corridor the two have touched), and a van beside the lane whose box a yaw error turns into
-the corridor would otherwise hold the ego there for good; as in Autoware's obstacle stop
-planner, only what lies ahead of the front bumper stops the ego. A pedestrian or cyclist
+nearest one. A still track beside the corridor (its centre outside it) whose near end is
+already behind the front bumper is not one: stopping cannot keep clear of what stands beside
+the ego (if it really reaches into the corridor the two have touched), and a van beside the
+lane whose box a yaw error turns into the corridor would otherwise hold the ego there for
+good; as in Autoware's obstacle stop planner, only what lies ahead of the front bumper stops
+the ego. One centred in the corridor is ahead whatever its box says: a truck standing across
+the lane, seen nose-on and boxed along the road, reaches behind the bumper of an ego stopped
+2 m short of it, and must not let that ego creep into it. A pedestrian or cyclist
 predicted within ``caution_margin`` of the corridor ahead limits the speed to
 ``caution_speed`` (one standing at the kerb may step out). Speed limits are turned into
 allowed speeds with the comfortable deceleration; above the allowed speed for a
@@ -111,7 +114,7 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         ahead = (ext.s + ext.half_s[:, None] > s_ego) & (near_end - front < cfg.lookahead)
         lateral = np.abs(ext.d) - ext.half_d[:, None]
         corridor = params.width / 2 + cfg.corridor_margin
-        alongside = ext.still[:, None] & (near_end < front)
+        alongside = ext.still[:, None] & (near_end < front) & (np.abs(ext.d) > corridor)
         conflict = ahead & ~alongside & (lateral <= corridor)
         if conflict.any():
             gap_min = float(np.min(np.where(conflict, near_end - front, np.inf)))

@@ -24,12 +24,14 @@ from mural.closedloop.methods import (
     device_factor_for,
     velocity_sigma,
 )
-from mural.closedloop.scenarios import build_scenario
+from mural.closedloop.scenarios import build_scenario, scenario_sha256
 
 # 2: the planner ignores still tracks beside the ego; 3: and holds vehicles whose speed is
 # within their noise; 4: emulated dense and post follow the attribute path that ran, which
-# the runtime takes only where its calibration says it pays (older records are run again)
-RECORD_VERSION = 4
+# the runtime takes only where its calibration says it pays; 5: a still track centred in the
+# corridor stops the ego even where its box reaches behind the bumper (older records are run
+# again)
+RECORD_VERSION = 5
 
 
 @dataclass
@@ -122,6 +124,7 @@ def run_record(setup: SimSetup, scenario: str, method: ClosedLoopMethod, seed: i
     from mural.eval.deadline import machine_info
 
     return {"version": RECORD_VERSION, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "scenario_sha256": scenario_sha256(scenario, seed),
             "setup": setup.describe(), "loop": _loop_dict(config), "machine": machine_info(),
             "metrics": metrics.to_dict(), "trace": trace.to_dict()}
 
@@ -140,9 +143,13 @@ _DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoin
                    "device_factor", "latency_device")
 
 
-def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig,
-                 method: str) -> str | None:  # fmt: skip
-    """Why a finished run does not answer this setup and loop config (None: it does)."""
+def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig, method: str,
+                 scenario_digest: str) -> str | None:  # fmt: skip
+    """Why a finished run does not answer this setup, loop config and scenario (its
+    :func:`scenario_sha256`) (None: it does)."""
+    have_digest = rec.get("scenario_sha256")
+    if have_digest != scenario_digest:
+        return f"scenario_sha256 {have_digest!r}, not {scenario_digest!r} (the scenario changed)"
     have, want = rec.get("setup", {}), setup.describe()
     for key in () if method.startswith("oracle") else _DETECTOR_SETUP:
         if have.get(key) != want.get(key):
@@ -157,8 +164,8 @@ def run_many(setup: SimSetup, scenarios: Sequence[str], methods: Sequence[str],
              seeds: Sequence[int], out_dir: str | Path, config: LoopConfig = DEFAULT_LOOP,
              progress: bool = True, snapshot_every: int = 8) -> list[dict[str, Any]]:
     """Every (scenario, method, seed); finished runs are read back, not run again. A finished
-    run made with another checkpoint, latency profile or loop config raises
-    :class:`StaleRunError` (mixing them would report numbers of no one setup)."""
+    run made with another checkpoint, latency profile, loop config or version of its scenario
+    raises :class:`StaleRunError` (mixing them would report numbers of no one setup)."""
     for s in scenarios:
         build_scenario(s, 0)  # fail on a bad name before any work
     built = {m: setup.method(m) for m in methods}
@@ -173,7 +180,8 @@ def run_many(setup: SimSetup, scenarios: Sequence[str], methods: Sequence[str],
     for s, m, seed in jobs:
         path = run_file(out_dir, s, m, seed)
         rec = load_record(path)
-        if rec is not None and (why := stale_reason(rec, setup, config, m)):
+        digest = scenario_sha256(s, seed)
+        if rec is not None and (why := stale_reason(rec, setup, config, m, digest)):
             raise StaleRunError(f"{path}: a finished run made with {why}; give another output "
                                 "folder, or delete the file to run it again")
         if rec is None:

@@ -16,14 +16,20 @@ on y = 0, the ego drives in the +x direction's lane 0 (y = -lane_width / 2).
 
 The hazards start when the ego passes a trigger line, so they meet the ego the same way
 whatever it did before; they are tuned so that a detector with a short reaction time stops
-and one with a long reaction time (latency) does not (see tests/test_closedloop.py).
+and one with a long reaction time (latency) does not (see tests/test_closedloop.py and
+benchmarks/hazard_reaction.py). :func:`scenario_sha256` is a digest of what a scenario builds
+for a seed: finished runs record it, so an edited scenario's old runs are not read back.
 """
 
 from __future__ import annotations
 
+import functools
+import hashlib
+import json
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any
 
 import numpy as np
 
@@ -287,12 +293,17 @@ def truck(seed: int) -> Scenario:
     speed = float(rng.uniform(6.0, 7.0))
     y0 = -(hw + SIDEWALK + 2.0 + size[0] / 2)
     y1 = LANE + 2.0
-    # it stops across lanes 1 and 0 (waiting to turn, say) for 3 s, then drives on
+    # it stops across lanes 1 and 0 (waiting to turn, say) for 3 s, then drives on. It starts
+    # when the ego is 24.5-27 m from the trigger: an oracle that needs 200 points of the truck
+    # (an early detector; the reference ones first find it at 90-1,400) stops in every seed at
+    # 150 ms and collides in most at 250 ms; at 21.5-24 m it collided in most at 150 ms too,
+    # so the scenario tested how early a detector sees a half-hidden truck, not its latency
+    # (benchmarks/hazard_reaction.py)
     t_in = (EGO_Y - y0) / speed
     m = Scripted((x_t, y0), math.pi / 2,
                  np.array([0.0, t_in, t_in + 3.0, t_in + 3.0 + (y1 - EGO_Y) / speed]),
                  np.array([[0.0, 0.0], [0.0, EGO_Y - y0], [0.0, EGO_Y - y0], [0.0, y1 - y0]]),
-                 trigger_gap=float(rng.uniform(21.5, 24.0)))
+                 trigger_gap=float(rng.uniform(24.5, 27.0)))
     k = b.target("truck", x_t, y0, math.pi / 2, motion=m, role="moving", size=size)
     return _hazard("truck", b, road, length, m, k, seed)
 
@@ -337,3 +348,32 @@ def build_scenario(name: str, seed: int) -> Scenario:
     if name not in SCENARIOS:
         raise ScenarioError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
     return SCENARIOS[name](int(seed))
+
+
+@functools.lru_cache(maxsize=256)
+def scenario_sha256(name: str, seed: int) -> str:
+    """A digest of everything the scenario builds for this seed (layout, meshes, route, scripts):
+    a finished run records it, so a run of an older version of a scenario is not read back as
+    one of the current version."""
+    blob = json.dumps(_canonical(build_scenario(name, seed)), sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _canonical(x: Any) -> Any:
+    if is_dataclass(x) and not isinstance(x, type):
+        return [type(x).__name__, {f.name: _canonical(getattr(x, f.name)) for f in fields(x)}]
+    if isinstance(x, np.ndarray):
+        # rounded: the last bits of trigonometry may differ between platforms' maths libraries
+        a = np.round(x, 6) if x.dtype.kind == "f" else x
+        return [str(x.dtype), list(x.shape), hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()]
+    if isinstance(x, (list, tuple)):
+        return [_canonical(v) for v in x]
+    if isinstance(x, dict):
+        return {str(k): _canonical(v) for k, v in x.items()}
+    if isinstance(x, np.generic):
+        return _canonical(x.item())
+    if isinstance(x, float):
+        return repr(round(x, 6))
+    if x is None or isinstance(x, (bool, int, str)):
+        return x
+    raise TypeError(f"scenario_sha256: no canonical form for {type(x).__name__}")
