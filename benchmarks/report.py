@@ -333,6 +333,16 @@ def hazard_visibility_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+def hazard_reaction_section(d: dict) -> list[str]:
+    """Oracle collisions per hazard by latency and points needed: what each hazard tests."""
+    table = (RESULTS / "hazard_reaction.md").read_text().strip()
+    return ["## Hazard reaction time (`benchmarks/hazard_reaction.py`)", "",
+            f"_Commit {d.get('commit')}; no model: true boxes after a fixed latency. A hazard "
+            "tests latency where the 150 ms column (MURAL's budget at 8 m/s) has no collision "
+            "and the 250 ms one (the finest fixed size on the emulated device) has some._", "",
+            table, ""]
+
+
 SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("baselines", "benchmarks/baselines.py", baselines_section),
     ("sim_speed", "benchmarks/sim_speed.py", sim_section),
@@ -347,6 +357,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("deadlines_pn", "benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors",
      partial(deadlines_section, folder="deadlines_pn")),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
+    ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_synth.safetensors", hazard_visibility_section),
     ("hazard_visibility_drive", "benchmarks/hazard_visibility.py --checkpoint "

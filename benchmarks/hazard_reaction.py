@@ -1,0 +1,107 @@
+"""How much reaction time does each hazard leave? Oracle collisions by latency and visibility.
+
+A hazard scenario should test latency: a detector that sees the hazard as soon as a real one
+could and answers within MURAL's budget at 8 m/s (150 ms) stops; one that answers in the
+finest fixed model's time (250 ms on the emulated device) does not. Whether that holds
+depends on the scenario alone, so this script measures it with oracles, no model: true boxes
+of every object hit by at least ``min_points`` points of the newest sweep, after a fixed
+latency, into the closed loop's tracker and planner. ``min_points`` 5 is the closed-loop
+oracle; 200 stands for a detector that finds a half-hidden vehicle early (the reference
+models first find the emerging truck at 90 to 1,400 points: ``hazard_visibility_drive.json``).
+
+``--trigger-shift M`` moves every hazard's trigger line M metres farther from the ego (the
+hazard starts earlier): the knob for tuning a scenario, reported with the table.
+
+    .venv/bin/python benchmarks/hazard_reaction.py   # benchmarks/results/hazard_reaction.{json,md}
+"""
+
+from __future__ import annotations
+
+import argparse
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from functools import partial
+from pathlib import Path
+
+from provenance import git_commit
+from tqdm import tqdm
+
+from mural.atomic import atomic_write_json, atomic_write_text
+from mural.closedloop.loop import DEFAULT_LOOP, run_closed_loop
+from mural.closedloop.methods import Oracle
+from mural.closedloop.scenarios import HAZARD_SCENARIOS, build_scenario, scenario_sha256
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+@dataclass(frozen=True)
+class Cell:
+    scenario: str
+    latency_ms: float
+    min_points: int
+    collisions: list[int]  # seeds that collided with the hazard
+
+
+def run_cell(scenario: str, latency_ms: float, min_points: int, seeds: range,
+             shift: float) -> Cell:  # fmt: skip
+    hit = []
+    for seed in seeds:
+        sc = build_scenario(scenario, seed)
+        for m in sc.scripted:
+            m.trigger_gap += shift
+        metrics, _ = run_closed_loop(sc, Oracle(latency_ms / 1e3, min_points=min_points), DEFAULT_LOOP)
+        if metrics.hazard_collision:
+            hit.append(seed)
+    return Cell(scenario, latency_ms, min_points, hit)
+
+
+def _cell(spec: tuple[str, float, int], seeds: range, shift: float) -> Cell:
+    return run_cell(*spec, seeds, shift)
+
+
+def table(cells: list[Cell], seeds: int) -> str:
+    heads = sorted({(c.latency_ms, c.min_points) for c in cells})
+    lines = ["| Hazard | " + " | ".join(f"{ms:g} ms, {mp} pts" for ms, mp in heads) + " |",
+             "|---|" + "---:|" * len(heads)]
+    for s in dict.fromkeys(c.scenario for c in cells):
+        row = {(c.latency_ms, c.min_points): len(c.collisions) for c in cells if c.scenario == s}
+        lines.append(f"| {s} | " + " | ".join(f"{row[h]}/{seeds}" for h in heads) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", default=",".join(HAZARD_SCENARIOS), help="comma-separated hazards")
+    ap.add_argument("--latencies-ms", default="150,250", help="oracle latencies, comma-separated")
+    ap.add_argument("--min-points", default="5,200",
+                    help="points of the newest sweep an object needs to be seen, comma-separated")
+    ap.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1, as the closed loop's")
+    ap.add_argument("--trigger-shift", type=float, default=0.0,
+                    help="m added to every hazard's trigger gap (tuning only; 0: as defined)")
+    ap.add_argument("--jobs", type=int, default=2, help="processes (one cell each at a time)")
+    ap.add_argument("--out", default=str(RESULTS / "hazard_reaction"), help="writes OUT.json, OUT.md")
+    args = ap.parse_args()
+    scenarios = args.scenarios.split(",")
+    for s in scenarios:
+        build_scenario(s, 0)  # a bad name fails before any work
+    grid = [(s, float(ms), int(mp)) for s in scenarios for ms in args.latencies_ms.split(",")
+            for mp in args.min_points.split(",")]  # fmt: skip
+    seeds = range(args.seeds)
+    work = partial(_cell, seeds=seeds, shift=args.trigger_shift)
+    with ProcessPoolExecutor(args.jobs) as pool:  # cells are independent; order is kept
+        cells = list(tqdm(pool.map(work, grid), total=len(grid), desc="oracle cells", unit="cell"))
+    out = Path(args.out)
+    atomic_write_json(out.with_suffix(".json"), {
+        "commit": git_commit(), "seeds": args.seeds, "trigger_shift_m": args.trigger_shift,
+        "scenario_sha256": {s: [scenario_sha256(s, i) for i in seeds] for s in scenarios},
+        "cells": [asdict(c) for c in cells]})
+    text = (f"Oracle collisions with the hazard out of {args.seeds} seeds "
+            f"(trigger shift {args.trigger_shift:g} m), by latency and points needed to see it:\n\n"
+            + table(cells, args.seeds) + "\n")
+    atomic_write_text(out.with_suffix(".md"), text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
