@@ -6,8 +6,9 @@ finest fixed model's time (250 ms on the emulated device) does not. Whether that
 depends on the scenario alone, so this script measures it with oracles, no model: true boxes
 of every object hit by at least ``min_points`` points of the newest sweep, after a fixed
 latency, into the closed loop's tracker and planner. ``min_points`` 5 is the closed-loop
-oracle; 200 stands for a detector that finds a half-hidden vehicle early (the reference
-models first find the emerging truck at 90 to 1,400 points: ``hazard_visibility_drive.json``).
+oracle; 200 stands for a detector that finds a half-hidden vehicle early (the closed loop's
+model, ``mural_pp_drive``, first finds the emerging truck at 300 to 1,600 points:
+``hazard_visibility_drive.json``).
 
 ``--trigger-shift M`` moves every hazard's trigger line M metres farther from the ego (the
 hazard starts earlier): the knob for tuning a scenario, reported with the table.

@@ -295,7 +295,7 @@ def truck(seed: int) -> Scenario:
     y1 = LANE + 2.0
     # it stops across lanes 1 and 0 (waiting to turn, say) for 3 s, then drives on. It starts
     # when the ego is 24.5-27 m from the trigger: an oracle that needs 200 points of the truck
-    # (an early detector; the reference ones first find it at 90-1,400) stops in every seed at
+    # (an early detector; mural_pp_drive finds it at 300-1,600) stops in every seed at
     # 150 ms and collides in most at 250 ms; at 21.5-24 m it collided in most at 150 ms too,
     # so the scenario tested how early a detector sees a half-hidden truck, not its latency
     # (benchmarks/hazard_reaction.py)
