@@ -398,6 +398,22 @@ def ship(runs: Path, out: Path, limit: int = MAX_BYTES, specs: tuple[Shipped, ..
     return man
 
 
+def refresh_commands(out: Path, recipes: dict[str, Run] = RUNS) -> dict[str, Any]:
+    """Rewrite each shipped model's retrain command from the recipes, and the README; the
+    weights and everything measured about them stay as they are (the command is derived from
+    the recipes, not from the training run)."""
+    path = out / "MANIFEST.json"
+    if not path.is_file():
+        raise ShipError(f"{path}: no manifest to refresh (ship the models first)")
+    man = _read_json(path)
+    for m in man["models"]:
+        m["recipe"]["command"] = retrain_command(m["recipe"]["run"], recipes)
+    atomic_write_json(path, man)
+    atomic_write_text(out / "README.md", readme(man))
+    print(f"wrote {path} and {out / 'README.md'} (commands only)", flush=True)
+    return man
+
+
 def _kept_entries(out: Path, names: set[str]) -> dict[str, Entry]:
     """The existing manifest's entries for ``names`` whose files are still there unchanged."""
     path = out / "MANIFEST.json"
@@ -419,10 +435,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="output folder (default reference/)")
     p.add_argument("--only", default=None,
                    help="comma-separated models to rebuild; the others stay as shipped")
+    p.add_argument("--refresh-commands", action="store_true",
+                   help="only rewrite the manifest's retrain commands (from the recipes in "
+                        "train_baselines.py) and the README; no runs needed, weights untouched")
     args = p.parse_args(argv)
     only = {n for n in args.only.split(",") if n} if args.only else None
     try:
-        ship(Path(args.runs), Path(args.out), only=only)
+        if args.refresh_commands:
+            refresh_commands(Path(args.out))
+        else:
+            ship(Path(args.runs), Path(args.out), only=only)
     except (ShipError, ValueError) as err:
         print(f"ship_models: error: {err}", file=sys.stderr)
         return 2

@@ -83,6 +83,9 @@ RUNS: dict[str, Run] = {
     # The closed loop's model: mural_pp_ft, one more gentle cycle on the train recipe plus
     # keyframes of oracle drives through the closed-loop scenarios at seeds 1000-1005
     # (evaluation uses 0-9), recorded by benchmarks/drive_frames.py first.
+    # (its drives were recorded before the truck's trigger moved 3 m earlier and the planner
+    # stopped for still boxes centred in its lane, on 2026-12-17: a recording now differs in
+    # the truck drives at least, and so would a retrained model, slightly)
     "mural_pp_drive": Run(PP, ALL, epochs=1, init_from="mural_pp_ft", lr=0.001,
                           extra_caches=("cache/drive_train",), record=("--out cache/drive_train",)),
     # mural_pp_drive with velocity weighted as much as the box (CenterPoint's 0.2 left the

@@ -157,6 +157,26 @@ def test_retrain_command_records_the_chains_caches_before_training() -> None:
     assert ship_models.retrain_command("base", runs) == "python benchmarks/train_baselines.py --runs base"
 
 
+def test_refresh_commands_rewrites_only_the_retrain_lines(shipped: tuple[Path, dict],
+                                                          tmp_path: Path) -> None:
+    ref, _ = shipped
+    ref = Path(shutil.copytree(ref, tmp_path / "ref"))
+    man = json.loads((ref / "MANIFEST.json").read_text())
+    man["models"][0]["recipe"]["command"] = "python benchmarks/stale.py"
+    (ref / "MANIFEST.json").write_text(json.dumps(man))
+    run = man["models"][0]["recipe"]["run"]
+    runs = {run: ship_models.Run("c.yaml", [0.25], record=("--out cache/x",))}
+    fresh = ship_models.refresh_commands(ref, runs)
+    want = "python benchmarks/drive_frames.py --out cache/x && python benchmarks/train_baselines.py --runs " + run
+    assert fresh["models"][0]["recipe"]["command"] == want
+    assert json.loads((ref / "MANIFEST.json").read_text()) == fresh
+    assert fresh["models"][0]["sha256"] == man["models"][0]["sha256"]
+    readme = (ref / "README.md").read_text()
+    assert f"- retrain: `{want}`" in readme and "stale.py" not in readme
+    with pytest.raises(ship_models.ShipError, match="no manifest"):
+        ship_models.refresh_commands(tmp_path / "nothing")
+
+
 def test_missing_required_run_says_how_to_train_it(tmp_path: Path, capsys) -> None:
     (tmp_path / "runs").mkdir()
     with pytest.raises(ship_models.ShipError, match="train_baselines.py --runs mural_pp"):
