@@ -44,8 +44,9 @@ class Cell:
     collisions: list[int]  # seeds that collided with the hazard
 
 
-def run_cell(scenario: str, latency_ms: float, min_points: int, seeds: range,
-             shift: float) -> Cell:  # fmt: skip
+def run_cell(spec: tuple[str, float, int], seeds: range, shift: float) -> Cell:
+    """One hazard at one (latency ms, min points) over ``seeds``."""
+    scenario, latency_ms, min_points = spec
     hit = []
     for seed in seeds:
         sc = build_scenario(scenario, seed)
@@ -55,10 +56,6 @@ def run_cell(scenario: str, latency_ms: float, min_points: int, seeds: range,
         if metrics.hazard_collision:
             hit.append(seed)
     return Cell(scenario, latency_ms, min_points, hit)
-
-
-def _cell(spec: tuple[str, float, int], seeds: range, shift: float) -> Cell:
-    return run_cell(*spec, seeds, shift)
 
 
 def table(cells: list[Cell], seeds: int) -> str:
@@ -84,12 +81,15 @@ def main() -> None:
     ap.add_argument("--out", default=str(RESULTS / "hazard_reaction"), help="writes OUT.json, OUT.md")
     args = ap.parse_args()
     scenarios = args.scenarios.split(",")
-    for s in scenarios:
-        build_scenario(s, 0)  # a bad name fails before any work
-    grid = [(s, float(ms), int(mp)) for s in scenarios for ms in args.latencies_ms.split(",")
-            for mp in args.min_points.split(",")]  # fmt: skip
+    try:
+        for s in scenarios:
+            build_scenario(s, 0)  # a bad name fails before any work
+        grid = [(s, float(ms), int(mp)) for s in scenarios for ms in args.latencies_ms.split(",")
+                for mp in args.min_points.split(",")]  # fmt: skip
+    except ValueError as err:  # ScenarioError, or a number that does not parse
+        ap.error(str(err))
     seeds = range(args.seeds)
-    work = partial(_cell, seeds=seeds, shift=args.trigger_shift)
+    work = partial(run_cell, seeds=seeds, shift=args.trigger_shift)
     with ProcessPoolExecutor(args.jobs) as pool:  # cells are independent; order is kept
         cells = list(tqdm(pool.map(work, grid), total=len(grid), desc="oracle cells", unit="cell"))
     out = Path(args.out)
