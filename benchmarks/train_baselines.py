@@ -105,6 +105,8 @@ RUNS: dict[str, Run] = {
     # copy reference/mural_pp_drive.{safetensors,json} to runs/mural_pp_drive/model.*.
     # Not shipped (2026-12-17): in the closed loop MURAL collided as often (13/30: truck 8,
     # merge 4, jaywalker 1) and stalled once in dense urban, while the fixed sizes gained.
+    # With the moved truck and the planner fix (record version 5) its hazards are 5/30 (truck
+    # 0, merge 4, jaywalker 1) against fixed 0.5 m's 4/30: still not shipped.
     "mural_pp_drive3": Run(PP, ALL, epochs=1, init_from="mural_pp_drive", lr=0.001,
                            extra_caches=("cache/drive_hazards", "cache/drive_dense"),
                            record=("--out cache/drive_hazards --scenarios truck,jaywalker "
