@@ -4,7 +4,8 @@ The hazard scenarios test situations the ``train`` recipe seldom shows (see
 ``mural.closedloop.recording``). This writes a frame cache of keyframes from drives at seeds
 disjoint from the evaluation ones (from 1000 on), which ``benchmarks/train_baselines.py``
 adds to the ``train`` recipe for the ``mural_pp_drive`` run. A finished cache with the same
-settings is kept, not recorded again.
+settings, recorded in the same scenarios with the same planner, is kept, not recorded again;
+any other is recorded again (``mural.closedloop.recording.drives_key``).
 
     python benchmarks/drive_frames.py --out cache/drive_train
     python benchmarks/drive_frames.py --out cache/drive_train2 --dense-every 0.5  # mural_pp_vel
@@ -19,7 +20,7 @@ from collections.abc import Iterator
 
 from tqdm import tqdm
 
-from mural.closedloop.recording import FIRST_TRAINING_SEED, record_drive
+from mural.closedloop.recording import FIRST_TRAINING_SEED, drives_key, record_drive
 from mural.closedloop.scenarios import HAZARD_SCENARIOS
 from mural.data.dataset import cache_frames, cache_key
 from mural.types import Frame
@@ -43,13 +44,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     scenarios = [s for s in args.scenarios.split(",") if s]
     seeds = list(range(FIRST_TRAINING_SEED, FIRST_TRAINING_SEED + args.seeds))
-    key = {"scenarios": scenarios, "seeds": seeds, "every": args.every,
-           "near_every": args.near_every}
-    if args.dense_every is not None:
-        key["dense_every"] = args.dense_every
-    if cache_key(args.out) == key:
+    key = drives_key(scenarios, seeds, args.every, args.near_every, args.dense_every)
+    old = cache_key(args.out)
+    if old == key:
         print(f"{args.out}: already holds these drives")
         return 0
+    if old:
+        print(f"{args.out}: holds other drives ({_why_other(old, key)}); recording again")
     per: Counter[str] = Counter()
 
     def drives() -> Iterator[Frame]:
@@ -64,6 +65,15 @@ def main(argv: list[str] | None = None) -> int:
     cache_frames(drives(), args.out, key)
     print(f"wrote {sum(per.values())} keyframes to {args.out}: {dict(per)}")
     return 0
+
+
+def _why_other(old: dict, new: dict) -> str:
+    settings = {k: v for k, v in new.items() if k not in ("planner_version", "scenarios_sha256")}
+    if any(old.get(k) != v for k, v in settings.items()):
+        return "other settings"
+    if old.get("planner_version") != new["planner_version"]:
+        return "recorded with another planner version"
+    return "recorded in another version of these scenarios"
 
 
 if __name__ == "__main__":

@@ -113,6 +113,17 @@ RUNS: dict[str, Run] = {
                                    "--seeds 16 --near-every 0.2",
                                    "--out cache/drive_dense --scenarios dense_urban --seeds 8 "
                                    "--dense-every 1")),
+    # mural_pp_drive3, one more gentle cycle with merge back in: drive3 cleared the moved truck
+    # (0/10) but collided with the cut-in car 4/10 and stalled once in dense urban behind a
+    # parked car boxed askew. All three hazards at seeds 1000-1015 kept every 0.4 s while
+    # near (half drive3's density, so the cycle stays near an hour here), dense urban every
+    # 0.5 s (8 drives); recorded under the moved truck and the planner of record version 5.
+    "mural_pp_drive4": Run(PP, ALL, epochs=1, init_from="mural_pp_drive3", lr=0.001,
+                           extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
+                           record=("--out cache/drive_hazards4 --scenarios truck,jaywalker,merge "
+                                   "--seeds 16 --near-every 0.4",
+                                   "--out cache/drive_dense2 --scenarios dense_urban --seeds 8 "
+                                   "--dense-every 0.5")),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.

@@ -495,6 +495,19 @@ def test_recorded_drive_keeps_annotated_keyframes_densely_near_the_hazard() -> N
     assert seen >= 5  # the jaywalker, hit, on the dense stretch
 
 
+def test_a_drive_cache_recorded_in_another_world_or_planner_has_another_key(monkeypatch) -> None:
+    from mural.closedloop import recording
+
+    key = recording.drives_key(["jaywalker"], [1000], 2.0, 0.2)
+    assert key == recording.drives_key(["jaywalker"], [1000], 2.0, 0.2)
+    assert key != recording.drives_key(["jaywalker"], [1000], 2.0, 0.2, dense_every=0.5)
+    monkeypatch.setattr(recording, "scenario_sha256", lambda name, seed: "an edited scenario")
+    assert recording.drives_key(["jaywalker"], [1000], 2.0, 0.2) != key
+    monkeypatch.undo()
+    monkeypatch.setattr(recording, "RECORD_VERSION", recording.RECORD_VERSION + 1)
+    assert recording.drives_key(["jaywalker"], [1000], 2.0, 0.2) != key
+
+
 def test_completion_check_is_undecided_when_the_finest_baseline_stalls() -> None:
     from mural.closedloop.report import _checks
 

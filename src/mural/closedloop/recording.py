@@ -17,13 +17,16 @@ collision) and sparsely (``every``) otherwise.
 
 from __future__ import annotations
 
+import hashlib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from mural.closedloop.loop import ClosedLoop
 from mural.closedloop.methods import DetectionJob, JobOutcome, Oracle
-from mural.closedloop.scenarios import build_scenario
+from mural.closedloop.runner import RECORD_VERSION
+from mural.closedloop.scenarios import build_scenario, scenario_sha256
 from mural.data.sim.scene import make_keyframe
 from mural.types import Frame
 
@@ -90,3 +93,22 @@ def record_drive(scenario: str, seed: int, every: float = 2.0,
     loop.run()
     return rec.frames
 
+
+
+def drives_key(scenarios: Sequence[str], seeds: Sequence[int], every: float, near_every: float,
+               dense_every: float | None = None) -> dict:  # fmt: skip
+    """What identifies a cache of recorded drives: the settings, and the worlds and the planner
+    they were driven in. A cache recorded before a scenario or the planner changed has another
+    key, so it is recorded again instead of being read back as current (the oracle drives
+    with the closed loop's planner, whose changes bump the run records' ``RECORD_VERSION``)."""
+    digest = hashlib.sha256()
+    for name in scenarios:
+        for seed in seeds:
+            digest.update(f"{name}:{seed}:{scenario_sha256(name, seed)};".encode())
+    key: dict = {"scenarios": list(scenarios), "seeds": list(seeds), "every": every,
+                 "near_every": near_every}  # fmt: skip
+    if dense_every is not None:
+        key["dense_every"] = dense_every
+    key["planner_version"] = RECORD_VERSION
+    key["scenarios_sha256"] = digest.hexdigest()
+    return key
