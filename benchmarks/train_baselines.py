@@ -121,8 +121,9 @@ RUNS: dict[str, Run] = {
     # Not shipped (2026-12-17, closed loop with its own mAVE, 1.99 m/s, as --vel-sigma): MURAL
     # hazards 8/30 (truck 2, merge 2, jaywalker 4) and dense urban 9/10 (seed 7 stalled),
     # against the shipped model's 7/30 and 10/10 (fixed 0.25 / 0.32 / 0.5 m: 18 / 12 / 9 in
-    # the hazards); every MURAL hazard run is the same at the shipped model's 2.57 m/s, so the
-    # model, not the tracker's trust in it, got worse at the jaywalker.
+    # the hazards, and fixed 0.32 m completed dense urban 10/10, 3/10 with the shipped model);
+    # every MURAL hazard run is the same at the shipped model's 2.57 m/s, so the model, not
+    # the tracker's trust in it, got worse at the jaywalker.
     "mural_pp_drive4": Run(PP, ALL, epochs=1, init_from="mural_pp_drive3", lr=0.001,
                            extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
                            record=("--out cache/drive_hazards4 --scenarios truck,jaywalker,merge "
