@@ -94,7 +94,6 @@ def record_drive(scenario: str, seed: int, every: float = 2.0,
     return rec.frames
 
 
-
 def drives_key(scenarios: Sequence[str], seeds: Sequence[int], every: float, near_every: float,
                dense_every: float | None = None) -> dict:  # fmt: skip
     """What identifies a cache of recorded drives: the settings, and the worlds and the planner
