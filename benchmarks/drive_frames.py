@@ -20,7 +20,12 @@ from collections.abc import Iterator
 
 from tqdm import tqdm
 
-from mural.closedloop.recording import FIRST_TRAINING_SEED, drives_key, record_drive
+from mural.closedloop.recording import (
+    FIRST_TRAINING_SEED,
+    drives_key,
+    how_drives_differ,
+    record_drive,
+)
 from mural.closedloop.scenarios import HAZARD_SCENARIOS
 from mural.data.dataset import cache_frames, cache_key
 from mural.types import Frame
@@ -50,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.out}: already holds these drives")
         return 0
     if old:
-        print(f"{args.out}: holds other drives ({_why_other(old, key)}); recording again")
+        print(f"{args.out}: holds other drives ({how_drives_differ(old, key)}); recording again")
     per: Counter[str] = Counter()
 
     def drives() -> Iterator[Frame]:
@@ -65,15 +70,6 @@ def main(argv: list[str] | None = None) -> int:
     cache_frames(drives(), args.out, key)
     print(f"wrote {sum(per.values())} keyframes to {args.out}: {dict(per)}")
     return 0
-
-
-def _why_other(old: dict, new: dict) -> str:
-    settings = {k: v for k, v in new.items() if k not in ("planner_version", "scenarios_sha256")}
-    if any(old.get(k) != v for k, v in settings.items()):
-        return "other settings"
-    if old.get("planner_version") != new["planner_version"]:
-        return "recorded with another planner version"
-    return "recorded in another version of these scenarios"
 
 
 if __name__ == "__main__":

@@ -111,3 +111,13 @@ def drives_key(scenarios: Sequence[str], seeds: Sequence[int], every: float, nea
     key["planner_version"] = RECORD_VERSION
     key["scenarios_sha256"] = digest.hexdigest()
     return key
+
+
+def how_drives_differ(old: dict, new: dict) -> str:
+    """Why a cache's key ``old`` is not :func:`drives_key`'s ``new``, in words."""
+    derived = ("planner_version", "scenarios_sha256")
+    if any(old.get(k) != v for k, v in new.items() if k not in derived):
+        return "other settings"
+    if old.get("planner_version") != new["planner_version"]:
+        return "recorded with another planner version"
+    return "recorded in another version of these scenarios"
