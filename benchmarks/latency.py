@@ -4,7 +4,8 @@
 2. Drives through simulated val scenes in order, each frame at every resolution in turn (as
    calibration runs its samples): before each run the MURAL and history predictors predict the
    sparse stage and end-to-end time, then it runs (per-layer timing) and the history predictor
-   observes it. Errors are predicted minus measured; MURAL's are also given per stage.
+   observes it. Errors are predicted minus measured; MURAL's are also given per stage, and
+   for MURAL with the same samples fitted by least squares instead of Huber's loss.
 3. Times ``choose()`` of each scheduler variant per frame; overhead is also given as a share
    of the median end-to-end time at the finest resolution.
 
@@ -30,7 +31,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from mural.anytime.calibrate import calibrate  # noqa: E402
+from mural.anytime.calibrate import calibrate, fit_latency, merge_passes, read_samples  # noqa: E402
 from mural.anytime.emulate import LayerCounts, MaxPoolEmulator  # noqa: E402
 from mural.anytime.latency import model_resolutions  # noqa: E402
 from mural.anytime.predictors import HistoryPredictor, MuralPredictor  # noqa: E402
@@ -61,10 +62,12 @@ def p95_abs(errors: list[float]) -> float:
     return float(np.percentile(np.abs(errors), 95)) if errors else float("nan")
 
 
-def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredictor) -> dict:
+def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredictor,
+          mural_ls: MuralPredictor) -> dict:
     """Every frame at every resolution in turn, as calibration runs them (and as the runtime
     switches between them), so both see the same cache state; the history predictor's
-    "previous frame" is the previous one at that resolution."""
+    "previous frame" is the previous one at that resolution. ``mural_ls`` is MURAL with the
+    same samples fitted by least squares instead of Huber's loss."""
     resolutions = model_resolutions(model)
     rec: dict[str, dict[str, list[float]]] = {r.name: {} for r in resolutions}
 
@@ -76,6 +79,7 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
             apply_resolution(model, res)
             pm = mural.predict(frame.cloud, res)
             ph = history.predict(frame.cloud, res)
+            pls = mural_ls.predict(frame.cloud, res)
             run = run_timed(model, frame.cloud, per_layer=True)
             counts = [LayerCounts(t.name, t.num_in, t.num_out) for t in run.layers]
             history.observe(run.times, counts, res, frame.cloud)
@@ -83,22 +87,24 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
             for stage in ("pfe", "sparse", "dense", "post"):
                 add(res.name, f"{stage}_mural", 1e3 * (getattr(pm, stage) - getattr(t, stage)))
             add(res.name, "sparse_history", 1e3 * (ph.sparse - t.sparse))
+            add(res.name, "sparse_mural_ls", 1e3 * (pls.sparse - t.sparse))
             add(res.name, "e2e_mural", 1e3 * (pm.total - t.total))
             add(res.name, "e2e_history", 1e3 * (ph.total - t.total))
+            add(res.name, "e2e_mural_ls", 1e3 * (pls.total - t.total))
             add(res.name, "sparse_ms", 1e3 * t.sparse)
             add(res.name, "e2e_ms", 1e3 * t.total)
             # the host's own jitter: the same frame again, right after (see noise_floor)
             add(res.name, "repeat_diff", 1e3 * (run_timed(model, frame.cloud).times.total - t.total))
     out: dict[str, dict] = {}
+    keys = ("sparse_mural", "sparse_history", "e2e_mural", "e2e_history", "sparse_mural_ls",
+            "e2e_mural_ls")
     for name, r in rec.items():
         med = statistics.median(r["e2e_ms"])
         out[name] = {
-            "errors_ms": {k: r[k] for k in ("sparse_mural", "sparse_history", "e2e_mural",
-                                            "e2e_history")},
+            "errors_ms": {k: r[k] for k in keys},
             "median_sparse_ms": statistics.median(r["sparse_ms"]),
             "median_e2e_ms": med,
-            "p95_abs_error_ms": {k: p95_abs(r[k]) for k in
-                                 ("sparse_mural", "sparse_history", "e2e_mural", "e2e_history")},
+            "p95_abs_error_ms": {k: p95_abs(r[k]) for k in keys},
             "e2e_mural_p95_over_median_e2e": p95_abs(r["e2e_mural"]) / med,
             # p95 |t - t'| / sqrt 2 over reruns of the same frame: what even a predictor that
             # knew each frame's expected time would miss by on this host, end to end
@@ -106,6 +112,8 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
             # where MURAL's end-to-end error comes from: each stage's median signed error
             "median_stage_error_ms": {s: statistics.median(r[f"{s}_mural"])
                                       for s in ("pfe", "sparse", "dense", "post")},
+            "median_sparse_error_ms": {k: statistics.median(r[k])
+                                       for k in ("sparse_mural", "sparse_mural_ls")},
         }
     return out
 
@@ -167,11 +175,14 @@ def main(argv: list[str] | None = None) -> int:
     train, val = load_recipe("train"), load_recipe("val")
     calib_frames = list(iter_frames(train, recipe_seeds(train, args.calib_scenes), args.frames))
     val_frames = list(iter_frames(val, recipe_seeds(val, args.val_scenes), args.frames))
-    latency = calibrate(model, None, calib_frames, args.calib_samples,
-                        args.out / "latency_model" / "latency.json", resume=False,
+    path = args.out / "latency_model" / "latency.json"
+    latency = calibrate(model, None, calib_frames, args.calib_samples, path, resume=False,
                         passes=args.calib_passes)
     emulator = MaxPoolEmulator.from_detector(model)
-    results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency))
+    least_squares = fit_latency(model, latency.resolutions, merge_passes(read_samples(path)),
+                                robust=False)
+    results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency),
+                    MuralPredictor(least_squares, emulator))
     over = overhead(model, val_frames, latency, emulator)
     finest = min(results, key=float)
     share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}

@@ -13,10 +13,19 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def git_commit() -> str | None:
-    """HEAD of this checkout; None without git or outside a repository (a release tarball)."""
+    """HEAD of this checkout, with ``+dirty`` when tracked code or configs differ from it (the
+    numbers then come from code no commit holds); None without git or outside a repository
+    (a release tarball). Changed results do not count: benchmarks write them."""
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
-                             text=True, timeout=10, check=True)  # fmt: skip
+        head = _git("rev-parse", "HEAD")
+        changed = _git("status", "--porcelain", "--untracked-files=no", "--", "src", "configs",
+                       "benchmarks/*.py")
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip() or None
+    return (head + "+dirty" if changed else head) or None
+
+
+def _git(*args: str) -> str:
+    out = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10,
+                         check=True)
+    return out.stdout.strip()

@@ -34,7 +34,13 @@ def _machine_line(d: dict) -> str:
     m = d.get("machine", {})
     commit = d.get("commit") or d.get("git_head") or m.get("commit", "?")
     when = d.get("timestamp") or m.get("time", "?")
-    return f"_Measured {when} at commit `{str(commit)[:10]}` on {m.get('platform', '?')}._"
+    return f"_Measured {when} at commit {_commit(commit)} on {m.get('platform', '?')}._"
+
+
+def _commit(commit: object) -> str:
+    """A short commit; one measured with uncommitted code changes says so."""
+    sha = str(commit)
+    return f"`{sha[:10]}`" + (" plus uncommitted changes" if sha.endswith("+dirty") else "")
 
 
 def sim_section(d: dict) -> list[str]:
@@ -215,11 +221,30 @@ def latency_section(d: dict) -> list[str]:
                      f"| {e['e2e_mural']:.1f} | {e['e2e_history']:.1f} | {r['median_e2e_ms']:.0f} "
                      f"| {r['e2e_mural_p95_over_median_e2e']:.3f} | {_f(dense, '.1f')} "
                      f"| {_f(floor, '.1f')} |")
+    lines += _fit_loss_table(d)
     lines += ["", "| scheduler variant | median ms per frame | share of finest median e2e |",
               "|---|---|---|"]
     for k, v in d["overhead_ms"].items():
         lines.append(f"| {k} | {v:.2f} | {100 * d['overhead_share_of_finest_median_e2e'][k]:.1f}% |")
     return [*lines, "", "Paper: DS overhead 3.23 ms for PillarNet on a Jetson Orin.", ""]
+
+
+def _fit_loss_table(d: dict) -> list[str]:
+    """MURAL's errors with its quadratics fitted by Huber's loss (shipped) and by least squares."""
+    rows = [(n, r) for n, r in d["resolutions"].items() if "median_sparse_error_ms" in r]
+    if not rows:
+        return []
+    lines = ["", "MURAL's fits, Huber's loss (used) against least squares, on the same samples and "
+             "frames: p95 |error| and median signed error (predicted - measured) in ms.", "",
+             "| resolution | sparse p95 Huber | sparse p95 least squares | sparse median Huber "
+             "| sparse median least squares | e2e p95 Huber | e2e p95 least squares |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in rows:
+        e, m = r["p95_abs_error_ms"], r["median_sparse_error_ms"]
+        lines.append(f"| {name} | {e['sparse_mural']:.1f} | {e['sparse_mural_ls']:.1f} "
+                     f"| {m['sparse_mural']:+.1f} | {m['sparse_mural_ls']:+.1f} "
+                     f"| {e['e2e_mural']:.1f} | {e['e2e_mural_ls']:.1f} |")
+    return lines
 
 
 def malloc_policy_section(d: dict) -> list[str]:
@@ -246,7 +271,7 @@ def deadlines_section(d: dict, folder: str) -> list[str]:
     ref = d["reference"]
     lines = [f"## Open loop under deadlines, {d['arch']} (`benchmarks/deadlines.py`)", "",
              f"_Measured {d['created']}"
-             + (f" at commit `{d['commit'][:10]}`" if d.get("commit") else "")
+             + (f" at commit {_commit(d['commit'])}" if d.get("commit") else "")
              + f" on {d['machine'].get('platform', '?')}, "
              f"{d['machine'].get('torch_threads')} torch threads._", "",
              f"{d['num_frames']} simulated val keyframes in drive order, one every "

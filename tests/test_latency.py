@@ -83,6 +83,28 @@ def test_quadratic_fit_recovers_coefficients_and_residuals() -> None:
     assert (fit.x_min, fit.x_max) == (x.min(), x.max())
 
 
+def test_quadratic_fit_is_not_pulled_up_by_a_few_interrupted_samples() -> None:
+    """10% of the samples 20 ms slow (another program took the core): the Huber fit stays
+    on the typical time, where least squares stands above it everywhere."""
+    rng = np.random.default_rng(1)
+    x = rng.uniform(1000, 20000, 200)
+    truth = 2e-11 * x**2 + 3e-7 * x + 1e-3
+    y = truth + rng.normal(0, 2e-4, 200) + np.where(rng.random(200) < 0.1, 0.02, 0.0)
+    robust, ls = fit_quadratic(x, y, "t"), fit_quadratic(x, y, "t", robust=False)
+    grid = np.linspace(2000, 19000, 50)
+    want = 2e-11 * grid**2 + 3e-7 * grid + 1e-3
+    assert np.abs([robust(v) for v in grid] - want).max() < 5e-4
+    assert (np.array([ls(v) for v in grid]) - want).min() > 1e-3  # ~2 ms too high throughout
+    assert (robust.loss, ls.loss) == ("huber", "linear")
+    assert Quadratic.from_json(robust.to_json()) == robust
+
+
+def test_a_latency_fit_written_before_the_robust_fit_reads_as_least_squares() -> None:
+    d = fit_quadratic([1.0, 2.0, 3.0, 4.0], [1.0, 2.0, 3.0, 4.5], "t").to_json()
+    del d["loss"]
+    assert Quadratic.from_json(d).loss == "linear"
+
+
 @pytest.mark.parametrize("coeffs", [(2e-9, -4e-5, 0.3), (-1e-9, 3e-5, 0.01), (0.0, 1e-6, 0.0),
                                     (1e-9, 1e-5, -0.2)])
 def test_quadratic_minimum_over_a_range_is_the_smallest_value_there(
@@ -149,6 +171,25 @@ def test_round_trip_predicts_the_same(calibrated: tuple[Detector, Path], tmp_pat
         assert a.e2e_p99 == pytest.approx(b.e2e_p99)
         xs = [1000.0] * len(a.layers)
         assert a.sparse_time_from_inputs(xs) == pytest.approx(b.sparse_time_from_inputs(xs))
+
+
+def test_the_samples_fit_again_by_least_squares(calibrated: tuple[Detector, Path]) -> None:
+    """What benchmarks/latency.py compares: the same samples, the other loss."""
+    model, out = calibrated
+    lat = load_latency(out, model)
+    samples = calib.read_samples(out)
+    assert len(samples) == 8 * len(lat.entries)
+    again = calib.fit_latency(model, lat.resolutions, samples)
+    ls = calib.fit_latency(model, lat.resolutions, samples, robust=False)
+    for a, b, c in zip(lat.entries, again.entries, ls.entries, strict=True):
+        assert a.pfe.coeffs == pytest.approx(b.pfe.coeffs)  # refitting is deterministic
+        assert (a.pfe.loss, c.pfe.loss) == ("huber", "linear")
+        assert all(lf.fit.loss == "linear" for lf in c.layers)
+
+
+def test_read_samples_without_a_calibration_says_so(tmp_path: Path) -> None:
+    with pytest.raises(CalibrationError, match="no calibration samples"):
+        calib.read_samples(tmp_path / "lat.json")
 
 
 def test_resume_measures_only_what_is_missing(

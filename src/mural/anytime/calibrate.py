@@ -244,11 +244,7 @@ def _read_resume(path: Path, header: dict[str, Any]) -> list[Sample]:
     lines = [ln for ln in text.splitlines() if ln.strip()]
     if not lines:
         return []
-    try:
-        first = json.loads(lines[0])
-        samples = [Sample.from_json(json.loads(ln)) for ln in lines[1:]]
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-        raise CalibrationError(f"{path}: unreadable resume file ({err}); use resume=False") from err
+    first, samples = _parse_samples(path, lines)
     if first != header:
         diff = [k for k in header["header"] if first.get("header", {}).get(k) != header["header"][k]]
         raise CalibrationError(
@@ -256,6 +252,22 @@ def _read_resume(path: Path, header: dict[str, Any]) -> list[Sample]:
             "calibrate with resume=False (--no-resume) to start over"
         )
     return samples
+
+
+def _parse_samples(path: Path, lines: Sequence[str]) -> tuple[dict[str, Any], list[Sample]]:
+    try:
+        return json.loads(lines[0]), [Sample.from_json(json.loads(ln)) for ln in lines[1:]]
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise CalibrationError(f"{path}: unreadable resume file ({err}); use resume=False") from err
+
+
+def read_samples(out_path: str | Path) -> list[Sample]:
+    """The raw samples (every pass) that calibrating to ``out_path`` measured, to fit again."""
+    path = samples_path(Path(out_path))
+    if not path.exists():
+        raise CalibrationError(f"{path}: no calibration samples beside {out_path}")
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    return _parse_samples(path, lines)[1] if lines else []
 
 
 # --------------------------------------------------------------------------- calibrate
@@ -382,8 +394,9 @@ def merge_passes(samples: Sequence[Sample]) -> list[Sample]:
     the cores; their p99, the scheduler's bound, is then set by one or two interrupted
     samples (15 ms above the typical dense time at PillarNet's 0.25 m, 2026-12-17).
     Passes run minutes apart, so a burst of load rarely hits one sample in both. PFE and the
-    sparse layers keep the first pass's times: their fits are least squares, and the runtime's
-    margin covers their noise."""
+    sparse layers keep the first pass's times: their fits are robust to interrupted samples
+    (:func:`mural.anytime.latency.fit_quadratic`), and the runtime's margin covers their
+    noise."""
     groups: dict[tuple[int, str], list[Sample]] = {}
     for s in samples:
         groups.setdefault((s.sample, s.resolution), []).append(s)
@@ -414,11 +427,13 @@ def _warm_up(model: nn.Module, res: Sequence[Resolution], cloud: PointCloud, n: 
 
 
 def fit_latency(
-    model: nn.Module, resolutions: Sequence[Resolution], samples: Sequence[Sample]
+    model: nn.Module, resolutions: Sequence[Resolution], samples: Sequence[Sample], *,
+    robust: bool = True,
 ) -> LatencyModel:
-    """Fit the latency model from raw samples (see the module docstring)."""
+    """Fit the latency model from raw samples (see the module docstring); ``robust=False``
+    fits the quadratics by least squares (:func:`fit_quadratic`), for comparison."""
     config = model.config  # type: ignore[attr-defined]
-    entries = [_fit_resolution(r, [s for s in samples if s.resolution == r.name])
+    entries = [_fit_resolution(r, [s for s in samples if s.resolution == r.name], robust)
                for r in resolutions]
     lookup = _lookup_table(resolutions, samples) if config.arch in VOXEL_ARCHS else None
     return LatencyModel(
@@ -434,22 +449,22 @@ def fit_latency(
     )
 
 
-def _fit_resolution(res: Resolution, samples: Sequence[Sample]) -> ResolutionLatency:
+def _fit_resolution(res: Resolution, samples: Sequence[Sample], robust: bool) -> ResolutionLatency:
     if len(samples) < MIN_FIT_SAMPLES:
         raise FitError(
             f"resolution {res.name} m: {len(samples)} samples; the fits need at least "
             f"{MIN_FIT_SAMPLES}"
         )
     pfe = fit_quadratic([s.num_points for s in samples], [s.times.pfe for s in samples],
-                        f"{res.name} m PFE")
-    layers = tuple(LayerFit(name, fit) for name, fit in _layer_fits(res, samples))
+                        f"{res.name} m PFE", robust=robust)
+    layers = tuple(LayerFit(name, fit) for name, fit in _layer_fits(res, samples, robust))
     ran = [s for s in samples if s.layers]
     other = None
     if layers and len(ran) >= MIN_FIT_SAMPLES:
         other = fit_quadratic(
             [s.layers[0].num_in for s in ran],
             [max(0.0, s.times.sparse - sum(t.seconds for t in s.layers)) for s in ran],
-            f"{res.name} m sparse stage outside its convs",
+            f"{res.name} m sparse stage outside its convs", robust=robust,
         )
     totals = [s.times.total for s in samples]
     p99 = StageTimes(**{st: percentile([getattr(s.times, st) for s in samples], 99) for st in STAGES})
@@ -497,7 +512,8 @@ def _dco_p99(samples: Sequence[Sample]) -> dict[str, float]:
             "dco_post_p99": percentile([t[1] for t in timed], 99)}
 
 
-def _layer_fits(res: Resolution, samples: Sequence[Sample]) -> list[tuple[str, Quadratic]]:
+def _layer_fits(res: Resolution, samples: Sequence[Sample], robust: bool,
+                ) -> list[tuple[str, Quadratic]]:
     """One fit per sparse layer, in execution order (samples whose sparse stage was skipped,
     an empty cloud, contribute nothing)."""
     names: list[str] = []
@@ -510,7 +526,8 @@ def _layer_fits(res: Resolution, samples: Sequence[Sample]) -> list[tuple[str, Q
                 xs[t.name], ts[t.name] = [], []
             xs[t.name].append(t.num_in)
             ts[t.name].append(t.seconds)
-    return [(n, fit_quadratic(xs[n], ts[n], f"{res.name} m sparse layer {n}")) for n in names]
+    return [(n, fit_quadratic(xs[n], ts[n], f"{res.name} m sparse layer {n}", robust=robust))
+            for n in names]
 
 
 def _lookup_table(resolutions: Sequence[Resolution], samples: Sequence[Sample]) -> LookupTable:

@@ -1,7 +1,8 @@
 """The latency model of one detector on one device: what calibration measured and fitted.
 
 Per resolution (MURAL, "Dynamic Resolution Scheduling"): the PFE time as a quadratic in the
-number of input points; each sparse conv's time as a quadratic in its input active count;
+number of input points; each sparse conv's time as a quadratic in its input active count
+(both fitted with Huber's loss, :func:`fit_quadratic`);
 dense and post-processing as their 99th percentiles (the dense one also per cropped BEV width);
 the end-to-end p99 (the static scheduler's WCET) and minimum. Voxel models add a lookup table
 of measured stage times, rows = calibration samples, columns = resolutions (the same samples
@@ -27,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.optimize
 import torch
 from torch import nn
 
@@ -64,6 +66,7 @@ class Quadratic:
     num_samples: int
     x_min: float
     x_max: float
+    loss: str = "huber"  # of the fit: "huber" (fit_quadratic), "linear" (least squares)
 
     def __call__(self, x: float) -> float:
         c2, c1, c0 = self.coeffs
@@ -85,6 +88,7 @@ class Quadratic:
             "num_samples": self.num_samples,
             "x_min": self.x_min,
             "x_max": self.x_max,
+            "loss": self.loss,
         }
 
     @staticmethod
@@ -99,11 +103,21 @@ class Quadratic:
             int(d["num_samples"]),
             float(d["x_min"]),
             float(d["x_max"]),
+            str(d.get("loss", "linear")),  # files from before the robust fit: least squares
         )
 
 
-def fit_quadratic(x: Sequence[float], seconds: Sequence[float], what: str) -> Quadratic:
-    """Least-squares quadratic (``np.polyfit`` degree 2) of ``seconds`` against ``x``.
+def fit_quadratic(
+    x: Sequence[float], seconds: Sequence[float], what: str, *, robust: bool = True
+) -> Quadratic:
+    """Quadratic of ``seconds`` against ``x``: Huber-robust (``robust=True``) or least squares.
+
+    Least squares fits the mean, and on a shared host the mean is pulled up by the few samples
+    that another program interrupted: the fit then stands above the typical time of nearly
+    every frame (``benchmarks/latency.py`` compares the two on the same samples). Huber's loss
+    counts residuals beyond ``HUBER_K`` robust standard deviations linearly, so those samples
+    no longer set the curve; what a slow frame costs is the runtime margin's business, not
+    the fit's.
 
     With fewer than three distinct x values (a layer whose count never varied) the degree drops
     to what the data can determine, so the fit is a constant or a line rather than singular.
@@ -121,6 +135,8 @@ def fit_quadratic(x: Sequence[float], seconds: Sequence[float], what: str) -> Qu
         raise FitError(f"{what}: samples contain NaN or inf")
     deg = min(2, len(np.unique(xa)) - 1)
     c = np.polyfit(xa, ya, deg) if deg > 0 else np.array([ya.mean()])
+    if robust:
+        c = _huber_refit(xa, ya, c)
     coeffs = np.concatenate([np.zeros(2 - deg), c])
     res = ya - np.polyval(coeffs, xa)
     return Quadratic(
@@ -130,7 +146,29 @@ def fit_quadratic(x: Sequence[float], seconds: Sequence[float], what: str) -> Qu
         int(len(xa)),
         float(xa.min()),
         float(xa.max()),
+        "huber" if robust else "linear",
     )
+
+
+#: Huber's threshold in robust standard deviations of the residuals (95% efficiency on
+#: Gaussian noise, the usual choice).
+HUBER_K = 1.345
+
+
+def _huber_refit(x: np.ndarray, y: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Polynomial coefficients (highest first, as ``np.polyfit``) minimising Huber's loss,
+    started from the least-squares ``start``; the residuals' scale is their MAD."""
+    r = y - np.polyval(start, x)
+    scale = 1.4826 * float(np.median(np.abs(r - np.median(r))))
+    if scale <= 0.0:  # at least half the samples on the curve: nothing to down-weight
+        return start
+    s = float(np.abs(x).max()) or 1.0  # fit in x / s: coefficients of similar size
+    powers = np.arange(len(start) - 1, -1, -1)
+    u = x / s
+    design = u[:, None] ** powers[None, :]
+    fit = scipy.optimize.least_squares(lambda p: design @ p - y, start * s**powers,
+                                       loss="huber", f_scale=HUBER_K * scale)
+    return fit.x / s**powers
 
 
 # --------------------------------------------------------------------------- per resolution
