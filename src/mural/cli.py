@@ -344,7 +344,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="For every resolution of the checkpoint (trained and synthesized), run "
         "--samples frames with varied load (repeated clouds, cropped range) and fit: PFE time "
         "as a quadratic in points, each sparse layer's time as a quadratic in its input active "
-        "cells, dense and post p99 (dense per crop width), end-to-end p99 and minimum; voxel "
+        "cells (both with Huber's loss, so interrupted samples do not lift the curve), dense and "
+        "post p99 (dense per crop width), end-to-end p99 and minimum; voxel "
         "models also get the lookup table. Resumable; writes only beside --out.",
     )
     cal.add_argument("checkpoint", help="model .safetensors")

@@ -588,7 +588,7 @@ def _fit_figure(fig: Any, x: Sequence[float], y: Sequence[float], fit: Quadratic
     if len(x):
         grid = np.linspace(min(x), max(x), 50)
         ax.plot(grid, [1e3 * fit(g) for g in grid], color="r",
-                label=f"quadratic, rms {1e3 * fit.residual_rms:.2f} ms")
+                label=f"quadratic ({fit.loss} loss), rms {1e3 * fit.residual_rms:.2f} ms")
         ax.legend(fontsize=7)
     ax.set(title=title, xlabel=xlabel, ylabel="ms")
     fig.tight_layout()
