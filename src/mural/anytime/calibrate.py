@@ -258,7 +258,9 @@ def _parse_samples(path: Path, lines: Sequence[str]) -> tuple[dict[str, Any], li
     try:
         return json.loads(lines[0]), [Sample.from_json(json.loads(ln)) for ln in lines[1:]]
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
-        raise CalibrationError(f"{path}: unreadable resume file ({err}); use resume=False") from err
+        raise CalibrationError(
+            f"{path}: unreadable calibration samples ({err}); calibrate again with "
+            "resume=False (--no-resume)") from err
 
 
 def read_samples(out_path: str | Path) -> list[Sample]:
