@@ -230,7 +230,7 @@ def latency_section(d: dict) -> list[str]:
 
 
 def _fit_loss_table(d: dict) -> list[str]:
-    """MURAL's errors with its quadratics fitted by Huber's loss (shipped) and by least squares."""
+    """MURAL's errors with its quadratics fitted by Huber's loss (used) and by least squares."""
     rows = [(n, r) for n, r in d["resolutions"].items() if "median_sparse_error_ms" in r]
     if not rows:
         return []
