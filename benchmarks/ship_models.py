@@ -182,7 +182,7 @@ def retrain_command(run: str, recipes: dict[str, Run]) -> str:
 def run_chain(run: str, recipes: dict[str, Run]) -> list[str]:
     """``run`` after the runs it starts from, in training order."""
     chain = [run]
-    while (r := recipes.get(chain[0])) and r.init_from:
+    while (r := recipes.get(chain[0])) and r.init_from and not r.starts_from_file:
         chain.insert(0, r.init_from)
     return chain
 

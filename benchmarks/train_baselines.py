@@ -31,11 +31,17 @@ class Run:
     sizes: list[float]  # pillar sizes trained together
     shared_bn: bool = False
     epochs: int | None = None  # None: the config's
-    init_from: str | None = None  # a run whose final weights start this one (fine-tuning)
+    # a run whose final weights start this one (fine-tuning), or a repository-relative
+    # .safetensors: a shipped model, whose synthesized slots a run can then train
+    init_from: str | None = None
     lr: float | None = None  # peak of the one-cycle schedule; None: the config's
     extra_caches: tuple[str, ...] = ()  # frame caches added to the data (repo-relative)
     code_weights: tuple[float, ...] | None = None  # the head's regression weights; None: config's
     record: tuple[str, ...] = ()  # the drive_frames.py arguments that write its extra caches
+
+    @property
+    def starts_from_file(self) -> bool:
+        return self.init_from is not None and self.init_from.endswith(".safetensors")
 
     def record_commands(self) -> list[str]:
         return [f"python benchmarks/drive_frames.py {a}" for a in self.record]
@@ -47,7 +53,8 @@ class Run:
         if self.lr is not None:
             out["lr"] = self.lr
         if self.init_from is not None:
-            out["init_from"] = str(runs_dir / self.init_from / "model.safetensors")
+            out["init_from"] = str(REPO / self.init_from if self.starts_from_file
+                                   else runs_dir / self.init_from / "model.safetensors")
         return out
 
     def head_overrides(self) -> dict[str, object]:
@@ -60,6 +67,13 @@ class Run:
 PP, PN, CP = ("configs/pointpillars_synth.yaml", "configs/pillarnet_synth.yaml",
               "configs/centerpoint_synth.yaml")
 ALL = [0.25, 0.32, 0.5]
+
+# drive4's recordings: all three hazards at seeds 1000-1015 kept every 0.4 s while near, and
+# dense urban every 0.5 s (8 drives), under the moved truck and record version 5
+mural_pp_drive4_record = ("--out cache/drive_hazards4 --scenarios truck,jaywalker,merge --seeds 16 "
+                          "--near-every 0.4",
+                          "--out cache/drive_dense2 --scenarios dense_urban --seeds 8 "
+                          "--dense-every 0.5")
 
 RUNS: dict[str, Run] = {
     # In priority order. Fixed-resolution PointPillars baselines, one model per pillar size.
@@ -126,10 +140,16 @@ RUNS: dict[str, Run] = {
     # the tracker's trust in it, got worse at the jaywalker.
     "mural_pp_drive4": Run(PP, ALL, epochs=1, init_from="mural_pp_drive3", lr=0.001,
                            extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
-                           record=("--out cache/drive_hazards4 --scenarios truck,jaywalker,merge "
-                                   "--seeds 16 --near-every 0.4",
-                                   "--out cache/drive_dense2 --scenarios dense_urban --seeds 8 "
-                                   "--dense-every 0.5")),
+                           record=mural_pp_drive4_record),
+    # The shipped mural_pp_drive with 0.4 m trained instead of synthesized: at 8 m/s (a
+    # 150 ms deadline) MURAL runs the 0.4 m slot on 67% of its hazard frames (88% in its
+    # collision runs), and fixed 0.4 m alone collides 9/30, on three of MURAL's four truck
+    # and merge seeds (2026-12-17). The slot starts from its synthesized BatchNorm; one
+    # gentle cycle on drive4's recordings.
+    "mural_pp_drive04": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
+                            init_from="reference/mural_pp_drive.safetensors", lr=0.001,
+                            extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
+                            record=mural_pp_drive4_record),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.

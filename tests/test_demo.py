@@ -157,6 +157,18 @@ def test_retrain_command_records_the_chains_caches_before_training() -> None:
     assert ship_models.retrain_command("base", runs) == "python benchmarks/train_baselines.py --runs base"
 
 
+def test_a_run_started_from_a_shipped_model_is_its_own_chain(tmp_path: Path) -> None:
+    """A shipped model holds synthesized slots a run can train; it is in the repository, so
+    the retrain line starts at the run, and the weights come from the file, not runs/."""
+    runs = {"drive": ship_models.Run("c.yaml", [0.25]),
+            "promote": ship_models.Run("c.yaml", [0.25, 0.4],
+                                       init_from="reference/mural_pp_drive.safetensors")}
+    assert ship_models.retrain_command("promote", runs) == (
+        "python benchmarks/train_baselines.py --runs promote")
+    start = runs["promote"].train_overrides(tmp_path)["init_from"]
+    assert Path(start) == ship_models.REPO / "reference" / "mural_pp_drive.safetensors"
+
+
 def test_refresh_commands_rewrites_only_the_retrain_lines(shipped: tuple[Path, dict],
                                                           tmp_path: Path) -> None:
     ref, _ = shipped

@@ -301,6 +301,33 @@ def test_init_from_a_multires_checkpoint_keeps_each_slot_and_drops_synthesized(t
                   frames_train=random_frames(2), progress=False)  # fmt: skip
 
 
+def test_init_from_a_multires_checkpoint_can_train_a_synthesized_slot(tmp_path) -> None:
+    """A run that trains a size the checkpoint only synthesized starts that slot from the
+    synthesized BatchNorm, and keeps the trained ones as they were."""
+    from mural.anytime.synthesis import synthesize
+
+    sizes = [0.2, 0.25, 0.5]
+    multi = train(_run(resolutions=sizes, epochs=1), tmp_path / "multi",
+                  frames_train=random_frames(2), progress=False)  # fmt: skip
+    synth = tmp_path / "synth"
+    synthesize(multi.checkpoint, [40], synth)  # 0.4 m: range / grid, to float precision
+    start = safetensors.torch.load_file(str(synth.with_suffix(".safetensors")))
+    run_sizes = [0.2, 0.25, 0.4, 0.5]
+
+    def from_checkpoint(name: str, norm: torch.nn.Module) -> None:
+        assert norm.num_slots == 4
+        for k, want in enumerate((0, 1, 3, 2)):  # slot 3 of the checkpoint is the synthesized
+            assert torch.equal(norm.slots[k].running_var, start[f"{name}.slots.{want}.running_var"])
+
+    hook, checked = _on_first_forward(from_checkpoint)
+    again = train(_run(resolutions=run_sizes, init_from=str(synth), epochs=1), tmp_path / "again",
+                  frames_train=random_frames(2), progress=False, on_resolution=hook)
+    assert checked and not any(r.synthesized for r in load_meta(again.checkpoint).resolutions)
+    with pytest.raises(CheckpointError, match="synthesized at"):
+        train(_run(resolutions=[0.2, 0.25, 0.5, 1.0], init_from=str(synth), epochs=1),
+              tmp_path / "bad", frames_train=random_frames(2), progress=False)  # fmt: skip
+
+
 def test_run_config_rejects_unknown_keys_and_wrong_types(tmp_path) -> None:
     good = {"model": TINY_MODEL, "train": {"epochs": 1}}
     cases = [

@@ -381,8 +381,10 @@ def _init_weights(detector: Detector, path: Path, run: RunConfig, multires: bool
 
     A plain-BN checkpoint is loaded before any resolution-aware BN is added, so that
     :func:`make_multires` copies its BatchNorm into every slot (the drop-in path). A
-    resolution-aware one (continuing a MURAL model on new data or a new schedule) must hold
-    a trained slot for exactly the run's pillar sizes; its synthesized slots are left out.
+    resolution-aware one (continuing a MURAL model on new data or a new schedule) must have
+    every trained slot among the run's pillar sizes; a run size that is one of its
+    synthesized slots starts from that slot (training a resolution the model so far only
+    synthesized), and its other synthesized slots are left out.
     """
     source = f"train.init_from {path}"
     _, weights, meta = load_checkpoint(path)
@@ -394,23 +396,41 @@ def _init_weights(detector: Detector, path: Path, run: RunConfig, multires: bool
         if multires:
             make_multires(detector)
         return
-    if not multires or sorted(trained) != sorted(run.resolutions):
+    target = _slot_targets(meta, run.resolutions)
+    kept = {meta.resolutions[k].pillar_size for k in target}
+    if (not multires or any(_index_of(t, run.resolutions) is None for t in trained)
+            or len(kept) != len(run.resolutions)):
+        synthesized = [r.pillar_size for r in meta.resolutions if r.synthesized]
         raise CheckpointError(
-            f"{source} has resolution-aware BatchNorm trained at {sorted(trained)}; it can only "
-            f"start a multi-resolution run at those sizes with resolution-aware BatchNorm (this "
+            f"{source} has resolution-aware BatchNorm trained at {sorted(trained)} (synthesized "
+            f"at {sorted(synthesized)}); it can only start a multi-resolution run with "
+            f"resolution-aware BatchNorm at every trained size, plus any synthesized ones (this "
             f"run: {run.resolutions}{', shared BN' if len(run.resolutions) > 1 else ''}); start "
             "from a single-resolution checkpoint instead"
         )
     make_multires(detector)
-    load_state_strict(detector, _trained_slots(weights, meta, run.resolutions), source)
+    load_state_strict(detector, _renumber_slots(weights, target), source)
 
 
-def _trained_slots(weights: dict[str, torch.Tensor], meta: CheckpointMeta,
-                   sizes: Sequence[float]) -> dict[str, torch.Tensor]:  # fmt: skip
-    """``weights`` with BatchNorm slot ``k`` renumbered to the index of its pillar size in
-    ``sizes``; synthesized slots dropped."""
-    target = {k: sizes.index(r.pillar_size) for k, r in enumerate(meta.resolutions)
-              if not r.synthesized}
+def _index_of(size: float, sizes: Sequence[float]) -> int | None:
+    """Where ``size`` is in ``sizes``, to float precision (a synthesized slot's pillar size is
+    its range over its grid side, not the literal a config holds)."""
+    return next((i for i, s in enumerate(sizes) if math.isclose(s, size, rel_tol=1e-6)), None)
+
+
+def _slot_targets(meta: CheckpointMeta, sizes: Sequence[float]) -> dict[int, int]:
+    """Checkpoint slot -> run slot, for every checkpoint slot whose pillar size the run trains."""
+    out = {}
+    for k, r in enumerate(meta.resolutions):
+        i = _index_of(r.pillar_size, sizes)
+        if i is not None:
+            out[k] = i
+    return out
+
+
+def _renumber_slots(weights: dict[str, torch.Tensor],
+                    target: dict[int, int]) -> dict[str, torch.Tensor]:  # fmt: skip
+    """``weights`` with BatchNorm slot ``k`` renumbered to ``target[k]``; other slots dropped."""
     out = {}
     for key, value in weights.items():
         head, sep, rest = key.partition(".slots.")
