@@ -70,10 +70,9 @@ ALL = [0.25, 0.32, 0.5]
 
 # drive4's recordings: all three hazards at seeds 1000-1015 kept every 0.4 s while near, and
 # dense urban every 0.5 s (8 drives), under the moved truck and record version 5
-mural_pp_drive4_record = ("--out cache/drive_hazards4 --scenarios truck,jaywalker,merge --seeds 16 "
-                          "--near-every 0.4",
-                          "--out cache/drive_dense2 --scenarios dense_urban --seeds 8 "
-                          "--dense-every 0.5")
+DRIVE4_RECORD = ("--out cache/drive_hazards4 --scenarios truck,jaywalker,merge --seeds 16 "
+                 "--near-every 0.4",
+                 "--out cache/drive_dense2 --scenarios dense_urban --seeds 8 --dense-every 0.5")
 
 RUNS: dict[str, Run] = {
     # In priority order. Fixed-resolution PointPillars baselines, one model per pillar size.
@@ -140,7 +139,7 @@ RUNS: dict[str, Run] = {
     # the tracker's trust in it, got worse at the jaywalker.
     "mural_pp_drive4": Run(PP, ALL, epochs=1, init_from="mural_pp_drive3", lr=0.001,
                            extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
-                           record=mural_pp_drive4_record),
+                           record=DRIVE4_RECORD),
     # The shipped mural_pp_drive with 0.4 m trained instead of synthesized: at 8 m/s (a
     # 150 ms deadline) MURAL runs the 0.4 m slot on 67% of its hazard frames (88% in its
     # collision runs), and fixed 0.4 m alone collides 9/30, on three of MURAL's four truck
@@ -149,7 +148,7 @@ RUNS: dict[str, Run] = {
     "mural_pp_drive04": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
                             init_from="reference/mural_pp_drive.safetensors", lr=0.001,
                             extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
-                            record=mural_pp_drive4_record),
+                            record=DRIVE4_RECORD),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.

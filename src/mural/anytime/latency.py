@@ -39,6 +39,9 @@ from mural.types import STAGES, GridSpec, Resolution, StageTimes
 SCHEMA_VERSION = 1
 #: A quadratic has three coefficients: fewer samples cannot fit one.
 MIN_FIT_SAMPLES = 3
+#: Huber's threshold in robust standard deviations of the residuals (95% efficiency on
+#: Gaussian noise, the usual choice).
+HUBER_K = 1.345
 
 
 class LatencyFileError(ValueError):
@@ -148,11 +151,6 @@ def fit_quadratic(
         float(xa.max()),
         "huber" if robust else "linear",
     )
-
-
-#: Huber's threshold in robust standard deviations of the residuals (95% efficiency on
-#: Gaussian noise, the usual choice).
-HUBER_K = 1.345
 
 
 def _huber_refit(x: np.ndarray, y: np.ndarray, start: np.ndarray) -> np.ndarray:
