@@ -142,9 +142,9 @@ RUNS: dict[str, Run] = {
                            record=DRIVE4_RECORD),
     # The shipped mural_pp_drive with 0.4 m trained instead of synthesized: at 8 m/s (a
     # 150 ms deadline) MURAL runs the 0.4 m slot on 67% of its hazard frames (88% in its
-    # collision runs), and fixed 0.4 m alone collides 9/30, on three of MURAL's four truck
-    # and merge seeds (2026-12-17). The slot starts from its synthesized BatchNorm; one
-    # gentle cycle on drive4's recordings.
+    # collision runs), and fixed 0.4 m alone collides 9/30, on four of the five truck and
+    # merge seeds where MURAL collides (2026-12-17). The slot starts from its synthesized
+    # BatchNorm; one gentle cycle on drive4's recordings.
     "mural_pp_drive04": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
                             init_from="reference/mural_pp_drive.safetensors", lr=0.001,
                             extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
