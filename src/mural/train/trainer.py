@@ -397,9 +397,9 @@ def _init_weights(detector: Detector, path: Path, run: RunConfig, multires: bool
             make_multires(detector)
         return
     target = _slot_targets(meta, run.resolutions)
-    kept = {meta.resolutions[k].pillar_size for k in target}
-    if (not multires or any(_index_of(t, run.resolutions) is None for t in trained)
-            or len(kept) != len(run.resolutions)):
+    trained_slots = {k for k, r in enumerate(meta.resolutions) if not r.synthesized}
+    if (not multires or not trained_slots <= target.keys()
+            or len(set(target.values())) != len(run.resolutions)):
         synthesized = [r.pillar_size for r in meta.resolutions if r.synthesized]
         raise CheckpointError(
             f"{source} has resolution-aware BatchNorm trained at {sorted(trained)} (synthesized "
