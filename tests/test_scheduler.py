@@ -156,6 +156,25 @@ def test_a_lower_bound_rules_out_candidates_without_their_full_prediction() -> N
     assert p.bounded == ["0.250", "0.400"]  # the cheapest bound was enough: no tighter one
 
 
+class CeilingPredictor(BoundedPredictor):
+    """BoundedPredictor expecting no frame heavier than 1.2x its totals."""
+
+    def ceiling(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        return StageTimes(pfe=1.2 * self.totals[resolution.name])
+
+
+def test_a_fitting_ceiling_spares_the_tighter_bounds_and_changes_no_decision() -> None:
+    """200 ms left: even 0.25 m's ceiling (108 ms) fits, so no tighter bound is computed;
+    at 100 ms it does not, so the tighter bound is; either way the decision is the one
+    without bounds."""
+    for deadline, bounded in ((0.200, ["0.250"]), (0.100, ["0.250", "0.250 tighter"])):
+        p = CeilingPredictor(TOTALS)
+        d = DynamicScheduler(RESOLUTIONS, p, FakeClock()).choose(CLOUD, deadline)
+        plain = DynamicScheduler(RESOLUTIONS, FixedPredictor(TOTALS), FakeClock())
+        assert d.resolution.name == plain.choose(CLOUD, deadline).resolution.name == "0.250"
+        assert p.bounded == bounded and p.asked == ["0.250"]
+
+
 def test_a_recent_overrun_raises_the_margin_for_the_window_then_lets_go() -> None:
     """A frame predicted at 60 ms (all in sparse) that took 75 ms ran 25% over: for the next
     two frames 60 ms needs 75 ms left, so 72 ms left takes the next resolution down."""

@@ -268,6 +268,10 @@ class ResolutionLatency:
         t = sum(lf.fit.min_over(*r) for lf, r in zip(self.layers, ranges, strict=True))
         return t + (self.sparse_other.min_over(*ranges[0]) if self.sparse_other is not None else 0.0)
 
+    def largest_inputs(self) -> list[float]:
+        """Each sparse layer's largest input count among the calibration samples."""
+        return [lf.fit.x_max for lf in self.layers]
+
     def sparse_time_from_inputs(self, inputs: Sequence[float]) -> float:
         """Sparse-stage seconds from each layer's input count, in :attr:`layers` order."""
         if len(inputs) != len(self.layers):

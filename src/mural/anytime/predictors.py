@@ -59,7 +59,7 @@ class MuralPredictor:
     points costs about a quarter of binning them all here, and the bound comes to 0.7-0.9 of
     the predicted sparse time on simulated frames (10 sweeps pile many points in each
     pillar): enough to rule out the fine resolutions at tight deadlines without emulating
-    them in full.
+    them in full. :meth:`ceiling` lets the scheduler skip that bound at loose deadlines.
     """
 
     def __init__(
@@ -119,6 +119,16 @@ class MuralPredictor:
         cells = self.emulator.input_cells(tuple(grid.shape))
         yield _stages(entry, cloud, entry.sparse_time_at_least(low, cells))
 
+    def ceiling(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        """The prediction with every sparse layer at the largest input count of its
+        calibration: where that fits, the scheduler skips :meth:`lower_bounds`' costly
+        bound, which would rule out only a frame heavier than any calibration sample. Not
+        a bound on anything: the full prediction still decides."""
+        entry = self.latency.entry(resolution)
+        if self.emulator is None:
+            return _stages(entry, cloud, entry.stage_p99.sparse)
+        return _stages(entry, cloud, entry.sparse_time_from_inputs(entry.largest_inputs()))
+
     def observe(
         self,
         measured: StageTimes,
@@ -155,7 +165,7 @@ class HistoryPredictor:
         entry = self.latency.entry(resolution)
         seen = self._seen.get(resolution.name)
         if seen is None:
-            return [lf.fit.x_max for lf in entry.layers]
+            return entry.largest_inputs()
         by_name = {c.name: c.num_in for c in seen.counts}
         scale = 1.0
         if seen.frame != self._frame and seen.num_points > 0 and cloud.num_points > 0:

@@ -206,6 +206,14 @@ class CropAwarePredictor:
             return None
         return lambda cloud, res: (self._cropped(b, cloud, res) for b in base(cloud, res))
 
+    @property
+    def ceiling(self) -> Callable[[PointCloud, Resolution], StageTimes] | None:
+        """The base predictor's ceiling with the crop's dense time, where it has one."""
+        base = getattr(self.base, "ceiling", None)
+        if base is None:
+            return None
+        return lambda cloud, res: self._cropped(base(cloud, res), cloud, res)
+
     def _cropped(self, p: StageTimes, cloud: PointCloud, resolution: Resolution) -> StageTimes:
         if cloud is not self._cloud:
             self._cloud, self._back = cloud, {}

@@ -11,7 +11,9 @@ the fits predict the typical time, so on a host with jitter some frames run over
 never more than it) lets a candidate that cannot fit be ruled out by the first bound that
 shows it, before the costly part is computed: the decision is the same, and at tight
 deadlines the scheduler no longer emulates the sparse CNN at every resolution before
-falling back to the coarsest (always predicted in full). An
+falling back to the coarsest (always predicted in full). Its ``ceiling(cloud, resolution)``
+(optional: the prediction for the heaviest frame it expects) spares the costlier bounds
+where even that would fit, as at loose deadlines. An
 :class:`OverrunTracker` (optional) raises that margin to the largest overrun of the last few
 frames: a host that has turned slower than its calibration (another job, a warm chip, the
 allocator in a worse state) shows it in every stage at once and for many frames, and one
@@ -176,9 +178,11 @@ class DynamicScheduler:
         note = self._margin_note(margin)
         tried: list[Candidate] = []
         bounds = getattr(self.predictor, "lower_bounds", None)
+        ceiling = getattr(self.predictor, "ceiling", None)
         for res in self.resolutions:
             if bounds is not None and res is not self.resolutions[-1]:
-                out = self._ruled_out(bounds(cloud, res), res, d, start, margin)
+                top = ceiling(cloud, res) if ceiling is not None else None
+                out = self._ruled_out(bounds(cloud, res), top, res, d, start, margin)
                 if out is not None:
                     tried.append(out)
                     continue
@@ -194,13 +198,19 @@ class DynamicScheduler:
                         _reason(last, tried, True, note))
 
 
-    def _ruled_out(self, bounds: Iterable[StageTimes], res: Resolution, deadline: float,
-                   start: float, margin: float) -> Candidate | None:
-        """The first bound that does not fit the time left, as a candidate; None if all fit."""
+    def _ruled_out(self, bounds: Iterable[StageTimes], ceiling: StageTimes | None,
+                   res: Resolution, deadline: float, start: float,
+                   margin: float) -> Candidate | None:
+        """The first bound that does not fit the time left, as a candidate; None if all fit,
+        or once one fits and so does ``ceiling``: a tighter bound would then rule the
+        candidate out only for a frame heavier than the predictor expects, so it is not
+        worth its cost (the full prediction decides either way)."""
         for low in bounds:
             remaining = deadline - (self.clock() - start)
             if self.needed(low, margin) > remaining:
                 return Candidate(res, low, remaining, False, bound=True)
+            if ceiling is not None and self.needed(ceiling, margin) <= remaining:
+                return None
         return None
 
 
