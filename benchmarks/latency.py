@@ -4,8 +4,10 @@
 2. Drives through simulated val scenes in order, each frame at every resolution in turn (as
    calibration runs its samples): before each run the MURAL and history predictors predict the
    sparse stage and end-to-end time, then it runs (per-layer timing) and the history predictor
-   observes it. Errors are predicted minus measured; MURAL's are also given per stage, and
-   for MURAL with the same samples fitted by least squares instead of Huber's loss.
+   observes it. Errors are predicted minus measured; MURAL's are also given per stage, for
+   MURAL with the same samples fitted by least squares instead of Huber's loss, and for MURAL
+   corrected for drift (:class:`~mural.anytime.predictors.DriftCorrected`, as the runtime
+   runs it in measured timing), which learns from each run as the history predictor does.
 3. Times ``choose()`` of each scheduler variant per frame; overhead is also given as a share
    of the median end-to-end time at the finest resolution.
 
@@ -34,8 +36,16 @@ from tqdm import tqdm  # noqa: E402
 from mural.anytime.calibrate import calibrate, fit_latency, merge_passes, read_samples  # noqa: E402
 from mural.anytime.emulate import LayerCounts, MaxPoolEmulator  # noqa: E402
 from mural.anytime.latency import model_resolutions  # noqa: E402
-from mural.anytime.predictors import HistoryPredictor, MuralPredictor  # noqa: E402
-from mural.anytime.runtime import prepare_cloud  # noqa: E402
+from mural.anytime.predictors import (  # noqa: E402
+    DriftCorrected,
+    DriftTracker,
+    HistoryPredictor,
+    MuralPredictor,
+)
+from mural.anytime.runtime import (
+    RuntimeOptions,  # noqa: E402
+    prepare_cloud,  # noqa: E402
+)
 from mural.anytime.scheduler import DynamicScheduler, StaticScheduler  # noqa: E402
 from mural.anytime.timing import apply_resolution, run_timed  # noqa: E402
 from mural.atomic import atomic_write, atomic_write_json  # noqa: E402
@@ -63,11 +73,13 @@ def p95_abs(errors: list[float]) -> float:
 
 
 def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredictor,
-          mural_ls: MuralPredictor) -> dict:
+          mural_ls: MuralPredictor, drift: DriftTracker) -> dict:
     """Every frame at every resolution in turn, as calibration runs them (and as the runtime
     switches between them), so both see the same cache state; the history predictor's
     "previous frame" is the previous one at that resolution. ``mural_ls`` is MURAL with the
-    same samples fitted by least squares instead of Huber's loss."""
+    same samples fitted by least squares instead of Huber's loss; ``drift`` corrects
+    ``mural`` as the runtime does, learning from every run."""
+    corrected = DriftCorrected(mural, drift)
     resolutions = model_resolutions(model)
     rec: dict[str, dict[str, list[float]]] = {r.name: {} for r in resolutions}
 
@@ -80,7 +92,9 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
             pm = mural.predict(frame.cloud, res)
             ph = history.predict(frame.cloud, res)
             pls = mural_ls.predict(frame.cloud, res)
+            pd = corrected.predict(frame.cloud, res)
             run = run_timed(model, frame.cloud, per_layer=True)
+            drift.record(pd, run.times)
             counts = [LayerCounts(t.name, t.num_in, t.num_out) for t in run.layers]
             history.observe(run.times, counts, res, frame.cloud)
             t = run.times
@@ -91,13 +105,15 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
             add(res.name, "e2e_mural", 1e3 * (pm.total - t.total))
             add(res.name, "e2e_history", 1e3 * (ph.total - t.total))
             add(res.name, "e2e_mural_ls", 1e3 * (pls.total - t.total))
+            add(res.name, "sparse_mural_drift", 1e3 * (pd.sparse - t.sparse))
+            add(res.name, "e2e_mural_drift", 1e3 * (pd.total - t.total))
             add(res.name, "sparse_ms", 1e3 * t.sparse)
             add(res.name, "e2e_ms", 1e3 * t.total)
             # the host's own jitter: the same frame again, right after (see noise_floor)
             add(res.name, "repeat_diff", 1e3 * (run_timed(model, frame.cloud).times.total - t.total))
     out: dict[str, dict] = {}
     keys = ("sparse_mural", "sparse_history", "e2e_mural", "e2e_history", "sparse_mural_ls",
-            "e2e_mural_ls")
+            "e2e_mural_ls", "sparse_mural_drift", "e2e_mural_drift")
     for name, r in rec.items():
         med = statistics.median(r["e2e_ms"])
         out[name] = {
@@ -106,6 +122,7 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
             "median_e2e_ms": med,
             "p95_abs_error_ms": {k: p95_abs(r[k]) for k in keys},
             "e2e_mural_p95_over_median_e2e": p95_abs(r["e2e_mural"]) / med,
+            "e2e_mural_drift_p95_over_median_e2e": p95_abs(r["e2e_mural_drift"]) / med,
             # p95 |t - t'| / sqrt 2 over reruns of the same frame: what even a predictor that
             # knew each frame's expected time would miss by on this host, end to end
             "e2e_noise_floor_p95_ms": p95_abs(r["repeat_diff"]) / math.sqrt(2),
@@ -113,7 +130,8 @@ def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredic
             "median_stage_error_ms": {s: statistics.median(r[f"{s}_mural"])
                                       for s in ("pfe", "sparse", "dense", "post")},
             "median_sparse_error_ms": {k: statistics.median(r[k])
-                                       for k in ("sparse_mural", "sparse_mural_ls")},
+                                       for k in ("sparse_mural", "sparse_mural_ls",
+                                                 "sparse_mural_drift")},
         }
     return out
 
@@ -182,7 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     least_squares = fit_latency(model, latency.resolutions, merge_passes(read_samples(path)),
                                 robust=False)
     results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency),
-                    MuralPredictor(least_squares, emulator))
+                    MuralPredictor(least_squares, emulator),
+                    DriftTracker(RuntimeOptions().drift_alpha))
     over = overhead(model, val_frames, latency, emulator)
     finest = min(results, key=float)
     share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}

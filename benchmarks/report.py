@@ -222,6 +222,7 @@ def latency_section(d: dict) -> list[str]:
                      f"| {r['e2e_mural_p95_over_median_e2e']:.3f} | {_f(dense, '.1f')} "
                      f"| {_f(floor, '.1f')} |")
     lines += _fit_loss_table(d)
+    lines += _drift_table(d)
     lines += ["", "| scheduler variant | median ms per frame | share of finest median e2e |",
               "|---|---|---|"]
     for k, v in d["overhead_ms"].items():
@@ -244,6 +245,30 @@ def _fit_loss_table(d: dict) -> list[str]:
         lines.append(f"| {name} | {e['sparse_mural']:.1f} | {e['sparse_mural_ls']:.1f} "
                      f"| {m['sparse_mural']:+.1f} | {m['sparse_mural_ls']:+.1f} "
                      f"| {e['e2e_mural']:.1f} | {e['e2e_mural_ls']:.1f} |")
+    return lines
+
+
+def _drift_table(d: dict) -> list[str]:
+    """MURAL's errors with and without the drift correction the runtime applies."""
+    rows = [(n, r) for n, r in d["resolutions"].items()
+            if "e2e_mural_drift_p95_over_median_e2e" in r]
+    if not rows:
+        return []
+    lines = ["", "MURAL without and with the drift correction (`DriftCorrected`, on in the "
+             "runtime's measured timing: pfe and sparse scaled by how much slower or faster "
+             "than the fits recent runs were), on the same frames: sparse p95 |error| and "
+             "median signed error in ms, end-to-end p95 |error| as a share of the median "
+             "end-to-end.", "",
+             "| resolution | sparse p95 | sparse p95 drift-corrected | sparse median "
+             "| sparse median drift-corrected | e2e p95 / median e2e "
+             "| drift-corrected e2e p95 / median e2e |",
+             "|---|---|---|---|---|---|---|"]
+    for name, r in rows:
+        e, m = r["p95_abs_error_ms"], r["median_sparse_error_ms"]
+        lines.append(f"| {name} | {e['sparse_mural']:.1f} | {e['sparse_mural_drift']:.1f} "
+                     f"| {m['sparse_mural']:+.1f} | {m['sparse_mural_drift']:+.1f} "
+                     f"| {r['e2e_mural_p95_over_median_e2e']:.3f} "
+                     f"| {r['e2e_mural_drift_p95_over_median_e2e']:.3f} |")
     return lines
 
 

@@ -21,7 +21,7 @@ from mural.anytime.runtime import (
 from mural.anytime.scheduler import DeadlineError
 from mural.baselines.fixed import fixed_detector
 from mural.models.detector import Detector
-from mural.types import PointCloud, PointCloudError
+from mural.types import PointCloud, PointCloudError, StageTimes
 
 
 @pytest.fixture(scope="module")
@@ -164,6 +164,35 @@ def test_overruns_of_recent_frames_widen_the_margin_across_scenes_not_runs(
         for i in range(3):
             d.detect(cloud, 5.0, now=0.25 * i)
         assert d.overrun is None and d.scheduler.margin == pytest.approx(0.1)
+
+
+def test_a_host_slower_than_its_calibration_scales_the_fitted_predictions_up(
+        tiny: tuple[Detector, LatencyModel]) -> None:
+    """Measured timing on a clock far slower than the calibration: the drift factor rises,
+    and with it each frame's pfe + sparse prediction, closer to what the frames take; a new
+    scene keeps it, a new run forgets it; emulated timing or alpha 0 have none."""
+    model, lat = tiny
+    options = RuntimeOptions(overrun_window=0, forecasting=False, drift_alpha=0.5)
+    det = AnytimeDetector(model, lat, options, clock=Tick(0.02))
+    cloud = random_cloud(2500, 7)
+    results = [det.detect(cloud, 5.0, now=0.25 * i) for i in range(6)]
+
+    def fitted(t: StageTimes) -> float:
+        return t.pfe + t.sparse
+
+    gaps = [fitted(r.times) / fitted(r.predicted) for r in results]
+    assert gaps[0] > 1.3  # uncorrected, the first frame ran 30% over its fits
+    assert gaps[-1] == pytest.approx(1.0, abs=0.03)
+    assert det.drift is not None and det.drift.factor == pytest.approx(gaps[0], rel=0.03)
+    det.reset()
+    assert det.drift.factor > 1.3
+    det.reset(seed=1)
+    assert det.drift.factor == 1.0
+    for off in (dataclasses.replace(options, drift_alpha=0.0),
+                dataclasses.replace(options, timing="emulated")):
+        assert AnytimeDetector(model, lat, off, clock=Tick(0.02)).drift is None
+    with pytest.raises(RuntimeOptionsError, match="drift_alpha"):
+        RuntimeOptions(drift_alpha=1.5)
 
 
 def test_the_lower_bound_never_exceeds_the_prediction_nor_changes_a_decision(

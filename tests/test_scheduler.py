@@ -18,6 +18,8 @@ from mural.anytime.latency import (
     ResolutionLatency,
 )
 from mural.anytime.predictors import (
+    DriftCorrected,
+    DriftTracker,
     HistoryPredictor,
     LookupTablePredictor,
     MuralPredictor,
@@ -195,6 +197,44 @@ def test_a_recent_overrun_raises_the_margin_for_the_window_then_lets_go() -> Non
     overrun.record(StageTimes(sparse=0.060), StageTimes(sparse=0.090))
     overrun.clear()
     assert s.margin == pytest.approx(0.1)
+
+
+def test_drift_learns_how_much_slower_the_host_runs_and_undoes_its_own_scaling() -> None:
+    """Frames that take 1.5x the fits: the corrected predictions converge to 1.5x (the
+    tracker divides its own factor out of each prediction before learning), dense and post
+    untouched; bounds and ceiling scale alike; a new run forgets it."""
+    drift = DriftTracker(alpha=0.5)
+    p = DriftCorrected(CeilingPredictor(TOTALS), drift)
+    r = RESOLUTIONS[1]
+    for _ in range(30):
+        predicted = p.predict(CLOUD, r)
+        truth = StageTimes(pfe=1.5 * TOTALS["0.250"] / 2, sparse=1.5 * TOTALS["0.250"] / 2,
+                           post=0.003)
+        drift.record(predicted, truth)
+    assert drift.factor == pytest.approx(1.5, rel=1e-6)
+    assert p.predict(CLOUD, r).total == pytest.approx(1.5 * TOTALS["0.250"], rel=1e-6)
+    assert [b.total for b in p.lower_bounds(CLOUD, r)] == pytest.approx(
+        [1.5 * TOTALS["0.250"] / 4, 1.5 * TOTALS["0.250"] / 2])
+    assert p.ceiling(CLOUD, r).pfe == pytest.approx(1.5 * 1.2 * TOTALS["0.250"])
+    kept = StageTimes(pfe=0.01, sparse=0.01, dense=0.02, post=0.005)
+    scaled = DriftCorrected(FixedPredictor(TOTALS), drift)._scaled(kept)
+    assert (scaled.dense, scaled.post) == (0.02, 0.005)
+    assert DriftCorrected(FixedPredictor(TOTALS), drift).lower_bounds is None
+    drift.clear()
+    assert drift.factor == 1.0
+
+
+def test_drift_ignores_frames_with_nothing_to_learn_and_stays_within_its_limit() -> None:
+    with pytest.raises(ValueError, match="alpha"):
+        DriftTracker(alpha=0.0)
+    drift = DriftTracker(alpha=1.0)
+    drift.record(StageTimes(dense=0.02), StageTimes(dense=0.05))  # nothing fitted
+    drift.record(StageTimes(pfe=0.01), StageTimes(pfe=math.inf))  # a broken measurement
+    assert drift.factor == 1.0
+    drift.record(StageTimes(pfe=0.01), StageTimes(pfe=1.0))  # one absurd frame: 100x
+    assert drift.factor == pytest.approx(DriftTracker.LIMIT)
+    drift.record(StageTimes(pfe=0.01), StageTimes(pfe=1e-6))
+    assert drift.factor == pytest.approx(1 / DriftTracker.LIMIT)
 
 
 def test_an_overrun_tracker_needs_a_window_and_skips_frames_with_nothing_fitted() -> None:

@@ -9,11 +9,15 @@
 - :class:`LookupTablePredictor` (MURAL's, voxel models): the calibration sample whose time at
   the last-used resolution is nearest the last measured time stands in for this frame.
 - :class:`StaticWCETPredictor` (the SS baseline): the end-to-end p99 of each resolution.
+- :class:`DriftCorrected` wraps any of them: the fitted stages scaled by how much slower or
+  faster than its calibration the host has run lately (:class:`DriftTracker`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+import dataclasses
+import math
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -258,6 +262,81 @@ class StaticWCETPredictor:
         cloud: PointCloud | None = None,
     ) -> None:
         """Static: nothing to learn."""
+
+
+class DriftTracker:
+    """How much slower (> 1) or faster (< 1) than its calibration the host runs now: an
+    exponential average, weight ``alpha`` per frame, of measured / predicted over the stages
+    the per-frame fits predict (pfe + sparse).
+
+    Why: the fits are calibrated minutes before a drive, and on a shared CPU the frames then
+    run faster or slower than the fits say, the same way for many frames at a time
+    (``benchmarks/latency.py`` reports the median signed error per stage; in the deadline
+    sweeps the frames ran over). ``predicted`` is what was predicted with the factor then in
+    force, so that it is undone before the update. Kept by the runtime across scenes (the
+    host does not change with the scene)."""
+
+    #: the factor stays within [1 / LIMIT, LIMIT]: one absurd frame must not wreck the next
+    LIMIT = 2.0
+
+    def __init__(self, alpha: float) -> None:
+        if not (0 < alpha <= 1):
+            raise ValueError(f"DriftTracker alpha must be in (0, 1], got {alpha}")
+        self.alpha = alpha
+        self._log = 0.0
+
+    @property
+    def factor(self) -> float:
+        return math.exp(self._log)
+
+    def record(self, predicted: StageTimes, actual: StageTimes) -> None:
+        fitted, ran = predicted.pfe + predicted.sparse, actual.pfe + actual.sparse
+        if not (fitted > 0 and ran > 0 and math.isfinite(ran)):
+            return
+        ratio = ran / (fitted / self.factor)
+        self._log += self.alpha * (math.log(ratio) - self._log)
+        self._log = min(max(self._log, -math.log(self.LIMIT)), math.log(self.LIMIT))
+
+    def clear(self) -> None:
+        self._log = 0.0
+
+
+class DriftCorrected:
+    """``base``'s predictions, bounds and ceiling with pfe and sparse scaled by the drift
+    tracker's factor (dense and post are p99s: left as they are)."""
+
+    def __init__(self, base: Predictor, drift: DriftTracker) -> None:
+        self.base, self.drift = base, drift
+
+    def _scaled(self, p: StageTimes) -> StageTimes:
+        f = self.drift.factor
+        return dataclasses.replace(p, pfe=f * p.pfe, sparse=f * p.sparse)
+
+    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        return self._scaled(self.base.predict(cloud, resolution))
+
+    @property
+    def lower_bounds(self) -> Callable[[PointCloud, Resolution], Iterator[StageTimes]] | None:
+        base = getattr(self.base, "lower_bounds", None)
+        if base is None:
+            return None
+        return lambda cloud, res: (self._scaled(b) for b in base(cloud, res))
+
+    @property
+    def ceiling(self) -> Callable[[PointCloud, Resolution], StageTimes] | None:
+        base = getattr(self.base, "ceiling", None)
+        if base is None:
+            return None
+        return lambda cloud, res: self._scaled(base(cloud, res))
+
+    def observe(
+        self,
+        measured: StageTimes,
+        counts: Sequence[LayerCounts] | None,
+        resolution: Resolution,
+        cloud: PointCloud | None = None,
+    ) -> None:
+        self.base.observe(measured, counts, resolution, cloud)
 
 
 PREDICTORS = ("mural", "history", "lookup", "wcet")

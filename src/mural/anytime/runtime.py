@@ -48,7 +48,13 @@ from mural.anytime.emulate import EmulatorError, MaxPoolEmulator
 from mural.anytime.forecast import Forecaster
 from mural.anytime.heap import keep_freed_memory
 from mural.anytime.latency import LatencyModel, Quadratic
-from mural.anytime.predictors import MuralPredictor, Predictor, build_predictor
+from mural.anytime.predictors import (
+    DriftCorrected,
+    DriftTracker,
+    MuralPredictor,
+    Predictor,
+    build_predictor,
+)
 from mural.anytime.region_drop import plan_region_drop
 from mural.anytime.scheduler import (
     Decision,
@@ -96,6 +102,10 @@ class RuntimeOptions:
     # recent frames (:class:`OverrunTracker`); 0 turns the feedback off (the paper has none).
     # Emulated timing draws its noise independently per frame: nothing to track there.
     overrun_window: int = 10
+    # Dynamic scheduler, measured timing: pfe and sparse predictions are scaled by how much
+    # slower or faster than calibration recent frames ran (:class:`DriftTracker`, this weight
+    # per frame); 0 turns it off (the paper has none). Emulated timing: off, as above.
+    drift_alpha: float = 0.2
 
     def __post_init__(self) -> None:
         if self.scheduler not in SCHEDULERS:
@@ -113,6 +123,9 @@ class RuntimeOptions:
             raise RuntimeOptionsError(
                 f"RuntimeOptions.overrun_window must be a whole number of frames >= 0, "
                 f"got {self.overrun_window!r}")
+        if not (math.isfinite(self.drift_alpha) and 0 <= self.drift_alpha <= 1):
+            raise RuntimeOptionsError(
+                f"RuntimeOptions.drift_alpha must be a weight in [0, 1], got {self.drift_alpha}")
         f = self.emulate_device_factor
         if not (f > 0 and math.isfinite(f)):
             raise RuntimeOptionsError(f"RuntimeOptions.emulate_device_factor must be > 0, got {f}")
@@ -418,6 +431,8 @@ class AnytimeDetector:
         dynamic = options.scheduler == "dynamic"
         self.overrun = (OverrunTracker(options.overrun_window)
                         if options.overrun_window and dynamic and not emulated else None)
+        self.drift = (DriftTracker(options.drift_alpha)
+                      if options.drift_alpha and dynamic and not emulated else None)
         self.scheduler = self._build_scheduler()
         self.forecaster = (forecaster or Forecaster()) if options.forecasting else None
         self._device = model_device(model)
@@ -433,6 +448,8 @@ class AnytimeDetector:
         if o.scheduler == "static":
             return StaticScheduler(self.latency, clock=self.clock)
         predictor = build_predictor(o.predictor, self.latency, make_emulator(self.model))
+        if self.drift is not None:
+            predictor = DriftCorrected(predictor, self.drift)
         if o.dense_opt:
             predictor = CropAwarePredictor(predictor, self.latency, self.model, o.margin_cells)
         return DynamicScheduler(self.resolutions, predictor, clock=self.clock,
@@ -446,7 +463,7 @@ class AnytimeDetector:
 
     def reset(self, seed: int | None = None) -> None:
         """Forget the forecaster's and predictors' history (a new scene); ``seed`` also
-        restarts the emulated noise and forgets the recent overruns (a new run)."""
+        restarts the emulated noise and forgets the recent overruns and drift (a new run)."""
         if self.forecaster is not None:
             self.forecaster.reset()
         self.scheduler = self._build_scheduler()
@@ -456,6 +473,8 @@ class AnytimeDetector:
             self._virtual_now = 0.0
             if self.overrun is not None:
                 self.overrun.clear()
+            if self.drift is not None:
+                self.drift.clear()
 
     def warm_up(self, cloud: PointCloud | np.ndarray, repeats: int = 1) -> int:
         """Run ``cloud`` through every candidate resolution ``repeats`` times, untimed and
@@ -568,6 +587,8 @@ class AnytimeDetector:
             return
         if self.overrun is not None:
             self.overrun.record(decision.predicted, run.times)
+        if self.drift is not None:
+            self.drift.record(decision.predicted, run.times)
         res = decision.resolution
         counts = None
         if self.options.predictor == "history" and self.counter is not None \
