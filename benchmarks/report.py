@@ -254,9 +254,10 @@ def _drift_table(d: dict) -> list[str]:
             if "e2e_mural_drift_p95_over_median_e2e" in r]
     if not rows:
         return []
-    lines = ["", "MURAL without and with the drift correction (`DriftCorrected`, on in the "
-             "runtime's measured timing: pfe and sparse scaled by how much slower or faster "
-             "than the fits recent runs were), on the same frames: sparse p95 |error| and "
+    lines = ["", "MURAL without and with the drift correction (`DriftCorrected`, the "
+             "runtime's `drift_alpha` option, off by default: pfe and sparse scaled by how "
+             "much slower or faster than the fits recent runs were), on the same frames: "
+             "sparse p95 |error| and "
              "median signed error in ms, end-to-end p95 |error| as a share of the median "
              "end-to-end.", "",
              "| resolution | sparse p95 | sparse p95 drift-corrected | sparse median "

@@ -270,7 +270,7 @@ class DriftTracker:
     the per-frame fits predict (pfe + sparse).
 
     Why: the fits are calibrated minutes before a drive, and on a shared CPU the frames then
-    run faster or slower than the fits say, the same way for many frames at a time
+    run faster or slower than the fits say, often the same way for many frames at a time
     (``benchmarks/latency.py`` reports the median signed error per stage; in the deadline
     sweeps the frames ran over). ``predicted`` is what was predicted with the factor then in
     force, so that it is undone before the update. Kept by the runtime across scenes (the
