@@ -116,6 +116,11 @@ def test_calibrate_run_and_bench_deadlines_end_to_end(tmp_path, capsys) -> None:
                  "--deadline-ms", "200", "--trace", str(trace)]) == 0
     lines = [json.loads(x) for x in trace.read_text().splitlines()]
     assert len(lines) == 3 and all("reason" in x for x in lines)
+    assert main(["run", str(ckpt), "--data", str(data), "--latency", str(lat),
+                 "--deadline-ms", "200", "--trace", str(trace), "--drift-alpha", "0.2"]) == 0
+    assert main(["run", str(ckpt), "--data", str(data), "--latency", str(lat),
+                 "--deadline-ms", "200", "--trace", str(trace), "--drift-alpha", "2"]) == 2
+    assert "drift_alpha must be a weight in [0, 1], got 2.0" in capsys.readouterr().err
     out = tmp_path / "bench"
     assert main(["bench", "deadlines", str(ckpt), "--data", str(data), "--latency", str(lat),
                  "--deadlines", "100:200:100", "--timing", "emulated", "--out", str(out)]) == 0

@@ -164,10 +164,10 @@ def cmd_run(args: argparse.Namespace) -> None:
     from mural.anytime.runtime import RuntimeOptions
     from mural.eval.deadline import run_trace
 
+    given = {"time_margin": args.time_margin, "drift_alpha": args.drift_alpha}
+    options = RuntimeOptions(**{k: v for k, v in given.items() if v is not None})
     result = run_trace(args.checkpoint, args.data, args.deadline_ms, args.trace, args.latency,
-                       max_frames=args.max_frames,
-                       options=RuntimeOptions() if args.time_margin is None
-                       else RuntimeOptions(time_margin=args.time_margin))
+                       max_frames=args.max_frames, options=options)
     point = result.points[0]
     print(f"{point.num_frames} frames, {point.num_missed} missed (rate {point.miss_rate:.3f}); "
           f"mAP {point.mean_ap:.4f}, NDS {point.nds:.4f}; mean end-to-end "
@@ -378,6 +378,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--trace", required=True, help="per-frame JSONL trace to write")
     run.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     _time_margin_option(run)
+    run.add_argument(
+        "--drift-alpha", type=float, default=None, metavar="WEIGHT",
+        help="scale the pfe and sparse predictions by how much slower or faster than its "
+        "calibration the host ran lately, each frame weighing WEIGHT (e.g. 0.2; default: off, "
+        "as in the paper); for a device whose speed drifts, e.g. as it throttles")
     run.set_defaults(func=cmd_run)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(
