@@ -7,8 +7,7 @@
    observes it. Errors are predicted minus measured; MURAL's are also given per stage, for
    MURAL with the same samples fitted by least squares instead of Huber's loss, and for MURAL
    corrected for drift (:class:`~mural.anytime.predictors.DriftCorrected`, as the runtime
-   runs it in measured timing with ``drift_alpha`` set), which learns from each run as the
-   history predictor does.
+   runs it in measured timing), which learns from each run as the history predictor does.
 3. Times ``choose()`` of each scheduler variant per frame; overhead is also given as a share
    of the median end-to-end time at the finest resolution.
 
@@ -43,7 +42,7 @@ from mural.anytime.predictors import (  # noqa: E402
     HistoryPredictor,
     MuralPredictor,
 )
-from mural.anytime.runtime import prepare_cloud  # noqa: E402
+from mural.anytime.runtime import RuntimeOptions, prepare_cloud  # noqa: E402
 from mural.anytime.scheduler import DynamicScheduler, StaticScheduler  # noqa: E402
 from mural.anytime.timing import apply_resolution, run_timed  # noqa: E402
 from mural.atomic import atomic_write, atomic_write_json  # noqa: E402
@@ -57,8 +56,6 @@ from baselines import machine  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
-# the drift correction's weight per run here (RuntimeOptions.drift_alpha, off by default there)
-DRIFT_ALPHA = 0.2
 
 
 def load_model(checkpoint: str | None, config: str) -> tuple[Detector, str]:
@@ -201,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
                                 robust=False)
     results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency),
                     MuralPredictor(least_squares, emulator),
-                    DriftTracker(DRIFT_ALPHA))
+                    DriftTracker(RuntimeOptions().drift_alpha))
     over = overhead(model, val_frames, latency, emulator)
     finest = min(results, key=float)
     share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}

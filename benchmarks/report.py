@@ -255,7 +255,7 @@ def _drift_table(d: dict) -> list[str]:
     if not rows:
         return []
     lines = ["", "MURAL without and with the drift correction (`DriftCorrected`, the "
-             "runtime's `drift_alpha` option, off by default: pfe and sparse scaled by how "
+             "runtime's `drift_alpha`, on in its measured timing: pfe and sparse scaled by how "
              "much slower or faster than the fits recent runs were), on the same frames: "
              "sparse p95 |error| and "
              "median signed error in ms, end-to-end p95 |error| as a share of the median "

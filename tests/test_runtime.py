@@ -145,7 +145,7 @@ def test_overruns_of_recent_frames_widen_the_margin_across_scenes_not_runs(
     """Measured timing on a clock far slower than the calibration: every frame runs over
     its prediction, and the margin becomes the worst of the window."""
     model, lat = tiny
-    options = RuntimeOptions(overrun_window=3, forecasting=False)
+    options = RuntimeOptions(overrun_window=3, forecasting=False, drift_alpha=0.0)
     det = AnytimeDetector(model, lat, options, clock=Tick(0.02))
     cloud = random_cloud(2500, 7)
     results = [det.detect(cloud, 5.0, now=0.25 * i) for i in range(5)]

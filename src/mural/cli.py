@@ -381,8 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--drift-alpha", type=float, default=None, metavar="WEIGHT",
         help="scale the pfe and sparse predictions by how much slower or faster than its "
-        "calibration the host ran lately, each frame weighing WEIGHT (e.g. 0.2; default: off, "
-        "as in the paper); for a device whose speed drifts, e.g. as it throttles")
+        "calibration the host ran lately, each frame weighing WEIGHT (default: the runtime's "
+        "0.2; 0 turns it off, as in the paper)")
     run.set_defaults(func=cmd_run)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(

@@ -104,12 +104,13 @@ class RuntimeOptions:
     overrun_window: int = 10
     # Dynamic scheduler, measured timing: pfe and sparse predictions are scaled by how much
     # slower or faster than calibration recent frames ran (:class:`DriftTracker`, this weight
-    # per frame; 0.2 tracks within a few frames). Off by default, as in the paper: in the
-    # one run of ``benchmarks/latency.py`` with it so far, on this project's 2-core host, it
-    # was better at some resolutions and worse at others, the frame-to-frame jitter there
-    # being as large as the drift; a device that throttles slowly is where it should pay.
+    # per frame; 0.2 tracks within a few frames); 0 turns it off (the paper has none). In
+    # the open-loop sweeps it let MURAL run finer where the host had turned faster than its
+    # calibration, without more misses; as a predictor of single frames
+    # (``benchmarks/latency.py``) it was better at some resolutions and worse at others, the
+    # frame-to-frame jitter of this 2-core host being as large as the drift.
     # Emulated timing: never (nothing drifts).
-    drift_alpha: float = 0.0
+    drift_alpha: float = 0.2
 
     def __post_init__(self) -> None:
         if self.scheduler not in SCHEDULERS:
