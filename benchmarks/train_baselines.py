@@ -144,7 +144,9 @@ RUNS: dict[str, Run] = {
     # 150 ms deadline) MURAL runs the 0.4 m slot on 67% of its hazard frames (88% in its
     # collision runs), and fixed 0.4 m alone collides 9/30, on four of the five truck and
     # merge seeds where MURAL collides (2026-12-17). The slot starts from its synthesized
-    # BatchNorm; one gentle cycle on drive4's recordings.
+    # BatchNorm; one gentle cycle on drive4's recordings. Not shipped: in the closed loop
+    # (10 seeds per hazard) MURAL with it collided 8/30 and fixed 0.4 m 9/30, against the
+    # shipped model's 7/30 and 9/30 (2026-12-17), so the synthesized slot is not the cause.
     "mural_pp_drive04": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
                             init_from="reference/mural_pp_drive.safetensors", lr=0.001,
                             extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),

@@ -217,7 +217,7 @@ def test_drift_learns_how_much_slower_the_host_runs_and_undoes_its_own_scaling()
         [1.5 * TOTALS["0.250"] / 4, 1.5 * TOTALS["0.250"] / 2])
     assert p.ceiling(CLOUD, r).pfe == pytest.approx(1.5 * 1.2 * TOTALS["0.250"])
     kept = StageTimes(pfe=0.01, sparse=0.01, dense=0.02, post=0.005)
-    scaled = DriftCorrected(FixedPredictor(TOTALS), drift)._scaled(kept)
+    scaled = DriftCorrected(FixedPredictor(TOTALS), drift).adjust(kept, CLOUD, r)
     assert (scaled.dense, scaled.post) == (0.02, 0.005)
     assert DriftCorrected(FixedPredictor(TOTALS), drift).lower_bounds is None
     drift.clear()

@@ -301,33 +301,32 @@ class DriftTracker:
         self._log = 0.0
 
 
-class DriftCorrected:
-    """``base``'s predictions, bounds and ceiling with pfe and sparse scaled by the drift
-    tracker's factor (dense and post are p99s: left as they are)."""
+class AdjustedPredictor:
+    """``base``'s predictions, lower bounds and ceiling, each passed through :meth:`adjust`
+    (the wrappers' one job); what it learns from, it passes on to ``base``."""
 
-    def __init__(self, base: Predictor, drift: DriftTracker) -> None:
-        self.base, self.drift = base, drift
+    def __init__(self, base: Predictor) -> None:
+        self.base = base
 
-    def _scaled(self, p: StageTimes) -> StageTimes:
-        f = self.drift.factor
-        return dataclasses.replace(p, pfe=f * p.pfe, sparse=f * p.sparse)
+    def adjust(self, p: StageTimes, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        raise NotImplementedError
 
     def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
-        return self._scaled(self.base.predict(cloud, resolution))
+        return self.adjust(self.base.predict(cloud, resolution), cloud, resolution)
 
     @property
     def lower_bounds(self) -> Callable[[PointCloud, Resolution], Iterator[StageTimes]] | None:
         base = getattr(self.base, "lower_bounds", None)
         if base is None:
             return None
-        return lambda cloud, res: (self._scaled(b) for b in base(cloud, res))
+        return lambda cloud, res: (self.adjust(b, cloud, res) for b in base(cloud, res))
 
     @property
     def ceiling(self) -> Callable[[PointCloud, Resolution], StageTimes] | None:
         base = getattr(self.base, "ceiling", None)
         if base is None:
             return None
-        return lambda cloud, res: self._scaled(base(cloud, res))
+        return lambda cloud, res: self.adjust(base(cloud, res), cloud, res)
 
     def observe(
         self,
@@ -337,6 +336,19 @@ class DriftCorrected:
         cloud: PointCloud | None = None,
     ) -> None:
         self.base.observe(measured, counts, resolution, cloud)
+
+
+class DriftCorrected(AdjustedPredictor):
+    """``base`` with pfe and sparse scaled by the drift tracker's factor (dense and post are
+    p99s: left as they are)."""
+
+    def __init__(self, base: Predictor, drift: DriftTracker) -> None:
+        super().__init__(base)
+        self.drift = drift
+
+    def adjust(self, p: StageTimes, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+        f = self.drift.factor
+        return dataclasses.replace(p, pfe=f * p.pfe, sparse=f * p.sparse)
 
 
 PREDICTORS = ("mural", "history", "lookup", "wcet")

@@ -29,7 +29,7 @@ import dataclasses
 import math
 import time
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +49,7 @@ from mural.anytime.forecast import Forecaster
 from mural.anytime.heap import keep_freed_memory
 from mural.anytime.latency import LatencyModel, Quadratic
 from mural.anytime.predictors import (
+    AdjustedPredictor,
     DriftCorrected,
     DriftTracker,
     MuralPredictor,
@@ -202,37 +203,19 @@ def crop_for_extent(model: nn.Module, extent: tuple[float, float] | None,
     return plan_crop(width, (lo, hi), crop_alignment(model), margin_cells)  # type: ignore[arg-type]
 
 
-class CropAwarePredictor:
+class CropAwarePredictor(AdjustedPredictor):
     """A predictor whose dense time is that of the crop the cloud's extent gives (DCO on)."""
 
     def __init__(self, base: Predictor, latency: LatencyModel, model: nn.Module,
                  margin_cells: int) -> None:
-        self.base, self.latency, self.model, self.margin = base, latency, model, margin_cells
+        super().__init__(base)
+        self.latency, self.model, self.margin = latency, model, margin_cells
         # this cloud's (dense, post) per resolution: the bounds and the prediction of one
         # candidate share them, and the crop and the path choice cost ~0.1 ms each time
         self._cloud: PointCloud | None = None
         self._back: dict[str, tuple[float, float]] = {}
 
-    def predict(self, cloud: PointCloud, resolution: Resolution) -> StageTimes:
-        return self._cropped(self.base.predict(cloud, resolution), cloud, resolution)
-
-    @property
-    def lower_bounds(self) -> Callable[[PointCloud, Resolution], Iterator[StageTimes]] | None:
-        """The base predictor's lower bounds with the crop's dense time, where it has them."""
-        base = getattr(self.base, "lower_bounds", None)
-        if base is None:
-            return None
-        return lambda cloud, res: (self._cropped(b, cloud, res) for b in base(cloud, res))
-
-    @property
-    def ceiling(self) -> Callable[[PointCloud, Resolution], StageTimes] | None:
-        """The base predictor's ceiling with the crop's dense time, where it has one."""
-        base = getattr(self.base, "ceiling", None)
-        if base is None:
-            return None
-        return lambda cloud, res: self._cropped(base(cloud, res), cloud, res)
-
-    def _cropped(self, p: StageTimes, cloud: PointCloud, resolution: Resolution) -> StageTimes:
+    def adjust(self, p: StageTimes, cloud: PointCloud, resolution: Resolution) -> StageTimes:
         if cloud is not self._cloud:
             self._cloud, self._back = cloud, {}
         back = self._back.get(resolution.name)
@@ -242,9 +225,6 @@ class CropAwarePredictor:
             width = predicted_crop(self.model, cloud, resolution, self.margin).width
             back = self._back[resolution.name] = entry.planned_back_time(width, full, True)
         return dataclasses.replace(p, dense=min(p.dense, back[0]), post=back[1])
-
-    def observe(self, measured, counts, resolution, cloud=None) -> None:  # type: ignore[no-untyped-def]
-        self.base.observe(measured, counts, resolution, cloud)
 
 
 def scale_latency(latency: LatencyModel, factor: float) -> LatencyModel:

@@ -181,7 +181,7 @@ class DynamicScheduler:
         ceiling = getattr(self.predictor, "ceiling", None)
         for res in self.resolutions:
             if bounds is not None and res is not self.resolutions[-1]:
-                top = ceiling(cloud, res) if ceiling is not None else None
+                top = (lambda r=res: ceiling(cloud, r)) if ceiling is not None else None
                 out = self._ruled_out(bounds(cloud, res), top, res, d, start, margin)
                 if out is not None:
                     tried.append(out)
@@ -198,19 +198,22 @@ class DynamicScheduler:
                         _reason(last, tried, True, note))
 
 
-    def _ruled_out(self, bounds: Iterable[StageTimes], ceiling: StageTimes | None,
+    def _ruled_out(self, bounds: Iterable[StageTimes], ceiling: Callable[[], StageTimes] | None,
                    res: Resolution, deadline: float, start: float,
                    margin: float) -> Candidate | None:
         """The first bound that does not fit the time left, as a candidate; None if all fit,
-        or once one fits and so does ``ceiling``: a tighter bound would then rule the
-        candidate out only for a frame heavier than the predictor expects, so it is not
-        worth its cost (the full prediction decides either way)."""
+        or once one fits and so does ``ceiling()`` (asked for once, and only then): a tighter
+        bound would then rule the candidate out only for a frame heavier than the predictor
+        expects, so it is not worth its cost (the full prediction decides either way)."""
+        top: StageTimes | None = None
         for low in bounds:
             remaining = deadline - (self.clock() - start)
             if self.needed(low, margin) > remaining:
                 return Candidate(res, low, remaining, False, bound=True)
-            if ceiling is not None and self.needed(ceiling, margin) <= remaining:
-                return None
+            if ceiling is not None:
+                top = ceiling() if top is None else top
+                if self.needed(top, margin) <= remaining:
+                    return None
         return None
 
 
