@@ -14,7 +14,8 @@
 Writes ``latency.json``, ``latency_error_cdf.png`` and the latency model (``latency_model/``) in
 ``--out`` (default ``benchmarks/results``).
 
-    python benchmarks/latency.py --checkpoint runs/pn_0.250/model.safetensors
+    python benchmarks/latency.py --checkpoint reference/pillarnet_synth.safetensors \
+        --calib-samples 200 --threads 1
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from mural.anytime.calibrate import calibrate, fit_latency, merge_passes, read_samples  # noqa: E402
@@ -185,7 +187,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=10, help="keyframes per scene")
     p.add_argument("--out", type=Path, default=RESULTS,
                    help="folder for latency.json, the CDF figure and the latency model")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads (default: torch's own). 1 on a shared 2-core machine: "
+                   "two threads there time frames with a spread several times wider (one "
+                   "stalled core stalls every parallel region), and the deadline sweeps run 1")
     args = p.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     model, source = load_model(args.checkpoint, args.config)
     train, val = load_recipe("train"), load_recipe("val")
     calib_frames = list(iter_frames(train, recipe_seeds(train, args.calib_scenes), args.frames))
