@@ -114,14 +114,14 @@ def main(argv: list[str] | None = None) -> int:
                  "--frames", str(args.frames)],
                 check=True, capture_output=True, text=True).stdout
             runs[policy].append(json.loads(out.strip().splitlines()[-1]))
-    from sim_speed import commit
+    from provenance import git_commit
 
     from mural.atomic import atomic_write_json
     from mural.eval.deadline import machine_info
 
     result = {
         "benchmark": "malloc_policy", "checkpoint": str(args.checkpoint),
-        "commit": commit(), "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
+        "commit": git_commit(), "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
         "latency": str(args.latency), "deadlines_ms": list(DEADLINES_MS),
         "machine": machine_info(), "torch_threads": 1,
         "applied": all(run["applied"] for run in runs["on"]),

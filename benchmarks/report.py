@@ -293,6 +293,21 @@ def malloc_policy_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+def thread_jitter_section(d: dict) -> list[str]:
+    lines = ["## Frame-time spread on one and two torch threads (`benchmarks/thread_jitter.py`)",
+             "", _machine_line(d), "", f"Model: {d['checkpoint']} at {d['resolution']} m; the "
+             f"same val frames end to end, in blocks of {d['block']} runs alternating between "
+             "thread counts. On a shared 2-core machine this spread decides how well a latency "
+             "prediction can do; the latency benchmark, the deadline sweeps and `make demo` run "
+             "one thread.", "",
+             "| threads | runs | median ms | p5 ms | p95 ms | p95 / median |",
+             "|---|---|---|---|---|---|"]
+    for n, r in d["threads"].items():
+        lines.append(f"| {n} | {r['runs']} | {r['median_ms']:.1f} | {r['p5_ms']:.1f} "
+                     f"| {r['p95_ms']:.1f} | {r['p95_over_median']:.2f} |")
+    return [*lines, ""]
+
+
 def deadlines_section(d: dict, folder: str) -> list[str]:
     ds = [f"{x:.0f} ms" for x in d["deadlines_ms"]]
     ref = d["reference"]
@@ -404,6 +419,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("multires", "benchmarks/multires.py", multires_section),
     ("latency", "benchmarks/latency.py", latency_section),
     ("malloc_policy", "benchmarks/malloc_policy.py", malloc_policy_section),
+    ("thread_jitter", "benchmarks/thread_jitter.py", thread_jitter_section),
     # the figures of a sweep lie in the folder named like its JSON (deadlines.py --out)
     ("deadlines_pp", "benchmarks/deadlines.py", partial(deadlines_section, folder="deadlines_pp")),
     ("deadlines_pn", "benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors",
