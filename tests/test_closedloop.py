@@ -166,8 +166,8 @@ def test_track_speed_sigma_shrinks_with_updates() -> None:
 
 def _car(x: float, y: float, vx: float = 0.0, vy: float = 0.0, length: float = 4.6,
          width: float = 1.9, yaw: float = 0.0, speed_sigma: float = 0.0,
-         name: str = "car") -> TrackView:
-    return TrackView(0, x, y, vx, vy, length, width, yaw, name, speed_sigma)
+         name: str = "car", hits: int = 20) -> TrackView:
+    return TrackView(0, x, y, vx, vy, length, width, yaw, name, speed_sigma, hits)
 
 
 def test_planner_stops_for_the_corridor_not_beside_it() -> None:
@@ -229,6 +229,20 @@ def test_planner_holds_a_vehicle_whose_speed_is_within_its_noise() -> None:
     walker = _car(12.0, EGO_Y - 3.5, vy=1.2, length=0.7, width=0.7, speed_sigma=1.0,
                   name="pedestrian")
     assert plan(ego, route, [walker], 8.0, cfg).reason == "stop"
+
+
+def test_planner_extrapolates_a_young_vehicle_track_whatever_its_noise() -> None:
+    """A truck that has just come out from behind a bus, read as drifting toward the corridor
+    at 1.5 m/s with a noisy speed: held still once its track is established, but moving as
+    measured while it is young (fewer than young_hits updates), so the ego stops for it."""
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    ego = from_centre(0.0, EGO_Y, 0.0, 8.0)
+    cfg = PlannerConfig(still_sigmas=1.5, young_hits=4)
+    truck = dict(vy=1.5, length=6.8, width=2.5, speed_sigma=1.5)
+    assert plan(ego, route, [_car(14.0, EGO_Y - 4.0, hits=2, **truck)], 8.0, cfg).reason == "stop"
+    assert plan(ego, route, [_car(14.0, EGO_Y - 4.0, hits=4, **truck)], 8.0, cfg).reason == "cruise"
+    off = PlannerConfig(still_sigmas=1.5, young_hits=0)
+    assert plan(ego, route, [_car(14.0, EGO_Y - 4.0, hits=2, **truck)], 8.0, off).reason == "cruise"
 
 
 def test_planner_brakes_harder_the_closer_the_conflict() -> None:

@@ -7,7 +7,10 @@ mostly its detections' jitter, and extrapolating it walks parked cars and poles 
 corridor, as a real stack's static-object filter prevents); nor is a vehicle whose speed is
 within ``still_sigmas`` standard deviations of the tracker's own speed noise (a parked van's
 box centre jumps with its yaw errors, and the small models' velocities are noisy: mAVE 2.6
-m/s; pedestrians are exempt, as their walk is within that noise). A predicted
+m/s; pedestrians are exempt, as their walk is within that noise). Neither rule holds a
+vehicle whose track is younger than ``young_hits`` updates: one just out from behind an
+occluder is read with a lagging velocity (the merged sweeps show it appearing more than
+moving), and holding it still hid a truck pulling out until it was in the lane. A predicted
 box that overlaps the corridor (the ego's width plus ``corridor_margin`` on each side, along
 the route) ahead of the ego is a conflict: the ego must stop ``stop_gap`` metres before the
 nearest one. A still track beside the corridor (its centre outside it) whose near end is
@@ -55,6 +58,7 @@ class PlannerConfig:
     static_speed: float = 0.5  # m/s: slower tracks are not extrapolated
     still_sigmas: float = 1.5  # nor vehicles whose speed is within this many of its std (0: off)
     time_constant: float = 0.5  # s: speed tracking
+    young_hits: int = 0  # vehicle tracks with fewer updates are never held still (0: off)
 
     def __post_init__(self) -> None:
         for name in ("comfort_accel", "comfort_decel", "max_decel", "horizon", "step",
@@ -90,6 +94,8 @@ def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Exte
     # a jaywalker's first steps costs more than slowing for a standing one
     sigma = np.array([0.0 if t.name in VULNERABLE else t.speed_sigma for t in tracks])
     still = np.hypot(vel[:, 0], vel[:, 1]) < np.maximum(cfg.static_speed, cfg.still_sigmas * sigma)
+    young = np.array([t.name not in VULNERABLE and t.hits < cfg.young_hits for t in tracks])
+    still &= ~young
     vel[still] = 0.0
     pts = xy0[:, None, :] + vel[:, None, :] * taus[None, :, None]
     s, d = route.frenet(pts)

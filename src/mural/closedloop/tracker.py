@@ -76,6 +76,7 @@ class TrackView:
     yaw: float
     name: str
     speed_sigma: float = 0.0  # m/s: the filter's standard deviation of the speed estimate
+    hits: int = 0  # detections the track has had (0: unknown, counts as young to the planner)
 
 
 def _speed_sigma(state: np.ndarray, p: np.ndarray) -> float:
@@ -167,5 +168,5 @@ class Tracker:
             s = tr.predicted(t)
             out.append(TrackView(tr.uid, float(s[0]), float(s[1]), float(s[2]), float(s[3]),
                                  float(tr.size[0]), float(tr.size[1]), tr.yaw, tr.name,
-                                 _speed_sigma(tr.x, tr.p)))
+                                 _speed_sigma(tr.x, tr.p), tr.hits))
         return out
