@@ -188,9 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=RESULTS,
                    help="folder for latency.json, the CDF figure and the latency model")
     p.add_argument("--threads", type=int, default=None,
-                   help="torch threads (default: torch's own). 1 on a shared 2-core machine: "
-                   "two threads there time frames with a spread several times wider (one "
-                   "stalled core stalls every parallel region), and the deadline sweeps run 1")
+                   help="torch threads (default: torch's own); the deadline sweeps and make "
+                   "demo run 1, and benchmarks/thread_jitter.py compares the spread of 1 and 2")
     args = p.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)

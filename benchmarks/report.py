@@ -297,9 +297,9 @@ def thread_jitter_section(d: dict) -> list[str]:
     lines = ["## Frame-time spread on one and two torch threads (`benchmarks/thread_jitter.py`)",
              "", _machine_line(d), "", f"Model: {d['checkpoint']} at {d['resolution']} m; the "
              f"same val frames end to end, in blocks of {d['block']} runs alternating between "
-             "thread counts. On a shared 2-core machine this spread decides how well a latency "
-             "prediction can do; the latency benchmark, the deadline sweeps and `make demo` run "
-             "one thread.", "",
+             "thread counts. On a shared 2-core machine this spread bounds how well a latency "
+             "prediction can do, and which count is steadier changes with the host's load; the "
+             "latency benchmark, the deadline sweeps and `make demo` run one thread.", "",
              "| threads | runs | median ms | p5 ms | p95 ms | p95 / median |",
              "|---|---|---|---|---|---|"]
     for n, r in d["threads"].items():

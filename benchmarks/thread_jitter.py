@@ -3,9 +3,9 @@
 The same val frames run end to end (``run_timed``) at one resolution, in short blocks that
 alternate between the thread counts (1, 2, 1, 2, ...), so that a change of machine load lands
 on both. Per thread count it reports the median, p5 and p95 end-to-end ms and p95 / median,
-the spread that a latency prediction and a deadline margin must absorb. This is why the
-latency benchmark, the deadline sweeps and ``make demo`` run torch on one thread on a shared
-2-core machine.
+the spread that a latency prediction and a deadline margin must absorb. On a shared 2-core
+machine which count is steadier changes with the host's load, so the result is only good
+for the time it was measured at.
 
     .venv/bin/python benchmarks/thread_jitter.py
 writes benchmarks/results/thread_jitter.json.
