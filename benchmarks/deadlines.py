@@ -3,7 +3,8 @@ paper's ablation (SS, DS, DS-APS, DS-APS-DCO, DS-APS-DCO-FRC), on a simulated va
 
 Every model is calibrated first on train-recipe frames (never the val drive), on this
 machine, cached beside the results (``--out``/latency/); then each method runs the open-loop
-protocol of :mod:`mural.eval.deadline` at every deadline, in measured timing. The
+protocol of :mod:`mural.eval.deadline` at every deadline, in measured timing (or, with
+``--timing emulated``, with each frame's time drawn from the latency files). The
 methods run interleaved frame by frame, so that in measured timing they all see the same
 machine load (run one after another, minutes apart, they would not); each deadline's points
 are written as soon as it finishes (``--out``/points/) and skipped on a rerun, so a stop
@@ -224,6 +225,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="folder for per-method results, latency files, figures and tables")
     p.add_argument("--methods", nargs="+", default=list(METHODS),
                    help=f"besides the fixed models (default: {' '.join(METHODS)})")
+    p.add_argument("--timing", choices=("measured", "emulated"), default="measured",
+                   help="measured: this machine's clock (default); emulated: each frame's time "
+                   "drawn from the latency files with noise, deterministic and blind to the "
+                   "host's load (the models still run for their detections)")
+    p.add_argument("--latency-dir", type=Path, default=None,
+                   help="where the latency files are cached (default OUT/latency); an emulated "
+                   "sweep can reuse a measured sweep's, e.g. benchmarks/results/deadlines_pn/latency")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (default: torch's own; on a machine shared with another "
                    "job, 1, or the job and the benchmark slow each other down many times over)")
@@ -237,14 +245,14 @@ def main(argv: list[str] | None = None) -> int:
     model = build_from_checkpoint(args.mural)
     val = _frames("val", args.scenes, args.frames)
     calib = _frames("train", args.calib_scenes, args.frames)
-    latency = _latency(model, args.mural, calib, args.calib_samples, args.out / "latency",
+    latency_dir = args.latency_dir or args.out / "latency"
+    latency = _latency(model, args.mural, calib, args.calib_samples, latency_dir,
                        args.calib_passes)
     fixed_models = []
     for ck in fixed:
         m = build_from_checkpoint(ck)
         fixed_models.append((_fixed_label(m), m, _latency(m, ck, calib, args.calib_samples,
-                                                          args.out / "latency",
-                                                          args.calib_passes)))
+                                                          latency_dir, args.calib_passes)))
     shas = {str(c): sha256_file(Path(c)) for c in [args.mural, *fixed]}
     spec = (_auto_deadlines_kept(model, [m for _, m, _ in fixed_models], val[: 2 * args.frames],
                                  args.out / "auto_deadlines.json", shas)
@@ -257,12 +265,12 @@ def main(argv: list[str] | None = None) -> int:
     # slot: the same network at the same size, so the same time, and more accurate than a
     # separate model at 0.25 and 0.32 m here (docs/RESULTS.md), a harder rival, not an easier one.
     names = [*args.methods, "fixed"]
-    methods = build_methods(model, latency, names, "measured", fixed_models=fixed_models)
+    methods = build_methods(model, latency, names, args.timing, fixed_models=fixed_models)
     done = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points", shas,
                  [latency.created, *(lat.created for _, _, lat in fixed_models)])
     finest = fixed_models[0][1] if fixed_models else model
     results = results_document(
-        done, ds, val, "measured", period, reference_map(finest, val, model_max_dist(model)),
+        done, ds, val, args.timing, period, reference_map(finest, val, model_max_dist(model)),
         arch=model.config.arch, commit=git_commit(), mural_checkpoint=str(args.mural),
         fixed_checkpoints=[str(c) for c in fixed],
         fixed_source="separately trained checkpoints" if fixed else

@@ -311,7 +311,8 @@ def thread_jitter_section(d: dict) -> list[str]:
 def deadlines_section(d: dict, folder: str) -> list[str]:
     ds = [f"{x:.0f} ms" for x in d["deadlines_ms"]]
     ref = d["reference"]
-    lines = [f"## Open loop under deadlines, {d['arch']} (`benchmarks/deadlines.py`)", "",
+    timing = "" if d["timing"] == "measured" else f", {d['timing']} timing"
+    lines = [f"## Open loop under deadlines, {d['arch']}{timing} (`benchmarks/deadlines.py`)", "",
              f"_Measured {d['created']}"
              + (f" at commit {_commit(d['commit'])}" if d.get("commit") else "")
              + f" on {d['machine'].get('platform', '?')}, "
@@ -424,6 +425,11 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("deadlines_pp", "benchmarks/deadlines.py", partial(deadlines_section, folder="deadlines_pp")),
     ("deadlines_pn", "benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors",
      partial(deadlines_section, folder="deadlines_pn")),
+    ("deadlines_pn_emulated", "benchmarks/deadlines.py --mural "
+     "reference/pillarnet_synth.safetensors --timing emulated --out "
+     "benchmarks/results/deadlines_pn_emulated --latency-dir benchmarks/results/deadlines_pn/latency "
+     "--threads 1 --calib-samples 100 --deadlines 100:220:30",
+     partial(deadlines_section, folder="deadlines_pn_emulated")),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
