@@ -425,6 +425,10 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("deadlines_pp", "benchmarks/deadlines.py", partial(deadlines_section, folder="deadlines_pp")),
     ("deadlines_pn", "benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors",
      partial(deadlines_section, folder="deadlines_pn")),
+    ("deadlines_pp_emulated", "benchmarks/deadlines.py --timing emulated --out "
+     "benchmarks/results/deadlines_pp_emulated --latency-dir benchmarks/results/deadlines_pp/latency "
+     "--threads 1 --calib-samples 100 (auto_deadlines.json copied from deadlines_pp/)",
+     partial(deadlines_section, folder="deadlines_pp_emulated")),
     ("deadlines_pn_emulated", "benchmarks/deadlines.py --mural "
      "reference/pillarnet_synth.safetensors --timing emulated --out "
      "benchmarks/results/deadlines_pn_emulated --latency-dir benchmarks/results/deadlines_pn/latency "
