@@ -173,7 +173,9 @@ def _auto_deadlines_kept(model: nn.Module, others: list[nn.Module], frames: list
     same = {"checkpoints": checkpoints, "timed": AUTO_TIMED}
     if path.exists():
         kept = json.loads(path.read_text())
-        if all(kept.get(k) == v for k, v in same.items()):
+        # the weights' hashes decide, not how their paths were spelled on the command line
+        if (kept.get("timed") == AUTO_TIMED
+                and sorted(kept.get("checkpoints", {}).values()) == sorted(checkpoints.values())):
             return [float(d) for d in kept["deadlines_ms"]]
     deadlines = auto_deadlines_ms(model, frames, others)
     atomic_write_json(path, {**same, "deadlines_ms": deadlines})
