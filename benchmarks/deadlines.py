@@ -104,10 +104,7 @@ def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: fl
         print(f"{1e3 * d:.0f} ms done", flush=True)
 
     def saved(d: float) -> bool:
-        if not path[d].exists():
-            return False
-        kept = json.loads(path[d].read_text())
-        return all(kept.get(k) == v for k, v in same.items())
+        return path[d].exists() and _kept_matches(json.loads(path[d].read_text()), same)
 
     for d in [d for d in deadlines if not saved(d)]:
         # the per-frame trace says which stage ran over on a miss (traces/ is not committed)
@@ -120,6 +117,19 @@ def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: fl
         head["points"] = [json.loads(path[d].read_text())["points"][i] for d in deadlines]
         out.append(head)
     return out
+
+
+def _kept_matches(kept: dict, same: dict) -> bool:
+    """Whether a kept file was made with ``same``'s settings. Checkpoints ({path: sha256})
+    match by their hashes alone: the same weights under another spelling of their path (the
+    default --mural is absolute, the documented command relative) are the same sweep."""
+    for key, value in same.items():
+        if key == "checkpoints":
+            if sorted(kept.get(key, {}).values()) != sorted(value.values()):
+                return False
+        elif kept.get(key) != value:
+            return False
+    return True
 
 
 # what auto_deadlines_ms times; kept deadlines placed another way are measured again
@@ -173,9 +183,7 @@ def _auto_deadlines_kept(model: nn.Module, others: list[nn.Module], frames: list
     same = {"checkpoints": checkpoints, "timed": AUTO_TIMED}
     if path.exists():
         kept = json.loads(path.read_text())
-        # the weights' hashes decide, not how their paths were spelled on the command line
-        if (kept.get("timed") == AUTO_TIMED
-                and sorted(kept.get("checkpoints", {}).values()) == sorted(checkpoints.values())):
+        if _kept_matches(kept, same):
             return [float(d) for d in kept["deadlines_ms"]]
     deadlines = auto_deadlines_ms(model, frames, others)
     atomic_write_json(path, {**same, "deadlines_ms": deadlines})
