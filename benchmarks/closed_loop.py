@@ -90,6 +90,9 @@ def main() -> None:
                     "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
     ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="seeds run from here (default 0, the evaluation's; the drive model's "
+                    "training drives are 1000 on, so choose settings on others, e.g. 2000)")
     ap.add_argument("--dense-seeds", type=int, default=None,
                     help="seeds of dense_urban, whose runs are the longest (default --seeds)")
     ap.add_argument("--finest-latency-ms", type=float, default=250.0)
@@ -110,7 +113,9 @@ def main() -> None:
     dense_seeds = args.seeds if args.dense_seeds is None else args.dense_seeds
     try:
         records = [r for name in scenarios for r in run_many(
-            setup, [name], methods, range(dense_seeds if name == "dense_urban" else args.seeds),
+            setup, [name], methods,
+            range(args.first_seed,
+                  args.first_seed + (dense_seeds if name == "dense_urban" else args.seeds)),
             args.work)]
     except StaleRunError as err:
         sys.exit(f"closed_loop: error: {err}")
@@ -122,7 +127,8 @@ def main() -> None:
              "setup": setup.describe() | {"latency_file": args.latency,
                                           "latency_forced": args.force_latency},
              "methods_run": methods,
-             "scenarios": scenarios, "seeds": args.seeds, "dense_seeds": dense_seeds,
+             "scenarios": scenarios, "seeds": args.seeds, "first_seed": args.first_seed,
+             "dense_seeds": dense_seeds,
              "wall_s_this_invocation": time.perf_counter() - t0,
              "wall_s_per_run": {m: float(np.mean([r["metrics"]["wall_s"] for r in records
                                                   if r["metrics"]["method"] == m]))

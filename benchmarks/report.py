@@ -384,6 +384,28 @@ def closed_loop_section(d: dict) -> list[str]:
             "method: `closed_loop_latency.png`.", ""]
 
 
+def score_threshold_section(d: dict) -> list[str]:
+    """The closed loop's score threshold, chosen on seeds the evaluation does not use."""
+    seeds = d["seeds"]
+    lines = ["## Closed-loop score threshold (`benchmarks/score_threshold.py`)", "",
+             f"_Measured {d['created']}; method {d['method']}, seeds {seeds[0]}-{seeds[-1]} "
+             "(not the evaluation's 0-9, not the drive model's training drives); emulated "
+             f"latency. Rule: {d['rule']}._", "",
+             "| threshold | dense completed | dense median time (s) | dense FP rate (%) "
+             "| hazard collisions | truck | merge | jaywalker |", "|---" * 8 + "|"]
+    for t, r in d["thresholds"].items():
+        dense, haz = r["dense"], r["hazard"]
+        per = haz.get("per_scenario", {})
+        cells = [f"{per[s]['collisions']}/{per[s]['runs']}" if s in per else "n/a"
+                 for s in ("truck", "merge", "jaywalker")]
+        fp = dense.get("fp_rate")
+        lines.append(f"| {t} | {dense['completed']}/{dense['runs']} | "
+                     f"{_f(dense['median_time_s'], '.2f')} | {_f(None if fp is None else 100 * fp, '.1f')} "
+                     f"| {haz['collisions']}/{haz['runs']} | {' | '.join(cells)} |")
+    return [*lines, "", f"Chosen: {d['chosen']}; the library default (`DEFAULT_SCORE`): "
+            f"{d['default_score']}.", ""]
+
+
 def hazard_visibility_section(d: dict) -> list[str]:
     """Detection delay from each hazard's emergence, per resolution, latency set aside."""
     sizes = sorted({s for run in d["runs"] for s in run["reaction"]})
@@ -435,6 +457,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "--threads 1 --calib-samples 100 --deadlines 100:220:30",
      partial(deadlines_section, folder="deadlines_pn_emulated")),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
+    ("score_threshold", "benchmarks/score_threshold.py", score_threshold_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_synth.safetensors", hazard_visibility_section),

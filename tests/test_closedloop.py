@@ -214,6 +214,37 @@ def test_planner_ignores_a_still_box_beside_the_ego_but_not_one_ahead_or_moving(
     assert held.reason == "stop" and held.accel <= 0.0 and held.v_allowed == 0.0
 
 
+def test_planner_sizes_a_still_vehicle_by_its_least_reaching_recent_yaw() -> None:
+    """The van double-parked ahead whose yaw flips between along the road and 60 degrees off:
+    its latest (turned) box reaches into the corridor; with still_narrowest_yaw (the default)
+    the box of its along-the-road detection stands, so the ego passes. A moving one, or one whose every
+    recent box reaches in, still stops it; so does one centred in the corridor."""
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    ego = from_centre(0.0, EGO_Y, 0.0, 0.0)
+    on, off = PlannerConfig(), PlannerConfig(still_narrowest_yaw=False)
+    van = dict(length=5.4, width=2.1, yaw=-1.04)
+    flipping = dataclasses.replace(_car(8.0, EGO_Y - 3.5, **van), recent_yaws=(3.1, -1.04))
+    assert plan(ego, route, [flipping], 8.0, off).reason == "stop"
+    assert plan(ego, route, [flipping], 8.0, on).reason == "cruise"
+    turned = dataclasses.replace(flipping, recent_yaws=(-1.1, -1.04))
+    assert plan(ego, route, [turned], 8.0, on).reason == "stop"
+    moving = dataclasses.replace(flipping, vy=2.0)
+    assert plan(ego, route, [moving], 8.0, on).reason == "stop"
+    across = dataclasses.replace(flipping, y=EGO_Y - 0.5)
+    assert plan(ego, route, [across], 8.0, on).reason == "stop"
+
+
+def test_tracker_keeps_the_latest_yaws() -> None:
+    tracker = Tracker(TrackerConfig(yaw_history=2))
+    for k, yaw in enumerate((0.1, 3.1, -1.0)):
+        box = np.array([10.0, 0.0, 0.8, 4.6, 1.9, 1.6, yaw, 0.0, 0.0])
+        tracker.update(Observation(box[None], ["car"], np.ones(1), 0.1 * k))
+    (view,) = tracker.confirmed(0.2)
+    assert view.recent_yaws == (3.1, -1.0) and view.yaw == -1.0
+    with pytest.raises(ValueError, match="yaw_history"):
+        TrackerConfig(yaw_history=0)
+
+
 def test_planner_holds_a_vehicle_whose_speed_is_within_its_noise() -> None:
     """A parked van whose track drifts at 1.2 m/s toward the corridor: held still when that is
     within still_sigmas of the track's speed noise, extrapolated when the filter is sure of
@@ -585,6 +616,14 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
     tracker = dataclasses.replace(DEFAULT_LOOP.tracker, gate=5.0)
     looser = dataclasses.replace(DEFAULT_LOOP, tracker=tracker)
     assert "loop settings" in stale_reason(rec, setup, looser, "oracle:50", truck)
+    # a record from before a loop setting existed reads as that setting's value then (the
+    # planner sized still vehicles by their latest yaw)
+    older = json.loads(json.dumps(rec))
+    del older["loop"]["planner"]["still_narrowest_yaw"], older["loop"]["tracker"]["yaw_history"]
+    assert "loop settings" in stale_reason(older, setup, DEFAULT_LOOP, "mural", truck)
+    latest = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
+        DEFAULT_LOOP.planner, still_narrowest_yaw=False))
+    assert stale_reason(older, setup, latest, "mural", truck) is None
     # another seed's world (or an edited scenario) has another digest; oracles too
     assert truck != scenario_sha256("truck", 1) == scenario_sha256("truck", 1)
     moved = stale_reason(rec, setup, DEFAULT_LOOP, "oracle:50", scenario_sha256("truck", 1))

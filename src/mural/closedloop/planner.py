@@ -20,7 +20,9 @@ lane whose box a yaw error turns into the corridor would otherwise hold the ego 
 good; as in Autoware's obstacle stop planner, only what lies ahead of the front bumper stops
 the ego. One centred in the corridor is ahead whatever its box says: a truck standing across
 the lane, seen nose-on and boxed along the road, reaches behind the bumper of an ego stopped
-2 m short of it, and must not let that ego creep into it. A pedestrian or cyclist
+2 m short of it, and must not let that ego creep into it. With ``still_narrowest_yaw``, a
+still vehicle's box is laid out with whichever of its recent detections' yaws reaches least
+across the route (:func:`_sizing_yaw`). A pedestrian or cyclist
 predicted within ``caution_margin`` of the corridor ahead limits the speed to
 ``caution_speed`` (one standing at the kerb may step out). Speed limits are turned into
 allowed speeds with the comfortable deceleration; above the allowed speed for a
@@ -59,6 +61,7 @@ class PlannerConfig:
     still_sigmas: float = 1.5  # nor vehicles whose speed is within this many of its std (0: off)
     time_constant: float = 0.5  # s: speed tracking
     young_hits: int = 0  # vehicle tracks with fewer updates are never held still (0: off)
+    still_narrowest_yaw: bool = True  # size a still vehicle by its least-reaching recent yaw
 
     def __post_init__(self) -> None:
         for name in ("comfort_accel", "comfort_decel", "max_decel", "horizon", "step",
@@ -100,11 +103,25 @@ def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Exte
     pts = xy0[:, None, :] + vel[:, None, :] * taus[None, :, None]
     s, d = route.frenet(pts)
     heading = np.array([route.heading_at(float(v)) for v in s[:, 0]])
-    rel = np.array([t.yaw for t in tracks]) - heading
     ln, wd = np.array([t.length for t in tracks]), np.array([t.width for t in tracks])
+    yaws = [_sizing_yaw(t, h, narrow and cfg.still_narrowest_yaw)
+            for t, h, narrow in zip(tracks, heading, still, strict=True)]
+    rel = np.array(yaws) - heading
     half_s = 0.5 * (ln * np.abs(np.cos(rel)) + wd * np.abs(np.sin(rel)))
     half_d = 0.5 * (ln * np.abs(np.sin(rel)) + wd * np.abs(np.cos(rel)))
     return _Extents(s, d, half_s, half_d, still)
+
+
+def _sizing_yaw(track: TrackView, heading: float, narrowest: bool) -> float:
+    """The yaw a track's box is laid out with: its latest, or for a still vehicle (with
+    ``still_narrowest_yaw``) the one of its recent detections that reaches least across the
+    route. A still object's recent boxes are all of the same object; the small models' yaw of
+    a van double-parked beside the lane flips between along the road and 60 degrees off it
+    from one frame to the next, and the turned box, reaching into the corridor every other
+    frame, held an ego stopped behind the van for good (dense_urban at score 0.3)."""
+    if not narrowest or not track.recent_yaws:
+        return track.yaw
+    return min(track.recent_yaws, key=lambda y: abs(math.sin(y - heading)))
 
 
 def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed: float,

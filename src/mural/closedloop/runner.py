@@ -143,6 +143,20 @@ _DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoin
                    "device_factor", "latency_device")
 
 
+#: Loop settings added after runs were recorded, with the value that reproduces those runs: a
+#: record without one is read as having that value (its behaviour then was that value's).
+_ADDED_LOOP_FIELDS: dict[tuple[str, str], Any] = {("tracker", "yaw_history"): 3,
+                                                  ("planner", "still_narrowest_yaw"): False}
+
+
+def _with_added_fields(loop: dict[str, Any]) -> dict[str, Any]:
+    loop = {k: dict(v) if isinstance(v, dict) else v for k, v in loop.items()}
+    for (group, name), value in _ADDED_LOOP_FIELDS.items():
+        if isinstance(loop.get(group), dict):
+            loop[group].setdefault(name, value)
+    return loop
+
+
 def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig, method: str,
                  scenario_digest: str) -> str | None:  # fmt: skip
     """Why a finished run does not answer this setup, loop config and scenario (its
@@ -154,7 +168,7 @@ def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig, metho
     for key in () if method.startswith("oracle") else _DETECTOR_SETUP:
         if have.get(key) != want.get(key):
             return f"{key} {have.get(key)!r}, not {want.get(key)!r}"
-    loops = [dict(rec.get("loop", {})), _loop_dict(config)]
+    loops = [_with_added_fields(rec.get("loop", {})), _loop_dict(config)]
     for loop in loops:
         loop.pop("snapshot_every", None)  # pictures only
     return None if loops[0] == loops[1] else "other loop settings (tracker, planner, vehicle)"

@@ -25,10 +25,12 @@ class TrackerConfig:
     vel_sigma: float = 1.0  # m/s: a detector's velocity noise, where its Observation has none
     init_vel_sigma: float = 3.0  # m/s: prior on velocity without a measured one
     use_velocity: bool = True  # use the detector's velocity estimate
+    yaw_history: int = 3  # latest detections' yaws kept per track (the planner's still rule)
 
     def __post_init__(self) -> None:
-        if self.min_hits < 1 or not self.gate > 0 or not self.max_age > 0:
-            raise ValueError(f"TrackerConfig: min_hits >= 1, gate > 0 and max_age > 0; got {self}")
+        if self.min_hits < 1 or not self.gate > 0 or not self.max_age > 0 or self.yaw_history < 1:
+            raise ValueError("TrackerConfig: min_hits >= 1, gate > 0, max_age > 0 and "
+                             f"yaw_history >= 1; got {self}")
 
 
 @dataclass
@@ -54,6 +56,7 @@ class Track:
     name: str
     hits: int = 1
     last_update: float = 0.0
+    recent_yaws: list[float] = field(default_factory=list)  # newest last
 
     def predicted(self, t: float) -> np.ndarray:
         """(4,) state at ``t`` without changing the track."""
@@ -77,6 +80,7 @@ class TrackView:
     name: str
     speed_sigma: float = 0.0  # m/s: the filter's standard deviation of the speed estimate
     hits: int = 0  # detections the track has had (0: unknown, counts as young to the planner)
+    recent_yaws: tuple[float, ...] = ()  # the latest detections' yaws (empty: only ``yaw``)
 
 
 def _speed_sigma(state: np.ndarray, p: np.ndarray) -> float:
@@ -126,6 +130,7 @@ class Tracker:
         track.p = (np.eye(4) - k @ h) @ track.p
         track.size = 0.7 * track.size + 0.3 * box[3:6]
         track.yaw, track.name = float(box[6]), name
+        track.recent_yaws = [*track.recent_yaws, track.yaw][-self.config.yaw_history:]
         track.hits += 1
         track.last_update = t
 
@@ -135,7 +140,8 @@ class Tracker:
         vs = vel_sigma if c.use_velocity else c.init_vel_sigma
         p = np.diag([c.pos_sigma**2] * 2 + [vs**2] * 2)
         self.tracks.append(Track(self.next_uid, np.array([box[0], box[1], *vel], float), p, t,
-                                 box[3:6].astype(float), float(box[6]), name, 1, t))
+                                 box[3:6].astype(float), float(box[6]), name, 1, t,
+                                 [float(box[6])]))
         self.next_uid += 1
 
     def update(self, obs: Observation) -> None:
@@ -168,5 +174,5 @@ class Tracker:
             s = tr.predicted(t)
             out.append(TrackView(tr.uid, float(s[0]), float(s[1]), float(s[2]), float(s[3]),
                                  float(tr.size[0]), float(tr.size[1]), tr.yaw, tr.name,
-                                 _speed_sigma(tr.x, tr.p), tr.hits))
+                                 _speed_sigma(tr.x, tr.p), tr.hits, tuple(tr.recent_yaws)))
         return out

@@ -1,0 +1,115 @@
+"""Choosing the closed loop's detection score threshold on seeds it is not evaluated on.
+
+Detections below the threshold never reach the tracker. A lower one sees a half-hidden
+truck sooner (the drive model scores it 0.13-0.42 in its first second out from behind the
+bus) but lets more false and misplaced boxes through, which can stop the ego in dense urban
+for good. This script runs the closed loop (``mural.closedloop.runner.run_many``, emulated
+timing, as ``benchmarks/closed_loop.py``) for one method at each of ``--thresholds`` on seeds
+``--first-seed`` .. ``--first-seed + --seeds - 1``: by default 2000-2009, disjoint from the
+evaluation's 0-9 and from the drive model's training drives (1000 on), so the choice is not
+fitted to the table it is judged by.
+
+The rule: among thresholds whose dense-urban runs all reach the goal, the one with the fewest
+hazard collisions; ties go to the higher threshold (fewer false positives). One JSON per run
+under ``--work``/thr_T/runs (resumable); ``benchmarks/results/score_threshold.json`` holds
+per threshold the dense-urban and hazard rows of ``mural.closedloop.report.summarize``, the
+chosen threshold and the library default (``DEFAULT_SCORE``).
+
+    .venv/bin/python benchmarks/score_threshold.py \\
+        --checkpoint reference/mural_pp_drive.safetensors \\
+        --latency benchmarks/results/closed_loop_latency_profile.json \\
+        --vel-sigma 2.567545307631307 --thresholds 0.3,0.35,0.4
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from mural.atomic import atomic_write_json
+from mural.closedloop.cli import parse_vel_sigma
+from mural.closedloop.loop import DEFAULT_LOOP
+from mural.closedloop.methods import DEFAULT_SCORE
+from mural.closedloop.report import summarize
+from mural.closedloop.runner import StaleRunError, load_sim_setup, run_many
+from mural.closedloop.scenarios import SCENARIOS
+from mural.eval.deadline import machine_info
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def choose(rows: dict[float, dict[str, Any]]) -> float | None:
+    """The rule of the module doc; None when no threshold completes every dense run."""
+    ok = [t for t, r in rows.items() if r["dense"].get("runs")
+          and r["dense"]["completed"] == r["dense"]["runs"]]
+    if not ok:
+        return None
+    return min(ok, key=lambda t: (rows[t]["hazard"].get("collisions", 0), -t))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="multi-resolution model .safetensors")
+    ap.add_argument("--latency", required=True, help="its latency JSON (`mural calibrate`)")
+    ap.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
+                    help="the detector's velocity noise for the tracker (as closed_loop.py)")
+    ap.add_argument("--thresholds", default="0.3,0.35,0.4", help="comma-separated scores")
+    ap.add_argument("--method", default="mural", help="the method whose threshold is chosen")
+    ap.add_argument("--first-seed", type=int, default=2000)
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--still-yaw", choices=("narrowest", "latest"), default="narrowest",
+                    help="how the planner lays out a still vehicle's box: the least-reaching "
+                    "of its recent yaws (the default) or its latest (the planner before "
+                    "2026-12-19; PlannerConfig.still_narrowest_yaw)")
+    ap.add_argument("--work", default=str(RESULTS / "score_threshold_runs"),
+                    help="run JSONs, one folder per threshold (resumable)")
+    ap.add_argument("--out", default=str(RESULTS / "score_threshold.json"))
+    args = ap.parse_args()
+    try:
+        thresholds = sorted({float(t) for t in args.thresholds.split(",") if t.strip()})
+    except ValueError:
+        ap.error(f"--thresholds: comma-separated numbers, got {args.thresholds!r}")
+    if not thresholds or not all(0.0 <= t <= 1.0 for t in thresholds):
+        ap.error(f"--thresholds: scores in [0, 1], got {args.thresholds!r}")
+
+    t0 = time.perf_counter()
+    base = load_sim_setup(args.checkpoint, args.latency, vel_sigma=args.vel_sigma)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    loop = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
+        DEFAULT_LOOP.planner, still_narrowest_yaw=args.still_yaw == "narrowest"))
+    rows: dict[float, dict[str, Any]] = {}
+    for thr in thresholds:
+        setup = dataclasses.replace(base, score_threshold=thr)
+        try:
+            records = run_many(setup, list(SCENARIOS), [args.method], seeds,
+                               Path(args.work) / f"{args.still_yaw}_yaw" / f"thr_{thr:g}", loop)
+        except StaleRunError as err:
+            print(f"score_threshold: error: {err}", file=sys.stderr)
+            return 2
+        rows[thr] = summarize(records)["methods"][args.method]
+    chosen = choose(rows)
+    atomic_write_json(Path(args.out), {
+        "benchmark": "score_threshold", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "machine": machine_info(), "setup": {k: v for k, v in base.describe().items() if k != "score_threshold"}
+        | {"latency_file": args.latency},
+        "method": args.method, "seeds": list(seeds), "still_yaw": args.still_yaw,
+        "rule": "every dense-urban run completed; then fewest hazard collisions; ties: higher",
+        "thresholds": {f"{t:g}": r for t, r in rows.items()},
+        "chosen": chosen, "default_score": DEFAULT_SCORE,
+        "wall_s": time.perf_counter() - t0})
+    for t, r in rows.items():
+        d, h = r["dense"], r["hazard"]
+        print(f"threshold {t:g}: dense {d['completed']}/{d['runs']} completed, median "
+              f"{d['median_time_s']:.2f} s; hazard collisions {h['collisions']}/{h['runs']}")
+    print(f"chosen: {chosen} (DEFAULT_SCORE {DEFAULT_SCORE}); wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
