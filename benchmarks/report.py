@@ -387,7 +387,9 @@ def closed_loop_section(d: dict) -> list[str]:
 def score_threshold_section(d: dict) -> list[str]:
     """The closed loop's score threshold, chosen on seeds the evaluation does not use."""
     seeds = d["seeds"]
-    lines = ["## Closed-loop score threshold (`benchmarks/score_threshold.py`)", "",
+    yaw = d.get("still_yaw", "latest")
+    lines = [f"## Closed-loop score threshold, still vehicles sized by their {yaw} yaw "
+             "(`benchmarks/score_threshold.py`)", "",
              f"_Measured {d['created']}; method {d['method']}, seeds {seeds[0]}-{seeds[-1]} "
              "(not the evaluation's 0-9, not the drive model's training drives); emulated "
              f"latency. Rule: {d['rule']}._", "",
@@ -458,6 +460,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      partial(deadlines_section, folder="deadlines_pn_emulated")),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
     ("score_threshold", "benchmarks/score_threshold.py", score_threshold_section),
+    ("score_threshold_narrowest", "benchmarks/score_threshold.py --still-yaw narrowest --out "
+     "benchmarks/results/score_threshold_narrowest.json", score_threshold_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_synth.safetensors", hazard_visibility_section),

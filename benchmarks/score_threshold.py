@@ -9,9 +9,13 @@ timing, as ``benchmarks/closed_loop.py``) for one method at each of ``--threshol
 evaluation's 0-9 and from the drive model's training drives (1000 on), so the choice is not
 fitted to the table it is judged by.
 
+``--still-yaw narrowest`` runs the planner with ``still_narrowest_yaw`` (a still vehicle
+sized by the least-reaching of its recent yaws), the change a low threshold needs: a
+double-parked van's yaw flips, and its turned box held the ego behind it.
+
 The rule: among thresholds whose dense-urban runs all reach the goal, the one with the fewest
 hazard collisions; ties go to the higher threshold (fewer false positives). One JSON per run
-under ``--work``/thr_T/runs (resumable); ``benchmarks/results/score_threshold.json`` holds
+under ``--work``/YAW_yaw/thr_T/runs (resumable); ``benchmarks/results/score_threshold.json`` holds
 per threshold the dense-urban and hazard rows of ``mural.closedloop.report.summarize``, the
 chosen threshold and the library default (``DEFAULT_SCORE``).
 
@@ -63,10 +67,10 @@ def main() -> int:
     ap.add_argument("--method", default="mural", help="the method whose threshold is chosen")
     ap.add_argument("--first-seed", type=int, default=2000)
     ap.add_argument("--seeds", type=int, default=10)
-    ap.add_argument("--still-yaw", choices=("narrowest", "latest"), default="narrowest",
-                    help="how the planner lays out a still vehicle's box: the least-reaching "
-                    "of its recent yaws (the default) or its latest (the planner before "
-                    "2026-12-19; PlannerConfig.still_narrowest_yaw)")
+    ap.add_argument("--still-yaw", choices=("latest", "narrowest"), default="latest",
+                    help="how the planner lays out a still vehicle's box: by its latest yaw "
+                    "(the default planner) or the least-reaching of its recent ones "
+                    "(PlannerConfig.still_narrowest_yaw)")
     ap.add_argument("--work", default=str(RESULTS / "score_threshold_runs"),
                     help="run JSONs, one folder per threshold (resumable)")
     ap.add_argument("--out", default=str(RESULTS / "score_threshold.json"))

@@ -216,12 +216,12 @@ def test_planner_ignores_a_still_box_beside_the_ego_but_not_one_ahead_or_moving(
 
 def test_planner_sizes_a_still_vehicle_by_its_least_reaching_recent_yaw() -> None:
     """The van double-parked ahead whose yaw flips between along the road and 60 degrees off:
-    its latest (turned) box reaches into the corridor; with still_narrowest_yaw (the default)
-    the box of its along-the-road detection stands, so the ego passes. A moving one, or one whose every
+    its latest (turned) box reaches into the corridor; with still_narrowest_yaw (off by
+    default) the box of its along-the-road detection stands, so the ego passes. A moving one, or one whose every
     recent box reaches in, still stops it; so does one centred in the corridor."""
     route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
     ego = from_centre(0.0, EGO_Y, 0.0, 0.0)
-    on, off = PlannerConfig(), PlannerConfig(still_narrowest_yaw=False)
+    on, off = PlannerConfig(still_narrowest_yaw=True), PlannerConfig()
     van = dict(length=5.4, width=2.1, yaw=-1.04)
     flipping = dataclasses.replace(_car(8.0, EGO_Y - 3.5, **van), recent_yaws=(3.1, -1.04))
     assert plan(ego, route, [flipping], 8.0, off).reason == "stop"
@@ -620,10 +620,10 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
     # planner sized still vehicles by their latest yaw)
     older = json.loads(json.dumps(rec))
     del older["loop"]["planner"]["still_narrowest_yaw"], older["loop"]["tracker"]["yaw_history"]
-    assert "loop settings" in stale_reason(older, setup, DEFAULT_LOOP, "mural", truck)
-    latest = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
-        DEFAULT_LOOP.planner, still_narrowest_yaw=False))
-    assert stale_reason(older, setup, latest, "mural", truck) is None
+    assert stale_reason(older, setup, DEFAULT_LOOP, "mural", truck) is None
+    narrow = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
+        DEFAULT_LOOP.planner, still_narrowest_yaw=True))
+    assert "loop settings" in stale_reason(older, setup, narrow, "mural", truck)
     # another seed's world (or an edited scenario) has another digest; oracles too
     assert truck != scenario_sha256("truck", 1) == scenario_sha256("truck", 1)
     moved = stale_reason(rec, setup, DEFAULT_LOOP, "oracle:50", scenario_sha256("truck", 1))

@@ -61,7 +61,7 @@ class PlannerConfig:
     still_sigmas: float = 1.5  # nor vehicles whose speed is within this many of its std (0: off)
     time_constant: float = 0.5  # s: speed tracking
     young_hits: int = 0  # vehicle tracks with fewer updates are never held still (0: off)
-    still_narrowest_yaw: bool = True  # size a still vehicle by its least-reaching recent yaw
+    still_narrowest_yaw: bool = False  # size a still vehicle by its least-reaching recent yaw
 
     def __post_init__(self) -> None:
         for name in ("comfort_accel", "comfort_decel", "max_decel", "horizon", "step",
