@@ -387,8 +387,10 @@ def closed_loop_section(d: dict) -> list[str]:
 def score_threshold_section(d: dict) -> list[str]:
     """The closed loop's score threshold, chosen on seeds the evaluation does not use."""
     seeds = d["seeds"]
-    yaw = d.get("still_yaw", "latest")
-    lines = [f"## Closed-loop score threshold, still vehicles sized by their {yaw} yaw "
+    sizing = {"latest": "latest yaw (the default planner)",
+              "narrowest": "least-reaching recent yaw (`still_narrowest_yaw`)"}
+    yaw = sizing.get(d.get("still_yaw", "latest"), d.get("still_yaw"))
+    lines = [f"## Closed-loop score threshold, still vehicles sized by their {yaw} "
              "(`benchmarks/score_threshold.py`)", "",
              f"_Measured {d['created']}; method {d['method']}, seeds {seeds[0]}-{seeds[-1]} "
              "(not the evaluation's 0-9, not the drive model's training drives); emulated "

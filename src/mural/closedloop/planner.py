@@ -118,7 +118,9 @@ def _sizing_yaw(track: TrackView, heading: float, narrowest: bool) -> float:
     route. A still object's recent boxes are all of the same object; the small models' yaw of
     a van double-parked beside the lane flips between along the road and 60 degrees off it
     from one frame to the next, and the turned box, reaching into the corridor every other
-    frame, held an ego stopped behind the van for good (dense_urban at score 0.3)."""
+    frame, held an ego stopped behind the van for good (dense_urban at score 0.3). Off by
+    default: the same turned boxes had slowed the ego beside the van a jaywalker steps out
+    from, and without them more jaywalkers were hit (benchmarks/score_threshold.py)."""
     if not narrowest or not track.recent_yaws:
         return track.yaw
     return min(track.recent_yaws, key=lambda y: abs(math.sin(y - heading)))
