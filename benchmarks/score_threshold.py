@@ -10,8 +10,9 @@ evaluation's 0-9 and from the drive model's training drives (1000 on), so the ch
 fitted to the table it is judged by.
 
 ``--still-yaw narrowest`` runs the planner with ``still_narrowest_yaw`` (a still vehicle
-sized by the least-reaching of its recent yaws), the change a low threshold needs: a
-double-parked van's yaw flips, and its turned box held the ego behind it.
+sized by the least-reaching of its recent yaws), tried because the dense-urban stalls at low
+thresholds were a double-parked van whose yaw flips and whose turned box held the ego
+behind it.
 
 The rule: among thresholds whose dense-urban runs all reach the goal, the one with the fewest
 hazard collisions; ties go to the higher threshold (fewer false positives). One JSON per run
@@ -22,7 +23,12 @@ chosen threshold and the library default (``DEFAULT_SCORE``).
     .venv/bin/python benchmarks/score_threshold.py \\
         --checkpoint reference/mural_pp_drive.safetensors \\
         --latency benchmarks/results/closed_loop_latency_profile.json \\
-        --vel-sigma 2.567545307631307 --thresholds 0.3,0.35,0.4
+        --vel-sigma 2.567545307631307 [--still-yaw narrowest \\
+        --out benchmarks/results/score_threshold_narrowest.json]
+
+Cost: about 25 minutes per threshold on a 2-core machine (40 runs; dense urban's are the
+longest). To use both cores, run one ``--thresholds`` each in two processes with the same
+``--work`` and their own ``--out``, then the full list once: it reads their runs back.
 """
 
 from __future__ import annotations
@@ -63,7 +69,7 @@ def main() -> int:
     ap.add_argument("--latency", required=True, help="its latency JSON (`mural calibrate`)")
     ap.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
                     help="the detector's velocity noise for the tracker (as closed_loop.py)")
-    ap.add_argument("--thresholds", default="0.3,0.35,0.4", help="comma-separated scores")
+    ap.add_argument("--thresholds", default="0.3,0.4", help="comma-separated scores")
     ap.add_argument("--method", default="mural", help="the method whose threshold is chosen")
     ap.add_argument("--first-seed", type=int, default=2000)
     ap.add_argument("--seeds", type=int, default=10)
@@ -98,10 +104,11 @@ def main() -> int:
             return 2
         rows[thr] = summarize(records)["methods"][args.method]
     chosen = choose(rows)
+    setup_info = {k: v for k, v in base.describe().items() if k != "score_threshold"}
+    setup_info["latency_file"] = args.latency
     atomic_write_json(Path(args.out), {
         "benchmark": "score_threshold", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "machine": machine_info(), "setup": {k: v for k, v in base.describe().items() if k != "score_threshold"}
-        | {"latency_file": args.latency},
+        "machine": machine_info(), "setup": setup_info,
         "method": args.method, "seeds": list(seeds), "still_yaw": args.still_yaw,
         "rule": "every dense-urban run completed; then fewest hazard collisions; ties: higher",
         "thresholds": {f"{t:g}": r for t, r in rows.items()},
