@@ -96,7 +96,13 @@ def test_quadratic_fit_is_not_pulled_up_by_a_few_interrupted_samples() -> None:
     assert np.abs([robust(v) for v in grid] - want).max() < 5e-4
     assert (np.array([ls(v) for v in grid]) - want).min() > 1e-3  # ~2 ms too high throughout
     assert (robust.loss, ls.loss) == ("huber", "linear")
-    assert Quadratic.from_json(robust.to_json()) == robust
+    # the file keeps milliseconds: the round trip may move a value by an ulp, no more
+    back = Quadratic.from_json(robust.to_json())
+    assert (back.num_samples, back.loss) == (robust.num_samples, robust.loss)
+    fields = ("residual_rms", "residual_max", "x_min", "x_max")
+    np.testing.assert_allclose([*back.coeffs, *(getattr(back, f) for f in fields)],
+                               [*robust.coeffs, *(getattr(robust, f) for f in fields)],
+                               rtol=1e-15, atol=0)
 
 
 def test_a_latency_fit_written_before_the_robust_fit_reads_as_least_squares() -> None:
