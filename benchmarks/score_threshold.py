@@ -1,9 +1,9 @@
 """Choosing the closed loop's detection score threshold on seeds it is not evaluated on.
 
 Detections below the threshold never reach the tracker. A lower one sees a half-hidden
-truck sooner (the drive model scores it 0.13-0.42 in its first second out from behind the
-bus) but lets more false and misplaced boxes through, which can stop the ego in dense urban
-for good. This script runs the closed loop (``mural.closedloop.runner.run_many``, emulated
+truck sooner (at 0.4 the drive model first detects it 0.5-1.2 s after it emerges from behind
+the bus: benchmarks/hazard_visibility.py) but lets more false and misplaced boxes through,
+which can stop the ego in dense urban for good. This script runs the closed loop (``mural.closedloop.runner.run_many``, emulated
 timing, as ``benchmarks/closed_loop.py``) for one method at each of ``--thresholds`` on seeds
 ``--first-seed`` .. ``--first-seed + --seeds - 1``: by default 2000-2009, disjoint from the
 evaluation's 0-9 and from the drive model's training drives (1000 on), so the choice is not
