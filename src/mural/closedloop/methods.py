@@ -22,7 +22,8 @@ from mural.types import PointCloudError
 
 DEFAULT_ORACLE_MS = 50.0
 # the synth PointPillars at 0.25 m: 40 % of its detections at 0.3 in dense_urban are false,
-# 13 % at 0.4 (the paper's finest model: 13.6 %)
+# 13 % at 0.4 (the paper's finest model: 13.6 %); benchmarks/score_threshold.py keeps 0.4 for
+# mural_pp_drive on seeds 2000-2009 (at 0.3 the ego is stranded in dense urban)
 DEFAULT_SCORE = 0.4
 # the oracle's velocities are the true ones; a small noise keeps the filter well conditioned
 ORACLE_VEL_SIGMA = 0.1
