@@ -217,8 +217,9 @@ def test_planner_ignores_a_still_box_beside_the_ego_but_not_one_ahead_or_moving(
 def test_planner_sizes_a_still_vehicle_by_its_least_reaching_recent_yaw() -> None:
     """The van double-parked ahead whose yaw flips between along the road and 60 degrees off:
     its latest (turned) box reaches into the corridor; with still_narrowest_yaw (off by
-    default) the box of its along-the-road detection stands, so the ego passes. A moving one, or one whose every
-    recent box reaches in, still stops it; so does one centred in the corridor."""
+    default) the box of its along-the-road detection stands, so the ego passes. A moving one,
+    or one whose every recent box reaches in, still stops it; so does one centred in the
+    corridor."""
     route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
     ego = from_centre(0.0, EGO_Y, 0.0, 0.0)
     on, off = PlannerConfig(still_narrowest_yaw=True), PlannerConfig()
