@@ -235,6 +235,23 @@ def test_planner_sizes_a_still_vehicle_by_its_least_reaching_recent_yaw() -> Non
     assert plan(ego, route, [across], 8.0, on).reason == "stop"
 
 
+def test_planner_holds_a_stop_for_a_held_track() -> None:
+    """A car cutting in whose latest box reads as back in its lane: no conflict on its own,
+    a stop while the loop holds it (its uid came back in conflict_uids when it stopped the
+    ego); a held track behind the ego is not one."""
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    ego = from_centre(0.0, EGO_Y, 0.0, 8.0)
+    cutting = _car(10.0, EGO_Y - 3.5, vx=3.0)
+    assert plan(ego, route, [cutting], 8.0).reason == "cruise"
+    held = plan(ego, route, [cutting], 8.0, held=frozenset({0}))
+    assert held.reason == "stop" and held.conflict_uids == (0,) and held.accel < 0
+    assert plan(ego, route, [cutting], 8.0, held=frozenset({1})).reason == "cruise"
+    behind = _car(-8.0, EGO_Y - 3.5)
+    assert plan(ego, route, [behind], 8.0, held=frozenset({0})).reason == "cruise"
+    in_lane = plan(ego, route, [_car(15.0, EGO_Y)], 8.0)
+    assert in_lane.reason == "stop" and in_lane.conflict_uids == (0,)
+
+
 def test_tracker_keeps_the_latest_yaws() -> None:
     tracker = Tracker(TrackerConfig(yaw_history=2))
     for k, yaw in enumerate((0.1, 3.1, -1.0)):

@@ -183,6 +183,7 @@ class ClosedLoop:
         self.busy_until = -math.inf
         self.detector_wall = 0.0
         self.command = SpeedCommand(0.0, scenario.target_speed, "cruise")
+        self.stop_hold: dict[int, float] = {}  # track uid -> until when it stays a conflict
         self.steer = 0.0
 
     # ----- sensing and detection --------------------------------------------------------
@@ -300,8 +301,12 @@ class ClosedLoop:
 
     def _plan(self, t: float) -> None:
         tracks = self.tracker.confirmed(t)
+        self.stop_hold = {u: until for u, until in self.stop_hold.items() if until >= t}
         self.command = plan(self.ego, self.sc.route, tracks, self.sc.target_speed,
-                            self.cfg.planner, self.cfg.vehicle)
+                            self.cfg.planner, self.cfg.vehicle, frozenset(self.stop_hold))
+        if self.cfg.planner.stop_hold > 0:
+            for uid in self.command.conflict_uids:
+                self.stop_hold[uid] = t + self.cfg.planner.stop_hold
         self.steer = pure_pursuit(self.ego, self.sc.route, self.cfg.vehicle)
         e = self.ego
         self.trace.ego.append([round(t, 3), round(e.x, 3), round(e.y, 3), round(e.yaw, 4),

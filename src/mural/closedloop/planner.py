@@ -22,7 +22,11 @@ the ego. One centred in the corridor is ahead whatever its box says: a truck sta
 the lane, seen nose-on and boxed along the road, reaches behind the bumper of an ego stopped
 2 m short of it, and must not let that ego creep into it. With ``still_narrowest_yaw``, a
 still vehicle's box is laid out with whichever of its recent detections' yaws reaches least
-across the route (:func:`_sizing_yaw`). A pedestrian or cyclist
+across the route (:func:`_sizing_yaw`). With ``stop_hold``, a track that stopped the ego
+stays a conflict for that many seconds wherever it is predicted (while ahead): the small
+models' box of a car cutting in turns back along the lane and its lateral velocity drops to
+zero on alternate frames, and without a hold the ego released the brake between them (as a
+real stop planner keeps its decision for a while rather than chatter). A pedestrian or cyclist
 predicted within ``caution_margin`` of the corridor ahead limits the speed to
 ``caution_speed`` (one standing at the kerb may step out). Speed limits are turned into
 allowed speeds with the comfortable deceleration; above the allowed speed for a
@@ -62,6 +66,7 @@ class PlannerConfig:
     time_constant: float = 0.5  # s: speed tracking
     young_hits: int = 0  # vehicle tracks with fewer updates are never held still (0: off)
     still_narrowest_yaw: bool = False  # size a still vehicle by its least-reaching recent yaw
+    stop_hold: float = 0.0  # s a track that stopped the ego stays a conflict (0: off)
 
     def __post_init__(self) -> None:
         for name in ("comfort_accel", "comfort_decel", "max_decel", "horizon", "step",
@@ -78,6 +83,7 @@ class SpeedCommand:
     v_allowed: float  # m/s
     reason: str  # "cruise", "caution", "stop"
     conflict_gap: float | None = None  # m from the front bumper to the nearest conflict
+    conflict_uids: tuple[int, ...] = ()  # tracks in conflict (for the loop's stop hold)
 
 
 @dataclass(frozen=True)
@@ -127,12 +133,14 @@ def _sizing_yaw(track: TrackView, heading: float, narrowest: bool) -> float:
 
 
 def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed: float,
-         cfg: PlannerConfig = PlannerConfig(), params: VehicleParams = DEFAULT_PARAMS) -> SpeedCommand:
-    """The acceleration command for this instant (see the module doc)."""
+         cfg: PlannerConfig = PlannerConfig(), params: VehicleParams = DEFAULT_PARAMS,
+         held: frozenset[int] = frozenset()) -> SpeedCommand:
+    """The acceleration command for this instant (see the module doc). ``held``: uids of
+    tracks that stay conflicts wherever they are predicted while ahead (the loop's stop hold)."""
     cx, cy = centre(ego, params)
     s_ego = float(route.frenet(np.array([cx, cy]))[0])
     front = s_ego + params.length / 2
-    v_allowed, reason, gap_min = target_speed, "cruise", None
+    v_allowed, reason, gap_min, uids = target_speed, "cruise", None, ()
     if tracks:
         ext = _predict(tracks, route, cfg)
         near_end = ext.s - ext.half_s[:, None]  # (T, S) nearest point along the route
@@ -140,8 +148,10 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         lateral = np.abs(ext.d) - ext.half_d[:, None]
         corridor = params.width / 2 + cfg.corridor_margin
         alongside = ext.still[:, None] & (near_end < front) & (np.abs(ext.d) > corridor)
-        conflict = ahead & ~alongside & (lateral <= corridor)
+        hold = np.array([t.uid in held for t in tracks])[:, None]
+        conflict = ahead & ~alongside & ((lateral <= corridor) | hold)
         if conflict.any():
+            uids = tuple(t.uid for t, c in zip(tracks, conflict.any(axis=1), strict=True) if c)
             gap_min = float(np.min(np.where(conflict, near_end - front, np.inf)))
             free = max(0.0, gap_min - cfg.stop_gap)
             v_stop = math.sqrt(2 * cfg.comfort_decel * free)
@@ -162,4 +172,5 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         # comfort when the conflict is close; the comfort profile otherwise)
         free = gap_min - cfg.stop_gap
         accel = -cfg.max_decel if free <= 0.1 else -min(ego.v**2 / (2 * free), cfg.max_decel)
-    return SpeedCommand(max(accel, -cfg.max_decel), v_allowed, reason, gap_min)
+    return SpeedCommand(max(accel, -cfg.max_decel), v_allowed, reason, gap_min,
+                        uids if reason == "stop" else ())
