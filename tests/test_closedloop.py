@@ -244,7 +244,8 @@ def test_planner_holds_a_stop_for_a_held_track() -> None:
     cutting = _car(10.0, EGO_Y - 3.5, vx=3.0)
     assert plan(ego, route, [cutting], 8.0).reason == "cruise"
     held = plan(ego, route, [cutting], 8.0, held=frozenset({0}))
-    assert held.reason == "stop" and held.conflict_uids == (0,) and held.accel < 0
+    assert held.reason == "stop" and held.accel < 0
+    assert held.conflict_uids == ()  # the hold alone does not renew itself
     assert plan(ego, route, [cutting], 8.0, held=frozenset({1})).reason == "cruise"
     behind = _car(-8.0, EGO_Y - 3.5)
     assert plan(ego, route, [behind], 8.0, held=frozenset({0})).reason == "cruise"

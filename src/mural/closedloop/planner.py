@@ -148,10 +148,12 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         lateral = np.abs(ext.d) - ext.half_d[:, None]
         corridor = params.width / 2 + cfg.corridor_margin
         alongside = ext.still[:, None] & (near_end < front) & (np.abs(ext.d) > corridor)
+        own = ahead & ~alongside & (lateral <= corridor)
+        # a held track's own conflicts renew its hold, not the hold itself (which would never end)
+        uids = tuple(t.uid for t, c in zip(tracks, own.any(axis=1), strict=True) if c)
         hold = np.array([t.uid in held for t in tracks])[:, None]
-        conflict = ahead & ~alongside & ((lateral <= corridor) | hold)
+        conflict = own | (ahead & ~alongside & hold)
         if conflict.any():
-            uids = tuple(t.uid for t, c in zip(tracks, conflict.any(axis=1), strict=True) if c)
             gap_min = float(np.min(np.where(conflict, near_end - front, np.inf)))
             free = max(0.0, gap_min - cfg.stop_gap)
             v_stop = math.sqrt(2 * cfg.comfort_decel * free)
