@@ -26,7 +26,9 @@ across the route (:func:`_sizing_yaw`). With ``stop_hold``, a track that stopped
 stays a conflict for that many seconds wherever it is predicted (while ahead): the small
 models' box of a car cutting in turns back along the lane and its lateral velocity drops to
 zero on alternate frames, and without a hold the ego released the brake between them (as a
-real stop planner keeps its decision for a while rather than chatter). A pedestrian or cyclist
+real stop planner keeps its decision for a while rather than chatter). Off by default: at
+0.5 s it also held the ego in most jaywalker runs and in dense urban, where the small models'
+boxes of parked vans give intermittent conflicts too. A pedestrian or cyclist
 predicted within ``caution_margin`` of the corridor ahead limits the speed to
 ``caution_speed`` (one standing at the kerb may step out). Speed limits are turned into
 allowed speeds with the comfortable deceleration; above the allowed speed for a
