@@ -85,7 +85,7 @@ class SpeedCommand:
     v_allowed: float  # m/s
     reason: str  # "cruise", "caution", "stop"
     conflict_gap: float | None = None  # m from the front bumper to the nearest conflict
-    conflict_uids: tuple[int, ...] = ()  # tracks in conflict (for the loop's stop hold)
+    conflict_uids: tuple[int, ...] = ()  # on a stop: tracks in conflict by their own boxes
 
 
 @dataclass(frozen=True)
@@ -150,11 +150,12 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         lateral = np.abs(ext.d) - ext.half_d[:, None]
         corridor = params.width / 2 + cfg.corridor_margin
         alongside = ext.still[:, None] & (near_end < front) & (np.abs(ext.d) > corridor)
-        own = ahead & ~alongside & (lateral <= corridor)
+        relevant = ahead & ~alongside
+        own = relevant & (lateral <= corridor)
         # a held track's own conflicts renew its hold, not the hold itself (which would never end)
         uids = tuple(t.uid for t, c in zip(tracks, own.any(axis=1), strict=True) if c)
         hold = np.array([t.uid in held for t in tracks])[:, None]
-        conflict = own | (ahead & ~alongside & hold)
+        conflict = relevant & ((lateral <= corridor) | hold)
         if conflict.any():
             gap_min = float(np.min(np.where(conflict, near_end - front, np.inf)))
             free = max(0.0, gap_min - cfg.stop_gap)
