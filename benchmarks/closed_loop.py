@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from mural.atomic import atomic_write
-from mural.closedloop.cli import parse_vel_sigma  # noqa: E402
+from mural.closedloop.cli import parse_score_threshold, parse_vel_sigma  # noqa: E402
 from mural.closedloop.methods import DEFAULT_SCORE  # noqa: E402
 from mural.closedloop.report import method_order, write_report  # noqa: E402
 from mural.closedloop.runner import StaleRunError, load_sim_setup, run_many  # noqa: E402
@@ -84,8 +84,9 @@ def main() -> None:
     ap.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
                     help="the detector's velocity noise for the tracker: m/s, 'measured' "
                     "(default: the model's mAVE on simulated val keyframes) or 'tracker'")
-    ap.add_argument("--score-threshold", type=float, default=DEFAULT_SCORE,
-                    help=f"detections below it never reach the tracker (default {DEFAULT_SCORE})")
+    ap.add_argument("--score-threshold", type=parse_score_threshold, default=DEFAULT_SCORE,
+                    help="detections below it never reach the tracker: one score or per "
+                    f"class, e.g. 0.3,car=0.4 (default {DEFAULT_SCORE})")
     ap.add_argument("--methods", default=None, help="comma-separated (default: mural, each "
                     "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))

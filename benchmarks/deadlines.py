@@ -34,15 +34,18 @@ import argparse
 import json
 import statistics
 import sys
+from collections.abc import Callable
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
+from host_drift import DEFAULT_TOLERANCE, HostDrift, ProbeBlock, probe
 from provenance import git_commit
 from torch import nn
 
 from mural.anytime.calibrate import calibrate
-from mural.anytime.latency import LatencyModel
+from mural.anytime.latency import LatencyModel, model_resolutions
 from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
 from mural.anytime.scheduler import sort_finest_first
 from mural.atomic import atomic_write_json
@@ -77,46 +80,72 @@ def _frames(recipe: str, scenes: int, per_scene: int) -> list[Frame]:
     return list(iter_frames(r, recipe_seeds(r, scenes), per_scene))
 
 
+def _latency_path(checkpoint: Path, folder: Path) -> Path:
+    # keyed by the weights' hash: a retrained model is recalibrated, not mixed up
+    return folder / f"{sha256_file(checkpoint.with_suffix('.safetensors'))[:12]}.json"
+
+
 def _latency(model: nn.Module, checkpoint: Path, frames: list[Frame], samples: int,
              folder: Path, passes: int) -> LatencyModel:
-    # keyed by the weights' hash: a retrained model is recalibrated, not mixed up
-    path = folder / f"{sha256_file(checkpoint.with_suffix('.safetensors'))[:12]}.json"
-    return calibrate(model, None, frames, samples, path, resume=True, plots=False,
-                     passes=passes)
+    return calibrate(model, None, frames, samples, _latency_path(checkpoint, folder),
+                     resume=True, plots=False, passes=passes)
+
+
+def _calibration_probe(probe_block: Callable[[str], ProbeBlock], path: Path,
+                       calibrated_now: bool) -> ProbeBlock | None:
+    """The host probe of the time the MURAL model was calibrated, kept beside its latency
+    file: taken now if it was calibrated now, else read back (None: calibrated before the
+    probe existed)."""
+    if calibrated_now or not path.exists():
+        if not calibrated_now:
+            return None
+        block = probe_block("after calibration")
+        atomic_write_json(path, asdict(block))
+        return block
+    return ProbeBlock(**json.loads(path.read_text()))
 
 
 def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: float,
           max_dist: float, folder: Path, checkpoints: dict[str, str],
-          calibrated: list[str]) -> list[dict]:
+          calibrated: list[str], probe_block: Callable[[str], ProbeBlock] | None = None,
+          ) -> tuple[list[dict], list[ProbeBlock]]:
     """Every method at every deadline, interleaved frame by frame so that all of them see the
     same machine load; each deadline's points are saved as it finishes and skipped on a
     rerun with the same methods, options, weights (``checkpoints``: path -> sha256) and
     latency files (``calibrated``: their creation times); the per-frame traces of every
-    method go to ``traces/`` beside ``folder``."""
+    method go to ``traces/`` beside ``folder``. With ``probe_block`` (measured timing) the
+    host probe runs before and after each deadline and is kept with its points; returned
+    are the results and every kept deadline's probe blocks."""
     names = [m.name for m in methods]
     path = {d: folder / f"{1e3 * d:.0f}ms.json" for d in deadlines}
     options = {m.name: empty_result(m, period).options for m in methods}
     same = {"methods": names, "checkpoints": checkpoints, "options": options,
             "calibrated": calibrated}
 
+    before: list[ProbeBlock] = []
+
     def save(d: float, points: list) -> None:
-        atomic_write_json(path[d], {**same, "points": [p.to_dict() for p in points]})
+        blocks = [*before, probe_block(f"after {1e3 * d:.0f} ms")] if probe_block else []
+        atomic_write_json(path[d], {**same, "points": [p.to_dict() for p in points],
+                                    "host_probe": [asdict(b) for b in blocks]})
         print(f"{1e3 * d:.0f} ms done", flush=True)
 
     def saved(d: float) -> bool:
         return path[d].exists() and _kept_matches(json.loads(path[d].read_text()), same)
 
     for d in [d for d in deadlines if not saved(d)]:
+        before[:] = [probe_block(f"before {1e3 * d:.0f} ms")] if probe_block else []
         # the per-frame trace says which stage ran over on a miss (traces/ is not committed)
         with TraceWriter(folder.parent / "traces" / f"{1e3 * d:.0f}ms.jsonl") as trace:
             run_deadline_benchmarks(methods, frames, [d], period, max_dist=max_dist,
                                     trace=trace, on_deadline=save)
+    kept = {d: json.loads(path[d].read_text()) for d in deadlines}
     out = []
     for i, m in enumerate(methods):
         head = empty_result(m, period).to_dict()
-        head["points"] = [json.loads(path[d].read_text())["points"][i] for d in deadlines]
+        head["points"] = [kept[d]["points"][i] for d in deadlines]
         out.append(head)
-    return out
+    return out, [ProbeBlock(**b) for d in deadlines for b in kept[d].get("host_probe", [])]
 
 
 def _kept_matches(kept: dict, same: dict) -> bool:
@@ -245,6 +274,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (default: torch's own; on a machine shared with another "
                    "job, 1, or the job and the benchmark slow each other down many times over)")
+    p.add_argument("--max-drift", type=float, default=DEFAULT_TOLERANCE,
+                   help="measured timing: the largest change of the host probe's block median "
+                   "(calibration, before and after each deadline) that still counts as one "
+                   f"host (default {DEFAULT_TOLERANCE}); beyond it the exit status is 3")
     args = p.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -256,8 +289,16 @@ def main(argv: list[str] | None = None) -> int:
     val = _frames("val", args.scenes, args.frames)
     calib = _frames("train", args.calib_scenes, args.frames)
     latency_dir = args.latency_dir or args.out / "latency"
+    calibrated_now = not _latency_path(args.mural, latency_dir).exists()
     latency = _latency(model, args.mural, calib, args.calib_samples, latency_dir,
                        args.calib_passes)
+    probe_res = min(model_resolutions(model), key=lambda r: r.pillar_size)
+    host = HostDrift(probe_res.name, args.max_drift)
+    probe_block = (None if args.timing == "emulated" else
+                   lambda label: probe(model, val[0].cloud, probe_res, HostDrift(probe_res.name), label))
+    calib_block = (_calibration_probe(probe_block, _latency_path(args.mural, latency_dir)
+                                      .with_suffix(".host_probe.json"), calibrated_now)
+                   if probe_block else None)
     fixed_models = []
     for ck in fixed:
         m = build_from_checkpoint(ck)
@@ -276,8 +317,10 @@ def main(argv: list[str] | None = None) -> int:
     # separate model at 0.25 and 0.32 m here (docs/RESULTS.md), a harder rival, not an easier one.
     names = [*args.methods, "fixed"]
     methods = build_methods(model, latency, names, args.timing, fixed_models=fixed_models)
-    done = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points", shas,
-                 [latency.created, *(lat.created for _, _, lat in fixed_models)])
+    done, swept = sweep(methods, val, ds, period, model_max_dist(model), args.out / "points",
+                        shas, [latency.created, *(lat.created for _, _, lat in fixed_models)],
+                        probe_block)
+    host.blocks = [b for b in (calib_block, *swept) if b is not None]
     finest = fixed_models[0][1] if fixed_models else model
     results = results_document(
         done, ds, val, args.timing, period, reference_map(finest, val, model_max_dist(model)),
@@ -292,11 +335,16 @@ def main(argv: list[str] | None = None) -> int:
         time_margin=RuntimeOptions().time_margin,
         mural_late_frames={f"{1e3 * d:.0f}": late_frames(t) for d in ds
                            if (t := args.out / "traces" / f"{1e3 * d:.0f}ms.jsonl").exists()},
+        host_drift=host.to_json() if probe_block else None,
     )
     atomic_write_json(args.out.with_suffix(".json"), results)
     for path in write_outputs(results, args.out):
         print(f"wrote {path}")
-    return 0
+    if probe_block is None:
+        return 0
+    print(host.verdict("the misses measure the host as much as the scheduler"),
+          file=sys.stdout if host.ok else sys.stderr)
+    return 0 if host.ok else 3
 
 
 if __name__ == "__main__":

@@ -10,6 +10,11 @@
    runs it in measured timing), which learns from each run as the history predictor does.
 3. Times ``choose()`` of each scheduler variant per frame; overhead is also given as a share
    of the median end-to-end time at the finest resolution.
+4. Checks the host (``host_drift.py``): one val frame at the finest resolution is timed in a
+   block before calibration, between calibration and the val drive, and after it. Where the
+   block medians differ by more than ``--max-drift`` the JSON is still written, marked
+   ``host_drift.ok: false``, and the script exits with status 3: a host that changed speed
+   between the fits and the frames shows up as prediction error that no predictor could fix.
 
 Writes ``latency.json``, ``latency_error_cdf.png`` and the latency model (``latency_model/``) in
 ``--out`` (default ``benchmarks/results``).
@@ -55,6 +60,7 @@ from mural.train.config import load_run_config  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from baselines import machine  # noqa: E402
+from host_drift import DEFAULT_TOLERANCE, HostDrift, probe  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -190,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (default: torch's own); the deadline sweeps and make "
                    "demo run 1, and benchmarks/thread_jitter.py compares the spread of 1 and 2")
+    p.add_argument("--max-drift", type=float, default=DEFAULT_TOLERANCE,
+                   help="largest change of the host probe's block median between calibration "
+                   f"and validation that still counts as one host (default {DEFAULT_TOLERANCE})")
     args = p.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -197,15 +206,20 @@ def main(argv: list[str] | None = None) -> int:
     train, val = load_recipe("train"), load_recipe("val")
     calib_frames = list(iter_frames(train, recipe_seeds(train, args.calib_scenes), args.frames))
     val_frames = list(iter_frames(val, recipe_seeds(val, args.val_scenes), args.frames))
+    probe_res = min(model_resolutions(model), key=lambda r: r.pillar_size)
+    host = HostDrift(probe_res.name, args.max_drift)
+    probe(model, val_frames[0].cloud, probe_res, host, "before calibration")
     path = args.out / "latency_model" / "latency.json"
     latency = calibrate(model, None, calib_frames, args.calib_samples, path, resume=False,
                         passes=args.calib_passes)
+    probe(model, val_frames[0].cloud, probe_res, host, "after calibration")
     emulator = MaxPoolEmulator.from_detector(model)
     least_squares = fit_latency(model, latency.resolutions, merge_passes(read_samples(path)),
                                 robust=False)
     results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency),
                     MuralPredictor(least_squares, emulator),
                     DriftTracker(RuntimeOptions().drift_alpha))
+    probe(model, val_frames[0].cloud, probe_res, host, "after the val drive")
     over = overhead(model, val_frames, latency, emulator)
     finest = min(results, key=float)
     share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}
@@ -217,12 +231,14 @@ def main(argv: list[str] | None = None) -> int:
                         "frames": len(calib_frames)},
         "val_frames": len(val_frames), "resolutions": results,
         "overhead_ms": over, "overhead_share_of_finest_median_e2e": share,
+        "host_drift": host.to_json(),
     })
     for name, r in results.items():
         print(name, {k: round(v, 2) for k, v in r["p95_abs_error_ms"].items()},
               f"median e2e {r['median_e2e_ms']:.1f} ms")
     print({k: round(v, 2) for k, v in over.items()})
-    return 0
+    print(host.verdict(), file=sys.stdout if host.ok else sys.stderr)
+    return 0 if host.ok else 3
 
 
 if __name__ == "__main__":

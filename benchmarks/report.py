@@ -211,6 +211,7 @@ def latency_section(d: dict) -> list[str]:
              "predicted (the stage's calibration p99) - measured, how far the p99 stands above "
              "the typical dense time; noise floor: p95 of |rerun - run| / sqrt 2 of one frame's "
              "end-to-end time, what even a perfect predictor would miss by.", "",
+             *_host_drift_lines(d, "the errors below measure the host, not the predictor"),
              "| resolution | sparse MURAL | sparse history | e2e MURAL | e2e history "
              "| median e2e ms | e2e MURAL p95 / median e2e | dense error ms | noise floor ms |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -229,6 +230,17 @@ def latency_section(d: dict) -> list[str]:
     for k, v in d["overhead_ms"].items():
         lines.append(f"| {k} | {v:.2f} | {100 * d['overhead_share_of_finest_median_e2e'][k]:.1f}% |")
     return [*lines, "", "Paper: DS overhead 3.23 ms for PillarNet on a Jetson Orin.", ""]
+
+
+def _host_drift_lines(d: dict, consequence: str) -> list[str]:
+    """The host probe's verdict (``benchmarks/host_drift.py``); runs made before it had none."""
+    h = d.get("host_drift")
+    if h is None:
+        return ["Host probe: not recorded (this run predates `benchmarks/host_drift.py`).", ""]
+    meds = ", ".join(f"{b['label']} {b['median_ms']:.1f} ms" for b in h["blocks"])
+    verdict = "steady" if h["ok"] else f"**DRIFTED: {consequence}**"
+    return [f"Host probe ({h['resolution']} m, one val frame end to end): {meds}; drift "
+            f"{100 * h['drift']:.1f}% against a tolerance of {100 * h['tolerance']:.0f}%: {verdict}.", ""]
 
 
 def _fit_loss_table(d: dict) -> list[str]:
@@ -322,7 +334,9 @@ def deadlines_section(d: dict, folder: str) -> list[str]:
              "is discarded and the last on-time one (forecast where forecasting is on) stands "
              f"in. Reference (100): {ref['method']} with no deadline, mAP {_f(ref['mean_ap'])}."
              + (f" Fixed baselines: {d['fixed_source']}." if d.get("fixed_source") else ""),
-             "", "mAP per deadline:", "", "| method | " + " | ".join(ds) + " |",
+             "", *(_host_drift_lines(d, "the misses below measure the host as much as the "
+                                        "scheduler") if d["timing"] == "measured" else []),
+             "mAP per deadline:", "", "| method | " + " | ".join(ds) + " |",
              "|---" * (len(ds) + 1) + "|"]
     for m in d["methods"]:
         lines.append(f"| {m['method']} | " + " | ".join(_f(p["mean_ap"]) for p in m["points"]) + " |")

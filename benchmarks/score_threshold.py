@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -47,19 +49,47 @@ from mural.closedloop.methods import DEFAULT_SCORE
 from mural.closedloop.report import summarize
 from mural.closedloop.runner import StaleRunError, load_sim_setup, run_many
 from mural.closedloop.scenarios import SCENARIOS
+from mural.closedloop.score import ScoreThreshold, ScoreThresholdError
 from mural.eval.deadline import machine_info
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def choose(rows: dict[float, dict[str, Any]]) -> float | None:
+def choose(rows: dict[ScoreThreshold, dict[str, Any]]) -> ScoreThreshold | None:
     """The rule of the module doc; None when no threshold completes every dense run."""
     ok = [t for t, r in rows.items() if r["dense"].get("runs")
           and r["dense"]["completed"] == r["dense"]["runs"]]
     if not ok:
         return None
-    return min(ok, key=lambda t: (rows[t]["hazard"].get("collisions", 0), -t))
+    return min(ok, key=lambda t: (rows[t]["hazard"].get("collisions", 0),
+                                  *(-v for v in t.strictness())))
+
+
+def parse_thresholds(specs: list[str]) -> list[ScoreThreshold]:
+    """Each spec is one threshold (``0.4``, ``0.3,car=0.4``); a spec of numbers only
+    (``0.3,0.4``) is several single thresholds, as this option read before per-class ones."""
+    out: list[ScoreThreshold] = []
+    for spec in specs:
+        parts = [p for p in spec.split(",") if p.strip()]
+        singles = all("=" not in p for p in parts)
+        out += [ScoreThreshold.parse(p) for p in parts] if singles else [ScoreThreshold.parse(spec)]
+    return sorted(set(out), key=lambda t: t.strictness())
+
+
+def earlier_rows(path: Path, expect: dict[str, Any]) -> dict[ScoreThreshold, dict[str, Any]]:
+    """The rows of an earlier output of this script, made with the same setup, method, seeds
+    and planner (else ValueError naming the field): their runs need not exist any more."""
+    d = json.loads(path.read_text())
+    for key, want in expect.items():
+        if d.get(key) != want:
+            raise ValueError(f"{path}: {key} {d.get(key)!r}, not {want!r}; its rows answer "
+                             "another setup")
+    return {ScoreThreshold.parse(t): row for t, row in d["thresholds"].items()}
+
+
+def work_folder(threshold: ScoreThreshold) -> str:
+    return "thr_" + re.sub(r"[^A-Za-z0-9.]+", "_", str(threshold).replace("=", ""))
 
 
 def main() -> int:
@@ -69,7 +99,9 @@ def main() -> int:
     ap.add_argument("--latency", required=True, help="its latency JSON (`mural calibrate`)")
     ap.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
                     help="the detector's velocity noise for the tracker (as closed_loop.py)")
-    ap.add_argument("--thresholds", default="0.3,0.4", help="comma-separated scores")
+    ap.add_argument("--thresholds", nargs="+", default=["0.3,0.4"],
+                    help="thresholds to try, space-separated: each one score (0.4) or a "
+                    "default and per-class scores (0.3,car=0.4); 0.3,0.4 is two single ones")
     ap.add_argument("--method", default="mural", help="the method whose threshold is chosen")
     ap.add_argument("--first-seed", type=int, default=2000)
     ap.add_argument("--seeds", type=int, default=10)
@@ -77,46 +109,61 @@ def main() -> int:
                     help="how the planner lays out a still vehicle's box: by its latest yaw "
                     "(the default planner) or the least-reaching of its recent ones "
                     "(PlannerConfig.still_narrowest_yaw)")
+    ap.add_argument("--compare", nargs="*", type=Path, default=[],
+                    help="earlier outputs of this script (same checkpoint, latency, seeds, "
+                    "method and planner): their rows join the choice without running again")
     ap.add_argument("--work", default=str(RESULTS / "score_threshold_runs"),
                     help="run JSONs, one folder per threshold (resumable)")
     ap.add_argument("--out", default=str(RESULTS / "score_threshold.json"))
     args = ap.parse_args()
     try:
-        thresholds = sorted({float(t) for t in args.thresholds.split(",") if t.strip()})
-    except ValueError:
-        ap.error(f"--thresholds: comma-separated numbers, got {args.thresholds!r}")
-    if not thresholds or not all(0.0 <= t <= 1.0 for t in thresholds):
-        ap.error(f"--thresholds: scores in [0, 1], got {args.thresholds!r}")
+        thresholds = parse_thresholds(args.thresholds)
+    except ScoreThresholdError as err:
+        ap.error(f"--thresholds: {err}")
+    if not thresholds:
+        ap.error("--thresholds: give at least one")
 
     t0 = time.perf_counter()
     base = load_sim_setup(args.checkpoint, args.latency, vel_sigma=args.vel_sigma)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     loop = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
         DEFAULT_LOOP.planner, still_narrowest_yaw=args.still_yaw == "narrowest"))
-    rows: dict[float, dict[str, Any]] = {}
+    rows: dict[ScoreThreshold, dict[str, Any]] = {}
     for thr in thresholds:
         setup = dataclasses.replace(base, score_threshold=thr)
         try:
             records = run_many(setup, list(SCENARIOS), [args.method], seeds,
-                               Path(args.work) / f"{args.still_yaw}_yaw" / f"thr_{thr:g}", loop)
+                               Path(args.work) / f"{args.still_yaw}_yaw" / work_folder(thr),
+                               loop)
         except StaleRunError as err:
             print(f"score_threshold: error: {err}", file=sys.stderr)
             return 2
         rows[thr] = summarize(records)["methods"][args.method]
-    chosen = choose(rows)
     setup_info = {k: v for k, v in base.describe().items() if k != "score_threshold"}
     setup_info["latency_file"] = args.latency
+    expect = {"setup": setup_info, "method": args.method, "seeds": list(seeds),
+              "still_yaw": args.still_yaw}
+    for path in args.compare:
+        try:
+            for thr, row in earlier_rows(path, expect).items():
+                rows.setdefault(thr, row)
+        except (OSError, ValueError, KeyError) as err:
+            print(f"score_threshold: error: --compare {err}", file=sys.stderr)
+            return 2
+    rows = dict(sorted(rows.items(), key=lambda kv: kv[0].strictness()))
+    chosen = choose(rows)
     atomic_write_json(Path(args.out), {
         "benchmark": "score_threshold", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "machine": machine_info(), "setup": setup_info,
         "method": args.method, "seeds": list(seeds), "still_yaw": args.still_yaw,
+        "compared_from": [str(p) for p in args.compare],
         "rule": "every dense-urban run completed; then fewest hazard collisions; ties: higher",
-        "thresholds": {f"{t:g}": r for t, r in rows.items()},
-        "chosen": chosen, "default_score": DEFAULT_SCORE,
+        "thresholds": {str(t): r for t, r in rows.items()},
+        "chosen": None if chosen is None else str(chosen), "default_score": DEFAULT_SCORE,
         "wall_s": time.perf_counter() - t0})
     for t, r in rows.items():
         d, h = r["dense"], r["hazard"]
-        print(f"threshold {t:g}: dense {d['completed']}/{d['runs']} completed, median "
+        print(f"threshold {t}: dense {d['completed']}/{d['runs']} completed, median "
               f"{d['median_time_s']:.2f} s; hazard collisions {h['collisions']}/{h['runs']}")
     print(f"chosen: {chosen} (DEFAULT_SCORE {DEFAULT_SCORE}); wrote {args.out}")
     return 0

@@ -6,6 +6,10 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
+
+from mural.closedloop.score import ScoreThreshold, ScoreThresholdError
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -17,7 +21,12 @@ def _load():
     return module
 
 
-choose = _load().choose
+_module = _load()
+choose, parse_thresholds, work_folder = _module.choose, _module.parse_thresholds, _module.work_folder
+
+
+def T(text: str) -> ScoreThreshold:
+    return ScoreThreshold.parse(text)
 
 
 def _row(completed: int, collisions: int, runs: int = 10) -> dict:
@@ -27,13 +36,28 @@ def _row(completed: int, collisions: int, runs: int = 10) -> dict:
 
 def test_a_threshold_that_stalls_dense_urban_is_never_chosen() -> None:
     # 0.3 avoids the most hazards but strands the ego in one dense run
-    assert choose({0.3: _row(9, 1), 0.35: _row(10, 4), 0.4: _row(10, 7)}) == 0.35
+    assert choose({T("0.3"): _row(9, 1), T("0.35"): _row(10, 4), T("0.4"): _row(10, 7)}) == T("0.35")
 
 
 def test_ties_go_to_the_higher_threshold() -> None:
-    assert choose({0.3: _row(10, 5), 0.4: _row(10, 5)}) == 0.4
+    assert choose({T("0.3"): _row(10, 5), T("0.4"): _row(10, 5)}) == T("0.4")
+    # per class: the one that drops more wins the tie
+    assert choose({T("0.3"): _row(10, 5), T("0.3,car=0.4"): _row(10, 5)}) == T("0.3,car=0.4")
 
 
 def test_none_when_every_threshold_stalls() -> None:
-    assert choose({0.3: _row(8, 0), 0.4: _row(9, 2)}) is None
-    assert choose({0.4: {"dense": {"runs": 0}, "hazard": {"runs": 0}}}) is None
+    assert choose({T("0.3"): _row(8, 0), T("0.4"): _row(9, 2)}) is None
+    assert choose({T("0.4"): {"dense": {"runs": 0}, "hazard": {"runs": 0}}}) is None
+
+
+def test_thresholds_option_reads_old_lists_and_per_class_specs() -> None:
+    assert parse_thresholds(["0.4,0.3"]) == [T("0.3"), T("0.4")]
+    assert parse_thresholds(["0.4", "0.3,car=0.4"]) == [T("0.3,car=0.4"), T("0.4")]
+    with pytest.raises(ScoreThresholdError, match="CLASS=SCORE"):
+        parse_thresholds(["0.3,car=0.4,bus"])
+
+
+def test_work_folders_of_single_thresholds_keep_their_old_names() -> None:
+    # runs recorded before per-class thresholds existed are read back from these
+    assert work_folder(T("0.3")) == "thr_0.3"
+    assert work_folder(T("0.3,car=0.4")) == "thr_0.3_car0.4"

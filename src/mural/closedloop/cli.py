@@ -11,6 +11,7 @@ from pathlib import Path
 
 from mural.closedloop.methods import DEFAULT_SCORE
 from mural.closedloop.scenarios import HAZARD_SCENARIOS, SCENARIOS
+from mural.closedloop.score import ScoreThreshold, ScoreThresholdError
 
 DESCRIPTION = """\
 Closed-loop driving in the built-in simulator (MURAL, "Closed-loop evaluation"). The ego
@@ -75,8 +76,9 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
                    help="emulated: scale so the finest resolution's p99 takes this (default 250)")
     p.add_argument("--deadline", default="250,12.5",
                    help="BASE,SLOPE of d = BASE - SLOPE * v in ms (default 250,12.5)")
-    p.add_argument("--score-threshold", type=float, default=DEFAULT_SCORE,
-                   help=f"detections below this score are dropped (default {DEFAULT_SCORE})")
+    p.add_argument("--score-threshold", type=parse_score_threshold, default=DEFAULT_SCORE,
+                   help="detections below this score are dropped: one score, or a default "
+                   f"and per-class scores, e.g. 0.3,car=0.4 (default {DEFAULT_SCORE})")
     p.add_argument("--force-latency", action="store_true",
                    help="use a latency file measured on other weights of the same model")
     p.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
@@ -87,6 +89,14 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sim)
     return p
+
+
+def parse_score_threshold(text: str) -> ScoreThreshold:
+    """``--score-threshold``: ``0.4`` or ``0.3,car=0.4``."""
+    try:
+        return ScoreThreshold.parse(text)
+    except ScoreThresholdError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def parse_vel_sigma(text: str) -> float | str | None:

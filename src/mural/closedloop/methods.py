@@ -17,6 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from mural.closedloop.score import ScoreThreshold
 from mural.closedloop.sensing import Keyframe
 from mural.types import PointCloudError
 
@@ -76,7 +77,7 @@ class RuntimeMethod:
 
     detector: Any
     name: str
-    score_threshold: float = DEFAULT_SCORE
+    score_threshold: ScoreThreshold = ScoreThreshold(DEFAULT_SCORE)
     vel_sigma: float | None = None  # m/s: the model's measured velocity error (see velocity_sigma)
     warmed: bool = False  # the detector has run each of its resolutions once (measured timing)
 
@@ -94,8 +95,9 @@ class RuntimeMethod:
                 pass  # nothing in range to warm up on: the next job tries again
         r = self.detector.detect(job.keyframe.cloud, job.deadline, now=job.time, ego_pose=job.pose)
         d = r.detections
-        keep = d.scores >= self.score_threshold
-        names = [d.class_names[int(i)] for i in d.labels[keep]]
+        all_names = [d.class_names[int(i)] for i in d.labels]
+        keep = self.score_threshold.keep(all_names, d.scores)
+        names = [n for n, k in zip(all_names, keep, strict=True) if k]
         res = r.resolution.name if r.resolution is not None else "none"
         # a frame the model did not run on (empty cloud) still costs no time: result at once
         return JobOutcome(d.boxes[keep].astype(np.float64), names, d.scores[keep], float(r.latency),
@@ -178,13 +180,17 @@ def velocity_sigma(model: Any, scenes: int = 4, frames: int = 10) -> float:
 
 
 def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: str = "emulated",
-                 device_factor: float = 1.0, seed: int = 0, score_threshold: float = DEFAULT_SCORE,
+                 device_factor: float = 1.0, seed: int = 0,
+                 score_threshold: float | str | ScoreThreshold = DEFAULT_SCORE,
                  vel_sigma: float | None = None) -> ClosedLoopMethod:
-    """A method by name (see the module doc); detectors need ``model`` and ``latency``."""
+    """A method by name (see the module doc); detectors need ``model`` and ``latency``;
+    ``score_threshold`` is one score or per class (:class:`ScoreThreshold`)."""
     if spec == "oracle" or spec.startswith("oracle:"):
         return parse_oracle(spec)
     if model is None:
         raise MethodError(f"method {spec!r} needs a checkpoint (--checkpoint)")
+    score_threshold = ScoreThreshold.parse(score_threshold)
+    score_threshold.check_classes(model.config.class_names)
     if latency is None and (timing == "emulated" or spec == "mural"):
         raise MethodError(f"method {spec!r} with {timing} timing needs a latency file "
                           "(--latency, from `mural calibrate`)")

@@ -25,6 +25,7 @@ from mural.closedloop.methods import (
     velocity_sigma,
 )
 from mural.closedloop.scenarios import build_scenario, scenario_sha256
+from mural.closedloop.score import ScoreThreshold
 
 # 2: the planner ignores still tracks beside the ego; 3: and holds vehicles whose speed is
 # within their noise; 4: emulated dense and post follow the attribute path that ran, which
@@ -42,7 +43,7 @@ class SimSetup:
     latency: Any = None
     timing: str = "emulated"
     device_factor: float = 1.0
-    score_threshold: float = DEFAULT_SCORE
+    score_threshold: ScoreThreshold = ScoreThreshold(DEFAULT_SCORE)
     checkpoint: str | None = None
     vel_sigma: float | None = None  # m/s: the detector's velocity noise for the tracker
     checkpoint_sha256: str | None = None
@@ -55,20 +56,23 @@ class SimSetup:
     def describe(self) -> dict[str, Any]:
         return {"checkpoint": self.checkpoint, "checkpoint_sha256": self.checkpoint_sha256,
                 "timing": self.timing,
-                "device_factor": self.device_factor, "score_threshold": self.score_threshold,
+                "device_factor": self.device_factor,
+                "score_threshold": self.score_threshold.describe(),
                 "detector_vel_sigma": self.vel_sigma,
                 "latency_device": getattr(self.latency, "device", None)}
 
 
 def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | None,
                    timing: str = "emulated", device_factor: float | None = None,
-                   finest_ms: float | None = 250.0, score_threshold: float = DEFAULT_SCORE,
+                   finest_ms: float | None = 250.0,
+                   score_threshold: float | str | ScoreThreshold = DEFAULT_SCORE,
                    force_latency: bool = False, vel_sigma: float | str | None = None) -> SimSetup:
     """The model and latency profile; the device factor is given, or set so that the finest
     resolution's end-to-end p99 takes ``finest_ms`` (emulated timing only). ``vel_sigma`` is
     the detector's velocity noise for the tracker: m/s, ``"measured"`` (the model's mAVE on
     val keyframes, :func:`~mural.closedloop.methods.velocity_sigma`) or None (the tracker
-    config's)."""
+    config's). ``score_threshold``: one score or per class (:class:`ScoreThreshold`)."""
+    score_threshold = ScoreThreshold.parse(score_threshold)
     if checkpoint is None:
         return SimSetup(timing=timing, score_threshold=score_threshold)
     import torch

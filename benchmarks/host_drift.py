@@ -1,0 +1,79 @@
+"""Did the host's speed change while a measured benchmark ran? A probe frame timed in blocks.
+
+A calibrate-then-validate benchmark reads a host that slows down (or speeds up) between the
+two as prediction error: the fits are of one host and the frames of another. So it times one
+fixed frame at one resolution in a short block before calibration, between calibration and
+validation and after validation, and compares the blocks' medians. A run whose blocks differ
+by more than the tolerance measured the host, not the predictor: the benchmark still writes
+its JSON (nothing measured is thrown away) but marks it, says so and exits non-zero, and
+``report.py`` prints the mark beside its table.
+
+Block medians, not single runs: one preempted run must not condemn a good run, and a block of
+15 runs of a 200 ms frame costs 3 s against a calibration's 15 minutes.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+
+from torch import nn
+
+from mural.anytime.timing import apply_resolution, run_timed
+from mural.types import PointCloud, Resolution
+
+DEFAULT_TOLERANCE = 0.05  # the quiet host's block medians agree within 1-3 % (thread_jitter.py)
+DEFAULT_RUNS = 15
+
+
+@dataclass
+class ProbeBlock:
+    label: str  # where in the benchmark it ran, e.g. "before calibration"
+    at: str  # UTC time
+    median_ms: float
+    runs_ms: list[float]
+
+
+@dataclass
+class HostDrift:
+    """Probe blocks of one benchmark run and the verdict on them."""
+
+    resolution: str
+    tolerance: float = DEFAULT_TOLERANCE
+    blocks: list[ProbeBlock] = field(default_factory=list)
+
+    @property
+    def drift(self) -> float:
+        """Slowest block median over the fastest, minus 1 (0 with fewer than two blocks)."""
+        meds = [b.median_ms for b in self.blocks]
+        return max(meds) / min(meds) - 1.0 if len(meds) > 1 else 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.drift <= self.tolerance
+
+    def verdict(self, consequence: str = "the errors measure the host, not the predictor") -> str:
+        meds = ", ".join(f"{b.label} {b.median_ms:.1f} ms" for b in self.blocks)
+        if self.ok:
+            return f"host steady: probe medians {meds} (drift {100 * self.drift:.1f}%)"
+        return (f"host drifted {100 * self.drift:.1f}% (tolerance {100 * self.tolerance:.0f}%): "
+                f"probe medians {meds}; {consequence}. Rerun on a quiet machine (check with "
+                "benchmarks/thread_jitter.py first)")
+
+    def to_json(self) -> dict:
+        return {"resolution": self.resolution, "tolerance": self.tolerance,
+                "drift": self.drift, "ok": self.ok, "blocks": [asdict(b) for b in self.blocks]}
+
+
+def probe(model: nn.Module, cloud: PointCloud, resolution: Resolution, drift: HostDrift,
+          label: str, runs: int = DEFAULT_RUNS) -> ProbeBlock:
+    """Time ``cloud`` end to end ``runs`` times at ``resolution`` (after one untimed run) and
+    add the block to ``drift``. The model is left at ``resolution``."""
+    apply_resolution(model, resolution)
+    run_timed(model, cloud)  # the first run after a switch is slower
+    ms = [1e3 * run_timed(model, cloud).times.total for _ in range(runs)]
+    block = ProbeBlock(label, time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()),
+                       statistics.median(ms), ms)
+    drift.blocks.append(block)
+    return block
