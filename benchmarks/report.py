@@ -404,7 +404,8 @@ def score_threshold_section(d: dict) -> list[str]:
     sizing = {"latest": "latest yaw (the default planner)",
               "narrowest": "least-reaching recent yaw (`still_narrowest_yaw`)"}
     yaw = sizing.get(d.get("still_yaw", "latest"), d.get("still_yaw"))
-    lines = [f"## Closed-loop score threshold, still vehicles sized by their {yaw} "
+    hold = f", stop hold {d['stop_hold']:g} s" if d.get("stop_hold") else ""
+    lines = [f"## Closed-loop score threshold, still vehicles sized by their {yaw}{hold} "
              "(`benchmarks/score_threshold.py`)", "",
              f"_Measured {d['created']}; method {d['method']}, seeds {seeds[0]}-{seeds[-1]} "
              "(not the evaluation's 0-9, not the drive model's training drives); emulated "

@@ -9,14 +9,24 @@ timing, as ``benchmarks/closed_loop.py``) for one method at each of ``--threshol
 evaluation's 0-9 and from the drive model's training drives (1000 on), so the choice is not
 fitted to the table it is judged by.
 
+A threshold may be per class (``0.3,car=0.4``: :class:`mural.closedloop.score.ScoreThreshold`):
+the dense-urban stalls at 0.3 came from double-parked vans the detector calls "car", so a
+class can keep the higher bar while the hazards' trucks and pedestrians get the lower one.
+
 ``--still-yaw narrowest`` runs the planner with ``still_narrowest_yaw`` (a still vehicle
 sized by the least-reaching of its recent yaws), tried because the dense-urban stalls at low
 thresholds were a double-parked van whose yaw flips and whose turned box held the ego
-behind it.
+behind it. ``--stop-hold S`` runs it with ``stop_hold`` (a moving track that stopped the ego
+stays a conflict for S seconds), for the cutting-in car whose box turns back along its lane
+on alternate frames.
+
+``--compare FILE`` joins the rows of earlier outputs (same checkpoint, latency profile,
+seeds, method and planner) to the choice, so a new candidate is judged against thresholds
+whose runs are no longer on disk.
 
 The rule: among thresholds whose dense-urban runs all reach the goal, the one with the fewest
 hazard collisions; ties go to the higher threshold (fewer false positives). One JSON per run
-under ``--work``/YAW_yaw/thr_T/runs (resumable); ``benchmarks/results/score_threshold.json`` holds
+under ``--work``/YAW_yaw[_holdS]/thr_T/runs (resumable); ``benchmarks/results/score_threshold.json`` holds
 per threshold the dense-urban and hazard rows of ``mural.closedloop.report.summarize``, the
 chosen threshold and the library default (``DEFAULT_SCORE``).
 
@@ -82,7 +92,7 @@ def earlier_rows(path: Path, expect: dict[str, Any]) -> dict[ScoreThreshold, dic
     and planner (else ValueError naming the field): their runs need not exist any more."""
     d = json.loads(path.read_text())
     for key, want in expect.items():
-        if d.get(key) != want:
+        if d.get(key, 0.0 if key == "stop_hold" else None) != want:  # older files: no hold
             raise ValueError(f"{path}: {key} {d.get(key)!r}, not {want!r}; its rows answer "
                              "another setup")
     return {ScoreThreshold.parse(t): row for t, row in d["thresholds"].items()}
@@ -109,6 +119,9 @@ def main() -> int:
                     help="how the planner lays out a still vehicle's box: by its latest yaw "
                     "(the default planner) or the least-reaching of its recent ones "
                     "(PlannerConfig.still_narrowest_yaw)")
+    ap.add_argument("--stop-hold", type=float, default=0.0,
+                    help="seconds a moving track that stopped the ego stays a conflict "
+                    "(PlannerConfig.stop_hold; default 0: off, the default planner)")
     ap.add_argument("--compare", nargs="*", type=Path, default=[],
                     help="earlier outputs of this script (same checkpoint, latency, seeds, "
                     "method and planner): their rows join the choice without running again")
@@ -127,13 +140,15 @@ def main() -> int:
     base = load_sim_setup(args.checkpoint, args.latency, vel_sigma=args.vel_sigma)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     loop = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
-        DEFAULT_LOOP.planner, still_narrowest_yaw=args.still_yaw == "narrowest"))
+        DEFAULT_LOOP.planner, still_narrowest_yaw=args.still_yaw == "narrowest",
+        stop_hold=args.stop_hold))
+    planner = f"{args.still_yaw}_yaw" + (f"_hold{args.stop_hold:g}" if args.stop_hold else "")
     rows: dict[ScoreThreshold, dict[str, Any]] = {}
     for thr in thresholds:
         setup = dataclasses.replace(base, score_threshold=thr)
         try:
             records = run_many(setup, list(SCENARIOS), [args.method], seeds,
-                               Path(args.work) / f"{args.still_yaw}_yaw" / work_folder(thr),
+                               Path(args.work) / planner / work_folder(thr),
                                loop)
         except StaleRunError as err:
             print(f"score_threshold: error: {err}", file=sys.stderr)
@@ -142,7 +157,7 @@ def main() -> int:
     setup_info = {k: v for k, v in base.describe().items() if k != "score_threshold"}
     setup_info["latency_file"] = args.latency
     expect = {"setup": setup_info, "method": args.method, "seeds": list(seeds),
-              "still_yaw": args.still_yaw}
+              "still_yaw": args.still_yaw, "stop_hold": args.stop_hold}
     for path in args.compare:
         try:
             for thr, row in earlier_rows(path, expect).items():
@@ -156,6 +171,7 @@ def main() -> int:
         "benchmark": "score_threshold", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "machine": machine_info(), "setup": setup_info,
         "method": args.method, "seeds": list(seeds), "still_yaw": args.still_yaw,
+        "stop_hold": args.stop_hold,
         "compared_from": [str(p) for p in args.compare],
         "rule": "every dense-urban run completed; then fewest hazard collisions; ties: higher",
         "thresholds": {str(t): r for t, r in rows.items()},

@@ -238,7 +238,7 @@ def test_planner_sizes_a_still_vehicle_by_its_least_reaching_recent_yaw() -> Non
 def test_planner_holds_a_stop_for_a_held_track() -> None:
     """A car cutting in whose latest box reads as back in its lane: no conflict on its own,
     a stop while the loop holds it (its uid came back in conflict_uids when it stopped the
-    ego); a held track behind the ego is not one."""
+    ego); a held track behind the ego is not one, nor a still one."""
     route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
     ego = from_centre(0.0, EGO_Y, 0.0, 8.0)
     cutting = _car(10.0, EGO_Y - 3.5, vx=3.0)
@@ -249,8 +249,14 @@ def test_planner_holds_a_stop_for_a_held_track() -> None:
     assert plan(ego, route, [cutting], 8.0, held=frozenset({1})).reason == "cruise"
     behind = _car(-8.0, EGO_Y - 3.5)
     assert plan(ego, route, [behind], 8.0, held=frozenset({0})).reason == "cruise"
-    in_lane = plan(ego, route, [_car(15.0, EGO_Y)], 8.0)
+    in_lane = plan(ego, route, [_car(15.0, EGO_Y, vx=3.0)], 8.0)
     assert in_lane.reason == "stop" and in_lane.conflict_uids == (0,)
+    # a still one is never held: its conflicts are its box's, frame by frame
+    parked = plan(ego, route, [_car(15.0, EGO_Y)], 8.0)
+    assert parked.reason == "stop" and parked.conflict_uids == ()
+    van = dict(length=5.4, width=2.1, yaw=0.0)
+    beside = _car(15.0, EGO_Y - 3.5, **van)
+    assert plan(ego, route, [beside], 8.0, held=frozenset({0})).reason == "cruise"
 
 
 def test_tracker_keeps_the_latest_yaws() -> None:

@@ -26,9 +26,10 @@ across the route (:func:`_sizing_yaw`). With ``stop_hold``, a track that stopped
 stays a conflict for that many seconds wherever it is predicted (while ahead): the small
 models' box of a car cutting in turns back along the lane and its lateral velocity drops to
 zero on alternate frames, and without a hold the ego released the brake between them (as a
-real stop planner keeps its decision for a while rather than chatter). Off by default: at
-0.5 s it also held the ego in most jaywalker runs and in dense urban, where the small models'
-boxes of parked vans give intermittent conflicts too. A pedestrian or cyclist
+real stop planner keeps its decision for a while rather than chatter). Only a moving track
+(not held still by the rules above) is held: a still one's conflicts come from its box alone,
+and holding parked vans, whose boxes the small models turn into the corridor every other
+frame, held the ego for good in most jaywalker runs and in dense urban. Off by default. A pedestrian or cyclist
 predicted within ``caution_margin`` of the corridor ahead limits the speed to
 ``caution_speed`` (one standing at the kerb may step out). Speed limits are turned into
 allowed speeds with the comfortable deceleration; above the allowed speed for a
@@ -152,9 +153,12 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         alongside = ext.still[:, None] & (near_end < front) & (np.abs(ext.d) > corridor)
         relevant = ahead & ~alongside
         own = relevant & (lateral <= corridor)
-        # a held track's own conflicts renew its hold, not the hold itself (which would never end)
-        uids = tuple(t.uid for t, c in zip(tracks, own.any(axis=1), strict=True) if c)
-        hold = np.array([t.uid in held for t in tracks])[:, None]
+        # only moving tracks are held: a still one's conflicts come from its box alone, and
+        # holding a parked van whose turned box reaches in every other frame held the ego for
+        # good. A held track's own conflicts renew its hold, not the hold itself.
+        moving = ~ext.still
+        uids = tuple(t.uid for t, c in zip(tracks, own.any(axis=1) & moving, strict=True) if c)
+        hold = (np.array([t.uid in held for t in tracks]) & moving)[:, None]
         conflict = relevant & ((lateral <= corridor) | hold)
         if conflict.any():
             gap_min = float(np.min(np.where(conflict, near_end - front, np.inf)))
