@@ -404,7 +404,9 @@ def score_threshold_section(d: dict) -> list[str]:
     sizing = {"latest": "latest yaw (the default planner)",
               "narrowest": "least-reaching recent yaw (`still_narrowest_yaw`)"}
     yaw = sizing.get(d.get("still_yaw", "latest"), d.get("still_yaw"))
-    hold = f", stop hold {d['stop_hold']:g} s" if d.get("stop_hold") else ""
+    hold = (f", stop hold {d['stop_hold']:g} s" if d.get("stop_hold") else "") + (
+        f", creeping past still vehicles beside the lane at {d['creep_speed']:g} m/s"
+        if d.get("creep_speed") else "")
     lines = [f"## Closed-loop score threshold, still vehicles sized by their {yaw}{hold} "
              "(`benchmarks/score_threshold.py`)", "",
              f"_Measured {d['created']}; method {d['method']}, seeds {seeds[0]}-{seeds[-1]} "

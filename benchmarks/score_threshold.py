@@ -18,7 +18,8 @@ sized by the least-reaching of its recent yaws), tried because the dense-urban s
 thresholds were a double-parked van whose yaw flips and whose turned box held the ego
 behind it. ``--stop-hold S`` runs it with ``stop_hold`` (a moving track that stopped the ego
 stays a conflict for S seconds), for the cutting-in car whose box turns back along its lane
-on alternate frames.
+on alternate frames; ``--creep-speed V`` with ``creep_speed`` (the ego edges past a still
+vehicle beside the corridor whose box reaches in, at V m/s, instead of stopping behind it).
 
 ``--compare FILE`` joins the rows of earlier outputs (same checkpoint, latency profile,
 seeds, method and planner) to the choice, so a new candidate is judged against thresholds
@@ -26,7 +27,7 @@ whose runs are no longer on disk.
 
 The rule: among thresholds whose dense-urban runs all reach the goal, the one with the fewest
 hazard collisions; ties go to the higher threshold (fewer false positives). One JSON per run
-under ``--work``/YAW_yaw[_holdS]/thr_T/runs (resumable); ``benchmarks/results/score_threshold.json`` holds
+under ``--work``/YAW_yaw[_holdS][_creepV]/thr_T/runs (resumable); ``benchmarks/results/score_threshold.json`` holds
 per threshold the dense-urban and hazard rows of ``mural.closedloop.report.summarize``, the
 chosen threshold and the library default (``DEFAULT_SCORE``).
 
@@ -92,7 +93,8 @@ def earlier_rows(path: Path, expect: dict[str, Any]) -> dict[ScoreThreshold, dic
     and planner (else ValueError naming the field): their runs need not exist any more."""
     d = json.loads(path.read_text())
     for key, want in expect.items():
-        if d.get(key, 0.0 if key == "stop_hold" else None) != want:  # older files: no hold
+        # older files have no hold or creep: they ran without
+        if d.get(key, 0.0 if key in ("stop_hold", "creep_speed") else None) != want:
             raise ValueError(f"{path}: {key} {d.get(key)!r}, not {want!r}; its rows answer "
                              "another setup")
     return {ScoreThreshold.parse(t): row for t, row in d["thresholds"].items()}
@@ -122,6 +124,9 @@ def main() -> int:
     ap.add_argument("--stop-hold", type=float, default=0.0,
                     help="seconds a moving track that stopped the ego stays a conflict "
                     "(PlannerConfig.stop_hold; default 0: off, the default planner)")
+    ap.add_argument("--creep-speed", type=float, default=0.0,
+                    help="m/s the ego edges past a still vehicle beside the corridor whose box "
+                    "reaches in (PlannerConfig.creep_speed; default 0: off, it stops)")
     ap.add_argument("--compare", nargs="*", type=Path, default=[],
                     help="earlier outputs of this script (same checkpoint, latency, seeds, "
                     "method and planner): their rows join the choice without running again")
@@ -141,8 +146,9 @@ def main() -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     loop = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
         DEFAULT_LOOP.planner, still_narrowest_yaw=args.still_yaw == "narrowest",
-        stop_hold=args.stop_hold))
-    planner = f"{args.still_yaw}_yaw" + (f"_hold{args.stop_hold:g}" if args.stop_hold else "")
+        stop_hold=args.stop_hold, creep_speed=args.creep_speed))
+    planner = (f"{args.still_yaw}_yaw" + (f"_hold{args.stop_hold:g}" if args.stop_hold else "")
+               + (f"_creep{args.creep_speed:g}" if args.creep_speed else ""))
     rows: dict[ScoreThreshold, dict[str, Any]] = {}
     for thr in thresholds:
         setup = dataclasses.replace(base, score_threshold=thr)
@@ -157,7 +163,8 @@ def main() -> int:
     setup_info = {k: v for k, v in base.describe().items() if k != "score_threshold"}
     setup_info["latency_file"] = args.latency
     expect = {"setup": setup_info, "method": args.method, "seeds": list(seeds),
-              "still_yaw": args.still_yaw, "stop_hold": args.stop_hold}
+              "still_yaw": args.still_yaw, "stop_hold": args.stop_hold,
+              "creep_speed": args.creep_speed}
     for path in args.compare:
         try:
             for thr, row in earlier_rows(path, expect).items():
@@ -171,7 +178,7 @@ def main() -> int:
         "benchmark": "score_threshold", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "machine": machine_info(), "setup": setup_info,
         "method": args.method, "seeds": list(seeds), "still_yaw": args.still_yaw,
-        "stop_hold": args.stop_hold,
+        "stop_hold": args.stop_hold, "creep_speed": args.creep_speed,
         "compared_from": [str(p) for p in args.compare],
         "rule": "every dense-urban run completed; then fewest hazard collisions; ties: higher",
         "thresholds": {str(t): r for t, r in rows.items()},

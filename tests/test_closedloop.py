@@ -259,6 +259,34 @@ def test_planner_holds_a_stop_for_a_held_track() -> None:
     assert plan(ego, route, [beside], 8.0, held=frozenset({0})).reason == "cruise"
 
 
+def test_planner_creeps_past_a_still_vehicle_beside_the_corridor_when_asked() -> None:
+    """The van double-parked in the next lane whose box a yaw error turns into the corridor,
+    the ego stopped 2 m behind it: by default it stays stopped; with creep_speed it edges on
+    at that speed. A van centred in the corridor, a moving one, or a pedestrian still stop it."""
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    stopped = from_centre(0.0, EGO_Y, 0.0, 0.0)
+    front = DEFAULT_PARAMS.length / 2
+    van = dict(length=5.5, width=2.1, yaw=-0.9)
+    half_along = 0.5 * (5.5 * math.cos(0.9) + 2.1 * math.sin(0.9))  # the turned box's reach
+    beside = _car(front + 2.0 + half_along, EGO_Y - 3.3, **van)
+    creeping = PlannerConfig(creep_speed=2.0)
+    assert plan(stopped, route, [beside], 8.0).v_allowed == pytest.approx(0.0, abs=1e-6)
+    cmd = plan(stopped, route, [beside], 8.0, creeping)
+    assert cmd.reason == "creep" and cmd.v_allowed == 2.0 and cmd.accel > 0
+    # at speed it still slows for the van, down to the creep speed
+    fast = plan(dataclasses.replace(stopped, v=8.0), route, [beside], 8.0, creeping)
+    assert fast.reason == "creep" and fast.accel < 0
+    for other in (dataclasses.replace(beside, y=EGO_Y - 0.5), dataclasses.replace(beside, vy=2.0),
+                  _car(front + 4.0, EGO_Y - 1.0, length=0.7, width=0.6, name="pedestrian")):
+        assert plan(stopped, route, [other], 8.0, creeping).reason == "stop"
+    # the nearer of a creepable and a real conflict decides
+    both = plan(stopped, route, [beside, _car(front + 8.0, EGO_Y)], 8.0, creeping)
+    assert both.reason == "creep"
+    assert plan(stopped, route, [beside, _car(front + 2.0, EGO_Y)], 8.0, creeping).reason == "stop"
+    with pytest.raises(ValueError, match="creep_speed"):
+        PlannerConfig(creep_speed=-1.0)
+
+
 def test_tracker_keeps_the_latest_yaws() -> None:
     tracker = Tracker(TrackerConfig(yaw_history=2))
     for k, yaw in enumerate((0.1, 3.1, -1.0)):

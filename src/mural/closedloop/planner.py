@@ -29,7 +29,11 @@ zero on alternate frames, and without a hold the ego released the brake between 
 real stop planner keeps its decision for a while rather than chatter). Only a moving track
 (not held still by the rules above) is held: a still one's conflicts come from its box alone,
 and holding parked vans, whose boxes the small models turn into the corridor every other
-frame, held the ego for good in most jaywalker runs and in dense urban. Off by default. A pedestrian or cyclist
+frame, held the ego for good in most jaywalker runs and in dense urban. Off by default.
+With ``creep_speed``, a still vehicle whose centre stands outside the corridor and whose box
+reaches into it slows the ego to that speed instead of stopping it (:func:`_creepable`): the
+ego edges past a double-parked van whose box a yaw error turns, where it used to stop behind
+it for good. Off by default. A pedestrian or cyclist
 predicted within ``caution_margin`` of the corridor ahead limits the speed to
 ``caution_speed`` (one standing at the kerb may step out). Speed limits are turned into
 allowed speeds with the comfortable deceleration; above the allowed speed for a
@@ -70,12 +74,16 @@ class PlannerConfig:
     young_hits: int = 0  # vehicle tracks with fewer updates are never held still (0: off)
     still_narrowest_yaw: bool = False  # size a still vehicle by its least-reaching recent yaw
     stop_hold: float = 0.0  # s a track that stopped the ego stays a conflict (0: off)
+    creep_speed: float = 0.0  # m/s past a still vehicle beside the corridor (0: off, it stops)
 
     def __post_init__(self) -> None:
         for name in ("comfort_accel", "comfort_decel", "max_decel", "horizon", "step",
                      "time_constant"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"PlannerConfig.{name} must be positive, got {getattr(self, name)}")
+        for name in ("stop_hold", "creep_speed"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PlannerConfig.{name} must be >= 0, got {getattr(self, name)}")
         if not self.still_sigmas >= 0:
             raise ValueError(f"PlannerConfig.still_sigmas must be >= 0, got {self.still_sigmas}")
 
@@ -84,7 +92,7 @@ class PlannerConfig:
 class SpeedCommand:
     accel: float  # m/s^2
     v_allowed: float  # m/s
-    reason: str  # "cruise", "caution", "stop"
+    reason: str  # "cruise", "caution", "creep", "stop"
     conflict_gap: float | None = None  # m from the front bumper to the nearest conflict
     conflict_uids: tuple[int, ...] = ()  # on a stop: tracks in conflict by their own boxes
 
@@ -135,6 +143,26 @@ def _sizing_yaw(track: TrackView, heading: float, narrowest: bool) -> float:
     return min(track.recent_yaws, key=lambda y: abs(math.sin(y - heading)))
 
 
+def _stop_speed(gap: float, cfg: PlannerConfig) -> float:
+    """The highest speed from which comfort braking stops ``stop_gap`` short of ``gap``."""
+    return math.sqrt(2 * cfg.comfort_decel * max(0.0, gap - cfg.stop_gap))
+
+
+def _creepable(tracks: list[TrackView], ext: _Extents, corridor: float,
+               cfg: PlannerConfig) -> np.ndarray:
+    """(N,) bool: conflicts the ego may pass at ``creep_speed`` rather than stop for: still
+    vehicles whose centre stands outside the corridor, whose conflict is their box's reach
+    across it. The small models turn the box of a van double-parked beside the lane 20 to 60
+    degrees off the road on alternate frames; stopped behind it, the ego sees the same cloud
+    for good (dense_urban at seed 2004 and 2008 with the default score 0.3 and cars at 0.4).
+    A person edging past such a van creeps by; the collision check uses the true geometry, so
+    a van that really reached into the lane would still be hit and counted."""
+    if cfg.creep_speed <= 0:
+        return np.zeros(len(tracks), dtype=bool)
+    vehicle = np.array([t.name not in VULNERABLE for t in tracks])
+    return ext.still & vehicle & (np.abs(ext.d[:, 0]) > corridor)
+
+
 def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed: float,
          cfg: PlannerConfig = PlannerConfig(), params: VehicleParams = DEFAULT_PARAMS,
          held: frozenset[int] = frozenset()) -> SpeedCommand:
@@ -160,12 +188,18 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         uids = tuple(t.uid for t, c in zip(tracks, own.any(axis=1) & moving, strict=True) if c)
         hold = (np.array([t.uid in held for t in tracks]) & moving)[:, None]
         conflict = relevant & ((lateral <= corridor) | hold)
-        if conflict.any():
-            gap_min = float(np.min(np.where(conflict, near_end - front, np.inf)))
-            free = max(0.0, gap_min - cfg.stop_gap)
-            v_stop = math.sqrt(2 * cfg.comfort_decel * free)
+        creep = conflict & _creepable(tracks, ext, corridor, cfg)[:, None]
+        stop = conflict & ~creep
+        if stop.any():
+            gap_min = float(np.min(np.where(stop, near_end - front, np.inf)))
+            v_stop = _stop_speed(gap_min, cfg)
             if v_stop < v_allowed:
                 v_allowed, reason = v_stop, "stop"
+        if creep.any():
+            gap = float(np.min(np.where(creep, near_end - front, np.inf)))
+            v_creep = max(cfg.creep_speed, _stop_speed(gap, cfg))
+            if v_creep < v_allowed:
+                v_allowed, reason = v_creep, "creep"
         vru = np.array([t.name in VULNERABLE for t in tracks])
         caution = ahead & vru[:, None] & (lateral <= corridor + cfg.caution_margin)
         caution &= near_end - front <= cfg.caution_distance
