@@ -124,9 +124,10 @@ def main() -> int:
     ap.add_argument("--stop-hold", type=float, default=0.0,
                     help="seconds a moving track that stopped the ego stays a conflict "
                     "(PlannerConfig.stop_hold; default 0: off, the default planner)")
-    ap.add_argument("--creep-speed", type=float, default=0.0,
+    ap.add_argument("--creep-speed", type=float, default=DEFAULT_LOOP.planner.creep_speed,
                     help="m/s the ego edges past a still vehicle beside the corridor whose box "
-                    "reaches in (PlannerConfig.creep_speed; default 0: off, it stops)")
+                    "reaches in (PlannerConfig.creep_speed; 0: it stops; default "
+                    f"{DEFAULT_LOOP.planner.creep_speed:g}, the default planner's)")
     ap.add_argument("--compare", nargs="*", type=Path, default=[],
                     help="earlier outputs of this script (same checkpoint, latency, seeds, "
                     "method and planner): their rows join the choice without running again")

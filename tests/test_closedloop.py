@@ -201,8 +201,10 @@ def test_planner_ignores_a_still_box_beside_the_ego_but_not_one_ahead_or_moving(
     route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
     ego = from_centre(0.0, EGO_Y, 0.0, 2.0)
     van = dict(length=5.5, width=2.1, yaw=0.8)
+    stopping = PlannerConfig(creep_speed=0.0)  # the default creeps past the van ahead
     assert plan(ego, route, [_car(1.0, EGO_Y - 3.5, **van)], 8.0).reason == "cruise"
-    assert plan(ego, route, [_car(8.0, EGO_Y - 3.5, **van)], 8.0).reason == "stop"
+    assert plan(ego, route, [_car(8.0, EGO_Y - 3.5, **van)], 8.0, stopping).reason == "stop"
+    assert plan(ego, route, [_car(8.0, EGO_Y - 3.5, **van)], 8.0).reason == "creep"
     moving = plan(ego, route, [_car(1.0, EGO_Y - 3.5, vx=1.0, **van)], 8.0)
     assert moving.reason == "stop" and moving.accel == -7.0
     # a truck across the ego's lane, 2 m ahead of the stopped ego's bumper but boxed along the
@@ -222,7 +224,9 @@ def test_planner_sizes_a_still_vehicle_by_its_least_reaching_recent_yaw() -> Non
     corridor."""
     route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
     ego = from_centre(0.0, EGO_Y, 0.0, 0.0)
-    on, off = PlannerConfig(still_narrowest_yaw=True), PlannerConfig()
+    # (creep_speed 0: this tests the sizing, which decides whether the van is a conflict)
+    on = PlannerConfig(still_narrowest_yaw=True, creep_speed=0.0)
+    off = PlannerConfig(creep_speed=0.0)
     van = dict(length=5.4, width=2.1, yaw=-1.04)
     flipping = dataclasses.replace(_car(8.0, EGO_Y - 3.5, **van), recent_yaws=(3.1, -1.04))
     assert plan(ego, route, [flipping], 8.0, off).reason == "stop"
@@ -261,8 +265,9 @@ def test_planner_holds_a_stop_for_a_held_track() -> None:
 
 def test_planner_creeps_past_a_still_vehicle_beside_the_corridor_when_asked() -> None:
     """The van double-parked in the next lane whose box a yaw error turns into the corridor,
-    the ego stopped 2 m behind it: by default it stays stopped; with creep_speed it edges on
-    at that speed. A van centred in the corridor, a moving one, or a pedestrian still stop it."""
+    the ego stopped 2 m behind it: with creep_speed 0 it stays stopped; with creep_speed (2 m/s
+    by default) it edges on at that speed. A van centred in the corridor, a moving one, or a
+    pedestrian still stop it."""
     route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
     stopped = from_centre(0.0, EGO_Y, 0.0, 0.0)
     front = DEFAULT_PARAMS.length / 2
@@ -270,7 +275,8 @@ def test_planner_creeps_past_a_still_vehicle_beside_the_corridor_when_asked() ->
     half_along = 0.5 * (5.5 * math.cos(0.9) + 2.1 * math.sin(0.9))  # the turned box's reach
     beside = _car(front + 2.0 + half_along, EGO_Y - 3.3, **van)
     creeping = PlannerConfig(creep_speed=2.0)
-    assert plan(stopped, route, [beside], 8.0).v_allowed == pytest.approx(0.0, abs=1e-6)
+    stopping = PlannerConfig(creep_speed=0.0)
+    assert plan(stopped, route, [beside], 8.0, stopping).v_allowed == pytest.approx(0.0, abs=1e-6)
     cmd = plan(stopped, route, [beside], 8.0, creeping)
     assert cmd.reason == "creep" and cmd.v_allowed == 2.0 and cmd.accel > 0
     # at speed it still slows for the van, down to the creep speed

@@ -30,10 +30,11 @@ real stop planner keeps its decision for a while rather than chatter). Only a mo
 (not held still by the rules above) is held: a still one's conflicts come from its box alone,
 and holding parked vans, whose boxes the small models turn into the corridor every other
 frame, held the ego for good in most jaywalker runs and in dense urban. Off by default.
-With ``creep_speed``, a still vehicle whose centre stands outside the corridor and whose box
-reaches into it slows the ego to that speed instead of stopping it (:func:`_creepable`): the
-ego edges past a double-parked van whose box a yaw error turns, where it used to stop behind
-it for good. Off by default. A pedestrian or cyclist
+A still vehicle whose centre stands outside the corridor and whose box reaches into it slows
+the ego to ``creep_speed`` instead of stopping it (:func:`_creepable`; 0 stops, as before
+2026-12-19): the ego edges past a double-parked van whose box a yaw error turns, where it
+used to stop behind it for good. With it, score 0.3 reached the goal in every dense-urban run
+of the selection seeds (benchmarks/score_threshold.py), where 4 of 10 had stalled. A pedestrian or cyclist
 predicted within ``caution_margin`` of the corridor ahead limits the speed to
 ``caution_speed`` (one standing at the kerb may step out). Speed limits are turned into
 allowed speeds with the comfortable deceleration; above the allowed speed for a
@@ -74,7 +75,7 @@ class PlannerConfig:
     young_hits: int = 0  # vehicle tracks with fewer updates are never held still (0: off)
     still_narrowest_yaw: bool = False  # size a still vehicle by its least-reaching recent yaw
     stop_hold: float = 0.0  # s a track that stopped the ego stays a conflict (0: off)
-    creep_speed: float = 0.0  # m/s past a still vehicle beside the corridor (0: off, it stops)
+    creep_speed: float = 2.0  # m/s past a still vehicle beside the corridor (0: it stops)
 
     def __post_init__(self) -> None:
         for name in ("comfort_accel", "comfort_decel", "max_decel", "horizon", "step",

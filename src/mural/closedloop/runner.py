@@ -48,6 +48,9 @@ class SimSetup:
     vel_sigma: float | None = None  # m/s: the detector's velocity noise for the tracker
     checkpoint_sha256: str | None = None
 
+    def __post_init__(self) -> None:
+        self.score_threshold = ScoreThreshold.parse(self.score_threshold)  # a number is one too
+
     def method(self, spec: str, seed: int = 0) -> ClosedLoopMethod:
         return build_method(spec, self.model, self.latency, timing=self.timing,
                             device_factor=self.device_factor, seed=seed,
