@@ -295,7 +295,7 @@ def main(argv: list[str] | None = None) -> int:
     probe_res = min(model_resolutions(model), key=lambda r: r.pillar_size)
     host = HostDrift(probe_res.name, args.max_drift)
     probe_block = (None if args.timing == "emulated" else
-                   lambda label: probe(model, val[0].cloud, probe_res, HostDrift(probe_res.name), label))
+                   lambda label: probe(model, val[0].cloud, probe_res, label))
     calib_block = (_calibration_probe(probe_block, _latency_path(args.mural, latency_dir)
                                       .with_suffix(".host_probe.json"), calibrated_now)
                    if probe_block else None)

@@ -66,14 +66,12 @@ class HostDrift:
                 "drift": self.drift, "ok": self.ok, "blocks": [asdict(b) for b in self.blocks]}
 
 
-def probe(model: nn.Module, cloud: PointCloud, resolution: Resolution, drift: HostDrift,
-          label: str, runs: int = DEFAULT_RUNS) -> ProbeBlock:
-    """Time ``cloud`` end to end ``runs`` times at ``resolution`` (after one untimed run) and
-    add the block to ``drift``. The model is left at ``resolution``."""
+def probe(model: nn.Module, cloud: PointCloud, resolution: Resolution, label: str,
+          runs: int = DEFAULT_RUNS) -> ProbeBlock:
+    """Time ``cloud`` end to end ``runs`` times at ``resolution`` (after one untimed run). The
+    model is left at ``resolution``."""
     apply_resolution(model, resolution)
     run_timed(model, cloud)  # the first run after a switch is slower
     ms = [1e3 * run_timed(model, cloud).times.total for _ in range(runs)]
-    block = ProbeBlock(label, time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()),
-                       statistics.median(ms), ms)
-    drift.blocks.append(block)
-    return block
+    return ProbeBlock(label, time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()),
+                      statistics.median(ms), ms)

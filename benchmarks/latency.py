@@ -208,18 +208,18 @@ def main(argv: list[str] | None = None) -> int:
     val_frames = list(iter_frames(val, recipe_seeds(val, args.val_scenes), args.frames))
     probe_res = min(model_resolutions(model), key=lambda r: r.pillar_size)
     host = HostDrift(probe_res.name, args.max_drift)
-    probe(model, val_frames[0].cloud, probe_res, host, "before calibration")
+    host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "before calibration"))
     path = args.out / "latency_model" / "latency.json"
     latency = calibrate(model, None, calib_frames, args.calib_samples, path, resume=False,
                         passes=args.calib_passes)
-    probe(model, val_frames[0].cloud, probe_res, host, "after calibration")
+    host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after calibration"))
     emulator = MaxPoolEmulator.from_detector(model)
     least_squares = fit_latency(model, latency.resolutions, merge_passes(read_samples(path)),
                                 robust=False)
     results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency),
                     MuralPredictor(least_squares, emulator),
                     DriftTracker(RuntimeOptions().drift_alpha))
-    probe(model, val_frames[0].cloud, probe_res, host, "after the val drive")
+    host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after the val drive"))
     over = overhead(model, val_frames, latency, emulator)
     finest = min(results, key=float)
     share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}

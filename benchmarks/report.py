@@ -401,13 +401,12 @@ def closed_loop_section(d: dict) -> list[str]:
 def score_threshold_section(d: dict) -> list[str]:
     """The closed loop's score threshold, chosen on seeds the evaluation does not use."""
     seeds = d["seeds"]
-    sizing = {"latest": "latest yaw (the default planner)",
-              "narrowest": "least-reaching recent yaw (`still_narrowest_yaw`)"}
+    sizing = {"latest": "latest yaw", "narrowest": "least-reaching recent yaw (`still_narrowest_yaw`)"}
     yaw = sizing.get(d.get("still_yaw", "latest"), d.get("still_yaw"))
-    hold = (f", stop hold {d['stop_hold']:g} s" if d.get("stop_hold") else "") + (
-        f", creeping past still vehicles beside the lane at {d['creep_speed']:g} m/s"
-        if d.get("creep_speed") else "")
-    lines = [f"## Closed-loop score threshold, still vehicles sized by their {yaw}{hold} "
+    hold = f", stop hold {d['stop_hold']:g} s" if d.get("stop_hold") else ""
+    creep = (f"creeping past still vehicles beside the lane at {d['creep_speed']:g} m/s"
+             if d.get("creep_speed") else "stopping for still vehicles beside the lane (no creep)")
+    lines = [f"## Closed-loop score threshold: still vehicles sized by their {yaw}, {creep}{hold} "
              "(`benchmarks/score_threshold.py`)", "",
              f"_Measured {d['created']}; method {d['method']}, seeds {seeds[0]}-{seeds[-1]} "
              "(not the evaluation's 0-9, not the drive model's training drives); emulated "
@@ -479,8 +478,11 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      partial(deadlines_section, folder="deadlines_pn_emulated")),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
     ("score_threshold", "benchmarks/score_threshold.py", score_threshold_section),
-    ("score_threshold_narrowest", "benchmarks/score_threshold.py --still-yaw narrowest --out "
-     "benchmarks/results/score_threshold_narrowest.json", score_threshold_section),
+    ("score_threshold_nocreep", "benchmarks/score_threshold.py --creep-speed 0 --out "
+     "benchmarks/results/score_threshold_nocreep.json", score_threshold_section),
+    ("score_threshold_narrowest", "benchmarks/score_threshold.py --still-yaw narrowest "
+     "--creep-speed 0 --out benchmarks/results/score_threshold_narrowest.json",
+     score_threshold_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_synth.safetensors", hazard_visibility_section),

@@ -48,9 +48,8 @@ def test_probe_times_one_frame_in_a_block_and_leaves_the_resolution_set(tmp_path
     torch.set_num_threads(1)
     model, _ = build_tiny(tmp_path)
     coarsest = max(model_resolutions(model), key=lambda r: r.pillar_size)
-    drift = hd.HostDrift(coarsest.name)
-    block = hd.probe(model, random_cloud(2000, 1), coarsest, drift, "before", runs=4)
-    assert drift.blocks == [block] and len(block.runs_ms) == 4 and block.median_ms > 0
+    block = hd.probe(model, random_cloud(2000, 1), coarsest, "before", runs=4)
+    assert block.label == "before" and len(block.runs_ms) == 4 and block.median_ms > 0
     assert model.grid == coarsest.grid
 
 

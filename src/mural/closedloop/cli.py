@@ -20,8 +20,9 @@ as it is at each instant and are merged into 10-sweep keyframes as in training; 
 job runs on the newest keyframe whenever the detector is idle, with the deadline
 d = BASE - SLOPE * v ms (v in m/s; the paper's 250 - 12.5 v), and its result reaches the
 tracker (constant-velocity Kalman filter, Hungarian association) only after its latency; the
-planner stops for predicted conflicts in the ego corridor, slows near pedestrians at its edge
-and accelerates otherwise. Collisions come from the true geometry.
+planner stops for predicted conflicts in the ego corridor (it creeps past a still vehicle
+beside the lane whose box reaches in), slows near pedestrians at its edge and accelerates
+otherwise. Collisions come from the true geometry.
 
 Timing: emulated (default; deterministic per seed) takes each job's latency from the latency
 profile (`mural calibrate`) scaled to a slower device, by --device-factor or so that the finest
