@@ -76,7 +76,7 @@ def test_a_run_recorded_at_one_score_answers_the_same_threshold_and_no_other() -
     from mural.closedloop.scenarios import scenario_sha256
 
     digest = scenario_sha256("truck", 0)
-    setup = SimSetup(checkpoint="a.safetensors", checkpoint_sha256="aaa")
+    setup = SimSetup(checkpoint="a.safetensors", checkpoint_sha256="aaa", score_threshold=0.4)
     # written before per-class thresholds: the plain number
     rec = {"version": RECORD_VERSION, "setup": setup.describe() | {"score_threshold": 0.4},
            "scenario_sha256": digest, "loop": _loop_dict(DEFAULT_LOOP)}

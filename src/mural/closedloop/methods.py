@@ -23,9 +23,11 @@ from mural.types import PointCloudError
 
 DEFAULT_ORACLE_MS = 50.0
 # the synth PointPillars at 0.25 m: 40 % of its detections at 0.3 in dense_urban are false,
-# 13 % at 0.4 (the paper's finest model: 13.6 %); benchmarks/score_threshold.py keeps 0.4 for
-# mural_pp_drive on seeds 2000-2009 (at 0.3 the ego is stranded in dense urban)
-DEFAULT_SCORE = 0.4
+# 13 % at 0.4 (the paper's finest model: 13.6 %); benchmarks/score_threshold.py chose 0.3 for
+# mural_pp_drive on seeds 2000-2009 with the planner's creep past still vehicles beside the
+# lane (0.4 collided in 8 of 30 hazards there, 0.3 in 2; without the creep 0.3 stranded the
+# ego in 4 of 10 dense-urban runs and 0.4 was kept)
+DEFAULT_SCORE = 0.3
 # the oracle's velocities are the true ones; a small noise keeps the filter well conditioned
 ORACLE_VEL_SIGMA = 0.1
 
