@@ -477,11 +477,13 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "--threads 1 --calib-samples 100 --deadlines 100:220:30",
      partial(deadlines_section, folder="deadlines_pn_emulated")),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
-    ("score_threshold", "benchmarks/score_threshold.py", score_threshold_section),
-    ("score_threshold_nocreep", "benchmarks/score_threshold.py --creep-speed 0 --out "
-     "benchmarks/results/score_threshold_nocreep.json", score_threshold_section),
+    ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
+    ("score_threshold_hold", "benchmarks/score_threshold.py --thresholds 0.3 --out "
+     "benchmarks/results/score_threshold_hold.json", score_threshold_section),
+    ("score_threshold_nocreep", "benchmarks/score_threshold.py --stop-hold 0 --creep-speed 0 "
+     "--out benchmarks/results/score_threshold_nocreep.json", score_threshold_section),
     ("score_threshold_narrowest", "benchmarks/score_threshold.py --still-yaw narrowest "
-     "--creep-speed 0 --out benchmarks/results/score_threshold_narrowest.json",
+     "--stop-hold 0 --creep-speed 0 --out benchmarks/results/score_threshold_narrowest.json",
      score_threshold_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "

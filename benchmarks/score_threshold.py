@@ -121,9 +121,10 @@ def main() -> int:
                     help="how the planner lays out a still vehicle's box: by its latest yaw "
                     "(the default planner) or the least-reaching of its recent ones "
                     "(PlannerConfig.still_narrowest_yaw)")
-    ap.add_argument("--stop-hold", type=float, default=0.0,
+    ap.add_argument("--stop-hold", type=float, default=DEFAULT_LOOP.planner.stop_hold,
                     help="seconds a moving track that stopped the ego stays a conflict "
-                    "(PlannerConfig.stop_hold; default 0: off, the default planner)")
+                    "(PlannerConfig.stop_hold; 0: off; default "
+                    f"{DEFAULT_LOOP.planner.stop_hold:g}, the default planner's)")
     ap.add_argument("--creep-speed", type=float, default=DEFAULT_LOOP.planner.creep_speed,
                     help="m/s the ego edges past a still vehicle beside the corridor whose box "
                     "reaches in (PlannerConfig.creep_speed; 0: it stops; default "

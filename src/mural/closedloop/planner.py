@@ -29,7 +29,9 @@ zero on alternate frames, and without a hold the ego released the brake between 
 real stop planner keeps its decision for a while rather than chatter). Only a moving track
 (not held still by the rules above) is held: a still one's conflicts come from its box alone,
 and holding parked vans, whose boxes the small models turn into the corridor every other
-frame, held the ego for good in most jaywalker runs and in dense urban. Off by default.
+frame, held the ego for good in most jaywalker runs and in dense urban. The default 0.5 s
+(0: off, as before 2026-12-19) cleared the merge collisions of score 0.3 on the selection
+seeds (benchmarks/score_threshold.py --stop-hold).
 A still vehicle whose centre stands outside the corridor and whose box reaches into it slows
 the ego to ``creep_speed`` instead of stopping it (:func:`_creepable`; 0 stops, as before
 2026-12-19): the ego edges past a double-parked van whose box a yaw error turns, where it
@@ -74,7 +76,7 @@ class PlannerConfig:
     time_constant: float = 0.5  # s: speed tracking
     young_hits: int = 0  # vehicle tracks with fewer updates are never held still (0: off)
     still_narrowest_yaw: bool = False  # size a still vehicle by its least-reaching recent yaw
-    stop_hold: float = 0.0  # s a track that stopped the ego stays a conflict (0: off)
+    stop_hold: float = 0.5  # s a moving track that stopped the ego stays a conflict (0: off)
     creep_speed: float = 2.0  # m/s past a still vehicle beside the corridor (0: it stops)
 
     def __post_init__(self) -> None:
