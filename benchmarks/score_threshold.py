@@ -94,9 +94,9 @@ def earlier_rows(path: Path, expect: dict[str, Any]) -> dict[ScoreThreshold, dic
     d = json.loads(path.read_text())
     for key, want in expect.items():
         # older files have no hold or creep: they ran without
-        if d.get(key, 0.0 if key in ("stop_hold", "creep_speed") else None) != want:
-            raise ValueError(f"{path}: {key} {d.get(key)!r}, not {want!r}; its rows answer "
-                             "another setup")
+        have = d.get(key, 0.0 if key in ("stop_hold", "creep_speed") else None)
+        if have != want:
+            raise ValueError(f"{path}: {key} {have!r}, not {want!r}; its rows answer another setup")
     return {ScoreThreshold.parse(t): row for t, row in d["thresholds"].items()}
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -61,3 +62,16 @@ def test_work_folders_of_single_thresholds_keep_their_old_names() -> None:
     # runs recorded before per-class thresholds existed are read back from these
     assert work_folder(T("0.3")) == "thr_0.3"
     assert work_folder(T("0.3,car=0.4")) == "thr_0.3_car0.4"
+
+
+def test_earlier_rows_join_only_from_the_same_setup(tmp_path) -> None:  # noqa: ANN001
+    expect = {"setup": {"checkpoint_sha256": "aaa"}, "method": "mural", "seeds": [2000],
+              "still_yaw": "latest", "stop_hold": 0.0, "creep_speed": 0.0}
+    rows = {"0.4": _row(10, 6)}
+    path = tmp_path / "old.json"
+    # a file from before the hold and the creep existed has neither field: it ran without
+    old = {k: v for k, v in expect.items() if k not in ("stop_hold", "creep_speed")}
+    path.write_text(json.dumps(old | {"thresholds": rows}))
+    assert _module.earlier_rows(path, expect) == {T("0.4"): _row(10, 6)}
+    with pytest.raises(ValueError, match="creep_speed 0.0, not 2.0"):
+        _module.earlier_rows(path, expect | {"creep_speed": 2.0})
