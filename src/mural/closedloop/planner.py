@@ -36,8 +36,8 @@ A still vehicle whose centre stands outside the corridor and whose box reaches i
 the ego to ``creep_speed`` instead of stopping it (:func:`_creepable`; 0 stops, as before
 2026-12-19): the ego edges past a double-parked van whose box a yaw error turns, where it
 used to stop behind it for good. With it, score 0.3 reached the goal in every dense-urban run
-of the selection seeds (benchmarks/score_threshold.py), where 4 of 10 had stalled. A pedestrian or cyclist
-predicted within ``caution_margin`` of the corridor ahead limits the speed to
+of the selection seeds (benchmarks/score_threshold.py), where 4 of 10 had stalled.
+A pedestrian or cyclist predicted within ``caution_margin`` of the corridor ahead limits the speed to
 ``caution_speed`` (one standing at the kerb may step out). Speed limits are turned into
 allowed speeds with the comfortable deceleration; above the allowed speed for a
 stop, the ego brakes with the constant deceleration that stops it there, harder than comfort
@@ -157,7 +157,7 @@ def _creepable(tracks: list[TrackView], ext: _Extents, corridor: float,
     vehicles whose centre stands outside the corridor, whose conflict is their box's reach
     across it. The small models turn the box of a van double-parked beside the lane 20 to 60
     degrees off the road on alternate frames; stopped behind it, the ego sees the same cloud
-    for good (dense_urban at seed 2004 and 2008 with the default score 0.3 and cars at 0.4).
+    for good (dense_urban seeds 2004 and 2008 at score 0.3 with cars at 0.4).
     A person edging past such a van creeps by; the collision check uses the true geometry, so
     a van that really reached into the lane would still be hit and counted."""
     if cfg.creep_speed <= 0:
