@@ -4,14 +4,13 @@ to end on a tiny shipped model, its caches, and the error for a missing model.""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
-import sys
 from pathlib import Path
 
 import pytest
 import torch
+from _benchmarks import load_benchmark
 from _shared import TINY_MODEL, one_thread  # noqa: F401
 
 from mural.demo import DRIVE_KEY, DemoError, DemoOptions, auto_deadlines, resolve_model, run_demo
@@ -28,12 +27,7 @@ SYNTH_GRIDS = [72, 48, 24]  # geometric means 0.224, 0.354 -> 72, 48; 0.5 x 1.28
 
 
 def _load_ship_models():
-    path = REPO / "benchmarks" / "ship_models.py"
-    spec = importlib.util.spec_from_file_location("ship_models", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["ship_models"] = module  # dataclasses look their module up by name
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("ship_models")
 
 
 ship_models = _load_ship_models()

@@ -2,25 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import torch
+from _benchmarks import load_benchmark
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("host_drift", REPO / "benchmarks" / "host_drift.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["host_drift"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-hd = _load()
+hd = load_benchmark("host_drift")
 
 
 def _with(medians: list[float], tolerance: float = 0.05):
@@ -53,11 +40,8 @@ def test_probe_times_one_frame_in_a_block_and_leaves_the_resolution_set(tmp_path
     assert model.grid == coarsest.grid
 
 
-def test_the_calibration_probe_is_kept_beside_the_latency_file(tmp_path, monkeypatch) -> None:  # noqa: ANN001
-    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
-    spec = importlib.util.spec_from_file_location("deadlines_bench", REPO / "benchmarks" / "deadlines.py")
-    deadlines = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(deadlines)
+def test_the_calibration_probe_is_kept_beside_the_latency_file(tmp_path) -> None:  # noqa: ANN001
+    deadlines = load_benchmark("deadlines")
     taken: list[str] = []
 
     def block(label: str):

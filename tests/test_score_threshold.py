@@ -2,27 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
+from _benchmarks import load_benchmark
 
 from mural.closedloop.score import ScoreThreshold, ScoreThresholdError
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _load():
-    spec = importlib.util.spec_from_file_location("score_threshold", REPO / "benchmarks" / "score_threshold.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["score_threshold"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-_module = _load()
+_module = load_benchmark("score_threshold")
 choose, parse_thresholds, work_folder = _module.choose, _module.parse_thresholds, _module.work_folder
 
 
