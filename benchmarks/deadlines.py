@@ -96,13 +96,11 @@ def _calibration_probe(probe_block: Callable[[str], ProbeBlock], path: Path,
     """The host probe of the time the MURAL model was calibrated, kept beside its latency
     file: taken now if it was calibrated now, else read back (None: calibrated before the
     probe existed)."""
-    if calibrated_now or not path.exists():
-        if not calibrated_now:
-            return None
+    if calibrated_now:
         block = probe_block("after calibration")
         atomic_write_json(path, asdict(block))
         return block
-    return ProbeBlock(**json.loads(path.read_text()))
+    return ProbeBlock(**json.loads(path.read_text())) if path.exists() else None
 
 
 def sweep(methods: list, frames: list[Frame], deadlines: list[float], period: float,
@@ -289,16 +287,16 @@ def main(argv: list[str] | None = None) -> int:
     val = _frames("val", args.scenes, args.frames)
     calib = _frames("train", args.calib_scenes, args.frames)
     latency_dir = args.latency_dir or args.out / "latency"
-    calibrated_now = not _latency_path(args.mural, latency_dir).exists()
+    mural_latency = _latency_path(args.mural, latency_dir)
+    calibrated_now = not mural_latency.exists()
     latency = _latency(model, args.mural, calib, args.calib_samples, latency_dir,
                        args.calib_passes)
     probe_res = min(model_resolutions(model), key=lambda r: r.pillar_size)
     host = HostDrift(probe_res.name, args.max_drift)
     probe_block = (None if args.timing == "emulated" else
                    lambda label: probe(model, val[0].cloud, probe_res, label))
-    calib_block = (_calibration_probe(probe_block, _latency_path(args.mural, latency_dir)
-                                      .with_suffix(".host_probe.json"), calibrated_now)
-                   if probe_block else None)
+    calib_block = (_calibration_probe(probe_block, mural_latency.with_suffix(".host_probe.json"),
+                                      calibrated_now) if probe_block else None)
     fixed_models = []
     for ck in fixed:
         m = build_from_checkpoint(ck)

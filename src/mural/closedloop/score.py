@@ -52,13 +52,13 @@ class ScoreThreshold:
         default, *rest = [p.strip() for p in str(text).split(",")]
         per_class: dict[str, float] = {}
         for part in rest:
-            name, eq, value = part.partition("=")
-            if not eq or not name.strip():
+            name, eq, value = (p.strip() for p in part.partition("="))
+            if not eq or not name:
                 raise ScoreThresholdError(
                     f"score threshold {text!r}: {part!r} is not CLASS=SCORE (e.g. car=0.4)")
-            if name.strip() in per_class:
-                raise ScoreThresholdError(f"score threshold {text!r}: {name.strip()!r} given twice")
-            per_class[name.strip()] = _score(value, f"score threshold of {name.strip()!r}")
+            if name in per_class:
+                raise ScoreThresholdError(f"score threshold {text!r}: {name!r} given twice")
+            per_class[name] = _score(value, f"score threshold of {name!r}")
         return cls(_score(default, "score threshold"), tuple(per_class.items()))
 
     def check_classes(self, class_names: Sequence[str]) -> None:
@@ -86,4 +86,5 @@ class ScoreThreshold:
         return ",".join([f"{self.default:g}", *(f"{n}={v:g}" for n, v in self.per_class)])
 
     def __str__(self) -> str:
-        return str(self.describe()) if self.per_class else f"{self.default:g}"
+        described = self.describe()
+        return described if isinstance(described, str) else f"{described:g}"
