@@ -27,7 +27,7 @@ whose runs are no longer on disk.
 
 The rule: among thresholds whose dense-urban runs all reach the goal, the one with the fewest
 hazard collisions; ties go to the higher threshold (fewer false positives). One JSON per run
-under ``--work``/YAW_yaw[_holdS][_creepV]/thr_T/runs (resumable); ``benchmarks/results/score_threshold.json`` holds
+under ``--work``/YAW_yaw[_holdS[ahead]][_creepV]/thr_T/runs (resumable); ``benchmarks/results/score_threshold.json`` holds
 per threshold the dense-urban and hazard rows of ``mural.closedloop.report.summarize``, the
 chosen threshold and the library default (``DEFAULT_SCORE``).
 
@@ -94,7 +94,8 @@ def earlier_rows(path: Path, expect: dict[str, Any]) -> dict[ScoreThreshold, dic
     d = json.loads(path.read_text())
     for key, want in expect.items():
         # older files have no hold or creep: they ran without
-        have = d.get(key, 0.0 if key in ("stop_hold", "creep_speed") else None)
+        have = d.get(key, 0.0 if key in ("stop_hold", "creep_speed") else
+                     False if key == "hold_ahead_only" else None)
         if have != want:
             raise ValueError(f"{path}: {key} {have!r}, not {want!r}; its rows answer another setup")
     return {ScoreThreshold.parse(t): row for t, row in d["thresholds"].items()}
@@ -129,6 +130,10 @@ def main() -> int:
                     help="m/s the ego edges past a still vehicle beside the corridor whose box "
                     "reaches in (PlannerConfig.creep_speed; 0: it stops; default "
                     f"{DEFAULT_LOOP.planner.creep_speed:g}, the default planner's)")
+    ap.add_argument("--hold-anywhere", action="store_true",
+                    help="a held track is a conflict wherever it is predicted ahead of the "
+                    "ego's centre, oncoming ones too (PlannerConfig.hold_ahead_only off, the "
+                    "planner before 2026-12-20)")
     ap.add_argument("--compare", nargs="*", type=Path, default=[],
                     help="earlier outputs of this script (same checkpoint, latency, seeds, "
                     "method and planner): their rows join the choice without running again")
@@ -148,8 +153,10 @@ def main() -> int:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     loop = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
         DEFAULT_LOOP.planner, still_narrowest_yaw=args.still_yaw == "narrowest",
-        stop_hold=args.stop_hold, creep_speed=args.creep_speed))
-    planner = (f"{args.still_yaw}_yaw" + (f"_hold{args.stop_hold:g}" if args.stop_hold else "")
+        stop_hold=args.stop_hold, creep_speed=args.creep_speed,
+        hold_ahead_only=not args.hold_anywhere))
+    hold = f"_hold{args.stop_hold:g}" + ("" if args.hold_anywhere else "ahead")
+    planner = (f"{args.still_yaw}_yaw" + (hold if args.stop_hold else "")
                + (f"_creep{args.creep_speed:g}" if args.creep_speed else ""))
     rows: dict[ScoreThreshold, dict[str, Any]] = {}
     for thr in thresholds:
@@ -166,7 +173,7 @@ def main() -> int:
     setup_info["latency_file"] = args.latency
     expect = {"setup": setup_info, "method": args.method, "seeds": list(seeds),
               "still_yaw": args.still_yaw, "stop_hold": args.stop_hold,
-              "creep_speed": args.creep_speed}
+              "creep_speed": args.creep_speed, "hold_ahead_only": not args.hold_anywhere}
     for path in args.compare:
         try:
             for thr, row in earlier_rows(path, expect).items():
@@ -181,7 +188,7 @@ def main() -> int:
         "machine": machine_info(), "setup": setup_info,
         "method": args.method, "seeds": list(seeds), "still_yaw": args.still_yaw,
         "stop_hold": args.stop_hold, "creep_speed": args.creep_speed,
-        "compared_from": [str(p) for p in args.compare],
+        "hold_ahead_only": not args.hold_anywhere, "compared_from": [str(p) for p in args.compare],
         "rule": "every dense-urban run completed; then fewest hazard collisions; ties: higher",
         "thresholds": {str(t): r for t, r in rows.items()},
         "chosen": None if chosen is None else str(chosen), "default_score": DEFAULT_SCORE,

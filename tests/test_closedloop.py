@@ -263,6 +263,26 @@ def test_planner_holds_a_stop_for_a_held_track() -> None:
     assert plan(ego, route, [beside], 8.0, held=frozenset({0})).reason == "cruise"
 
 
+def test_planner_holds_only_what_is_ahead_and_not_oncoming() -> None:
+    """The hold is for a car cutting in ahead: a held oncoming car in its own lane, or a held
+    car whose near end is behind the front bumper, is no conflict by default; with
+    hold_ahead_only off (the planner before 2026-12-20) both stop the ego. An oncoming car
+    that crosses the corridor by its own box stops the ego but is not held."""
+    route = Route.straight(0.0, EGO_Y, 0.0, 200.0)
+    ego = from_centre(0.0, EGO_Y, 0.0, 8.0)
+    anywhere = PlannerConfig(hold_ahead_only=False)
+    oncoming = _car(25.0, EGO_Y + 3.5, vx=-8.0)
+    alongside = _car(0.0, EGO_Y - 3.5, vx=1.0)  # its near end stays behind the bumper
+    for track in (oncoming, alongside):
+        assert plan(ego, route, [track], 8.0).reason == "cruise"
+        assert plan(ego, route, [track], 8.0, held=frozenset({0})).reason == "cruise"
+        assert plan(ego, route, [track], 8.0, anywhere, held=frozenset({0})).reason == "stop"
+    crossing = plan(ego, route, [_car(25.0, EGO_Y + 3.5, vx=-8.0, vy=-2.0)], 8.0)
+    assert crossing.reason == "stop" and crossing.conflict_uids == ()
+    ahead = plan(ego, route, [_car(10.0, EGO_Y - 3.5, vx=3.0)], 8.0, held=frozenset({0}))
+    assert ahead.reason == "stop"
+
+
 def test_planner_creeps_past_a_still_vehicle_beside_the_corridor_when_asked() -> None:
     """The van double-parked in the next lane whose box a yaw error turns into the corridor,
     the ego stopped 2 m behind it: with creep_speed 0 it stays stopped; with creep_speed (2 m/s

@@ -23,13 +23,15 @@ the lane, seen nose-on and boxed along the road, reaches behind the bumper of an
 2 m short of it, and must not let that ego creep into it. With ``still_narrowest_yaw``, a
 still vehicle's box is laid out with whichever of its recent detections' yaws reaches least
 across the route (:func:`_sizing_yaw`). With ``stop_hold``, a track that stopped the ego
-stays a conflict for that many seconds wherever it is predicted (while ahead): the small
+stays a conflict for that many seconds wherever it is predicted ahead of the front bumper
+(:func:`_holdable`; with ``hold_ahead_only`` off, also beside the ego): the small
 models' box of a car cutting in turns back along the lane and its lateral velocity drops to
 zero on alternate frames, and without a hold the ego released the brake between them (as a
 real stop planner keeps its decision for a while rather than chatter). Only a moving track
 (not held still by the rules above) is held: a still one's conflicts come from its box alone,
 and holding parked vans, whose boxes the small models turn into the corridor every other
-frame, held the ego for good in most jaywalker runs and in dense urban. The default 0.5 s
+frame, held the ego for good in most jaywalker runs and in dense urban. Nor, with
+``hold_ahead_only`` (the default), an oncoming one. The default 0.5 s
 (0: off, as before 2026-12-19) cleared the merge collisions of score 0.3 on the selection
 seeds (benchmarks/score_threshold.py --stop-hold).
 A still vehicle whose centre stands outside the corridor and whose box reaches into it slows
@@ -78,6 +80,9 @@ class PlannerConfig:
     still_narrowest_yaw: bool = False  # size a still vehicle by its least-reaching recent yaw
     stop_hold: float = 0.5  # s a moving track that stopped the ego stays a conflict (0: off)
     creep_speed: float = 2.0  # m/s past a still vehicle beside the corridor (0: it stops)
+    # a held track is a conflict only ahead of the front bumper and while not coming towards
+    # the ego (False: wherever it is predicted ahead of the ego's centre, as before 2026-12-20)
+    hold_ahead_only: bool = True
 
     def __post_init__(self) -> None:
         for name in ("comfort_accel", "comfort_decel", "max_decel", "horizon", "step",
@@ -107,6 +112,7 @@ class _Extents:
     half_s: np.ndarray  # (T,) half extent along the route
     half_d: np.ndarray  # (T,) half extent across it
     still: np.ndarray  # (T,) bool: held where it is (see the module doc)
+    along: np.ndarray  # (T,) m/s: velocity along the route where the track is (before `still`)
 
 
 def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Extents:
@@ -119,17 +125,19 @@ def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Exte
     still = np.hypot(vel[:, 0], vel[:, 1]) < np.maximum(cfg.static_speed, cfg.still_sigmas * sigma)
     young = np.array([t.name not in VULNERABLE and t.hits < cfg.young_hits for t in tracks])
     still &= ~young
+    moved = vel.copy()
     vel[still] = 0.0
     pts = xy0[:, None, :] + vel[:, None, :] * taus[None, :, None]
     s, d = route.frenet(pts)
     heading = np.array([route.heading_at(float(v)) for v in s[:, 0]])
+    along = moved[:, 0] * np.cos(heading) + moved[:, 1] * np.sin(heading)
     ln, wd = np.array([t.length for t in tracks]), np.array([t.width for t in tracks])
     yaws = [_sizing_yaw(t, h, narrow and cfg.still_narrowest_yaw)
             for t, h, narrow in zip(tracks, heading, still, strict=True)]
     rel = np.array(yaws) - heading
     half_s = 0.5 * (ln * np.abs(np.cos(rel)) + wd * np.abs(np.sin(rel)))
     half_d = 0.5 * (ln * np.abs(np.sin(rel)) + wd * np.abs(np.cos(rel)))
-    return _Extents(s, d, half_s, half_d, still)
+    return _Extents(s, d, half_s, half_d, still, along)
 
 
 def _sizing_yaw(track: TrackView, heading: float, narrowest: bool) -> float:
@@ -166,6 +174,20 @@ def _creepable(tracks: list[TrackView], ext: _Extents, corridor: float,
     return ext.still & vehicle & (np.abs(ext.d[:, 0]) > corridor)
 
 
+def _holdable(ext: _Extents, cfg: PlannerConfig) -> np.ndarray:
+    """(N,) bool: tracks the stop hold may keep as conflicts. Only moving ones: a still one's
+    conflicts come from its box alone, and holding a parked van whose turned box reaches in
+    every other frame held the ego for good. With ``hold_ahead_only`` not oncoming ones
+    either: the hold is for a car cutting in ahead, whose box turns back along its lane on
+    alternate frames; a car coming the other way that one noisy velocity sent across the
+    corridor, held, stopped the ego while it passed in its own lane (dense_urban seed 2000:
+    half the plan steps spent stopping were such holds, most of them beside the ego)."""
+    moving = ~ext.still
+    if not cfg.hold_ahead_only:
+        return moving
+    return moving & (ext.along >= -cfg.static_speed)
+
+
 def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed: float,
          cfg: PlannerConfig = PlannerConfig(), params: VehicleParams = DEFAULT_PARAMS,
          held: frozenset[int] = frozenset()) -> SpeedCommand:
@@ -184,12 +206,12 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         alongside = ext.still[:, None] & (near_end < front) & (np.abs(ext.d) > corridor)
         relevant = ahead & ~alongside
         own = relevant & (lateral <= corridor)
-        # only moving tracks are held: a still one's conflicts come from its box alone, and
-        # holding a parked van whose turned box reaches in every other frame held the ego for
-        # good. A held track's own conflicts renew its hold, not the hold itself.
-        moving = ~ext.still
-        uids = tuple(t.uid for t, c in zip(tracks, own.any(axis=1) & moving, strict=True) if c)
-        hold = (np.array([t.uid in held for t in tracks]) & moving)[:, None]
+        # A held track's own conflicts renew its hold, not the hold itself.
+        holdable = _holdable(ext, cfg)
+        uids = tuple(t.uid for t, c in zip(tracks, own.any(axis=1) & holdable, strict=True) if c)
+        hold = (np.array([t.uid in held for t in tracks]) & holdable)[:, None]
+        if cfg.hold_ahead_only:
+            hold = hold & (near_end >= front)
         conflict = relevant & ((lateral <= corridor) | hold)
         creep = conflict & _creepable(tracks, ext, corridor, cfg)[:, None]
         stop = conflict & ~creep

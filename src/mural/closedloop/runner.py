@@ -155,7 +155,8 @@ _DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoin
 _ADDED_LOOP_FIELDS: dict[tuple[str, str], Any] = {("tracker", "yaw_history"): 3,
                                                   ("planner", "still_narrowest_yaw"): False,
                                                   ("planner", "stop_hold"): 0.0,
-                                                  ("planner", "creep_speed"): 0.0}
+                                                  ("planner", "creep_speed"): 0.0,
+                                                  ("planner", "hold_ahead_only"): False}
 
 
 def _with_added_fields(loop: dict[str, Any]) -> dict[str, Any]:
