@@ -403,7 +403,8 @@ def score_threshold_section(d: dict) -> list[str]:
     seeds = d["seeds"]
     sizing = {"latest": "latest yaw", "narrowest": "least-reaching recent yaw (`still_narrowest_yaw`)"}
     yaw = sizing.get(d.get("still_yaw", "latest"), d.get("still_yaw"))
-    hold = f", stop hold {d['stop_hold']:g} s" if d.get("stop_hold") else ""
+    scope = " (ahead of the bumper, not oncoming)" if d.get("hold_ahead_only") else ""
+    hold = f", stop hold {d['stop_hold']:g} s{scope}" if d.get("stop_hold") else ""
     creep = (f"creeping past still vehicles beside the lane at {d['creep_speed']:g} m/s"
              if d.get("creep_speed") else "stopping for still vehicles beside the lane (no creep)")
     lines = [f"## Closed-loop score threshold: still vehicles sized by their {yaw}, {creep}{hold} "
@@ -443,6 +444,27 @@ def hazard_visibility_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+def cut_in_section(d: dict) -> list[str]:
+    """How soon each resolution reads the merge car's cut-in, latency set aside."""
+    synth = set(d["synthesized"])
+    lines = ["## Cut-in reading per resolution: `merge` (`benchmarks/cut_in.py`)", "",
+             f"`{d['checkpoint']}` run with no latency at every resolution on each keyframe of "
+             f"the cut-in ({len(d['runs'])} seeds of a 50 ms oracle drive); the highest-scoring "
+             f"detection at least {d['score_threshold']} within {d['radius_m']} m of the car. "
+             f"Read delay: from the cut's start until a detection stands {d['read_shift_m']} m "
+             "out of the car's lane (the truth needs about 0.2 s); lag: median true minus "
+             "detected offset towards the ego's lane; flipped: heading more than 90 degrees off.",
+             "", "| resolution | median read delay (s) | worst (s) | lag (m) | flipped (%) "
+             "| missed (%) |", "|---" * 6 + "|"]
+    for res, x in d["summary"].items():
+        name = f"{res} m" + (" (synthesized)" if res in synth else "")
+        worst = max(x["read_delay_s"]) if x["read_delay_s"] else None
+        lines.append(f"| {name} | {_f(x['median_read_delay_s'], '.2f')} | {_f(worst, '.2f')} | "
+                     f"{_f(x['lag_m'], '.2f')} | {_f(None if x['flipped'] is None else 100 * x['flipped'], '.0f')} | "
+                     f"{_f(None if x['missed'] is None else 100 * x['missed'], '.0f')} |")
+    return [*lines, ""]
+
+
 def hazard_reaction_section(d: dict) -> list[str]:
     """Oracle collisions per hazard by latency and points needed: what each hazard tests."""
     table = (RESULTS / "hazard_reaction.md").read_text().strip()
@@ -478,8 +500,10 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      partial(deadlines_section, folder="deadlines_pn_emulated")),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
-    ("score_threshold_hold", "benchmarks/score_threshold.py --thresholds 0.3 --out "
-     "benchmarks/results/score_threshold_hold.json", score_threshold_section),
+    ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "
+     "benchmarks/results/score_threshold_hold_ahead.json", score_threshold_section),
+    ("score_threshold_hold", "benchmarks/score_threshold.py --thresholds 0.3 --hold-anywhere "
+     "--out benchmarks/results/score_threshold_hold.json", score_threshold_section),
     ("score_threshold_nocreep", "benchmarks/score_threshold.py --stop-hold 0 --creep-speed 0 "
      "--out benchmarks/results/score_threshold_nocreep.json", score_threshold_section),
     ("score_threshold_narrowest", "benchmarks/score_threshold.py --still-yaw narrowest "
@@ -491,6 +515,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("hazard_visibility_drive", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_drive.safetensors --out benchmarks/results/hazard_visibility_drive.json",
      hazard_visibility_section),
+    ("cut_in", "benchmarks/cut_in.py --checkpoint reference/mural_pp_drive.safetensors",
+     cut_in_section),
 ]
 
 
