@@ -26,7 +26,9 @@ DEFAULT_ORACLE_MS = 50.0
 # 13 % at 0.4 (the paper's finest model: 13.6 %); benchmarks/score_threshold.py chose 0.3 for
 # mural_pp_drive on seeds 2000-2009 with the planner's creep past still vehicles beside the
 # lane (0.4 collided in 8 of 30 hazards there, 0.3 in 2; without the creep 0.3 stranded the
-# ego in 4 of 10 dense-urban runs and 0.4 was kept)
+# ego in 4 of 10 dense-urban runs and 0.4 was kept); with the planner's stop hold as it is
+# now (ahead of the bumper, not oncoming) 0.3 collided in 0 of 30 and 0.4 in 7
+# (score_threshold_hold_ahead.json)
 DEFAULT_SCORE = 0.3
 # the oracle's velocities are the true ones; a small noise keeps the filter well conditioned
 ORACLE_VEL_SIGMA = 0.1

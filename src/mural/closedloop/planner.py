@@ -33,7 +33,10 @@ and holding parked vans, whose boxes the small models turn into the corridor eve
 frame, held the ego for good in most jaywalker runs and in dense urban. Nor, with
 ``hold_ahead_only`` (the default), an oncoming one. The default 0.5 s
 (0: off, as before 2026-12-19) cleared the merge collisions of score 0.3 on the selection
-seeds (benchmarks/score_threshold.py --stop-hold).
+seeds (benchmarks/score_threshold.py --stop-hold). Held anywhere it is predicted, it also
+cost dense urban's median completion 6 s there (43.81 s against 37.63 s without a hold);
+ahead of the bumper and not oncoming, 1 s (38.63 s), the hazards still 0 of 30
+(score_threshold_hold_ahead.json).
 A still vehicle whose centre stands outside the corridor and whose box reaches into it slows
 the ego to ``creep_speed`` instead of stopping it (:func:`_creepable`; 0 stops, as before
 2026-12-19): the ego edges past a double-parked van whose box a yaw error turns, where it
