@@ -2,8 +2,10 @@
 
 1. Calibrates the model on simulated train-recipe frames (``mural.anytime.calibrate``).
 2. Drives through simulated val scenes in order, each frame at every resolution in turn (as
-   calibration runs its samples): before each run the MURAL and history predictors predict the
-   sparse stage and end-to-end time, then it runs (per-layer timing) and the history predictor
+   calibration runs its samples), after the calibration or, with ``--interleave``, one frame
+   after every few calibration clouds (:class:`Interleaved`). Then the runs are replayed in
+   order (:func:`replay`): the MURAL and history predictors predict each run's sparse stage
+   and end-to-end time from what they had observed before it, and the history predictor
    observes it. Errors are predicted minus measured; MURAL's are also given per stage, for
    MURAL with the same samples fitted by least squares instead of Huber's loss, and for MURAL
    corrected for drift (:class:`~mural.anytime.predictors.DriftCorrected`, as the runtime
@@ -20,7 +22,7 @@ Writes ``latency.json``, ``latency_error_cdf.png`` and the latency model (``late
 ``--out`` (default ``benchmarks/results``).
 
     python benchmarks/latency.py --checkpoint reference/pillarnet_synth.safetensors \
-        --calib-samples 200 --threads 1
+        --calib-samples 200 --threads 1 [--interleave]
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import math
 import statistics
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -57,6 +60,7 @@ from mural.data.sim import iter_frames, load_recipe, recipe_seeds  # noqa: E402
 from mural.models.checkpoint import build_from_checkpoint, sha256_file  # noqa: E402
 from mural.models.detector import Detector  # noqa: E402
 from mural.train.config import load_run_config  # noqa: E402
+from mural.types import PointCloud, Resolution, StageTimes  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from baselines import machine  # noqa: E402
@@ -77,45 +81,84 @@ def p95_abs(errors: list[float]) -> float:
     return float(np.percentile(np.abs(errors), 95)) if errors else float("nan")
 
 
-def drive(model: Detector, frames, mural: MuralPredictor, history: HistoryPredictor,
-          mural_ls: MuralPredictor, drift: DriftTracker) -> dict:
-    """Every frame at every resolution in turn, as calibration runs them (and as the runtime
-    switches between them), so both see the same cache state; the history predictor's
-    "previous frame" is the previous one at that resolution. ``mural_ls`` is MURAL with the
-    same samples fitted by least squares instead of Huber's loss; ``drift`` corrects
-    ``mural`` as the runtime does, learning from every run."""
+@dataclass(frozen=True)
+class ValRun:
+    """One val frame at one resolution, measured; it is predicted afterwards (:func:`replay`)."""
+
+    frame: int
+    res: Resolution
+    times: StageTimes
+    counts: list[LayerCounts]
+    repeat_total: float  # s: the same frame again, right after (the host's own jitter)
+
+
+def measure_frame(model: Detector, index: int, cloud: PointCloud) -> list[ValRun]:
+    """The frame at every resolution in turn, as calibration runs its samples (and as the
+    runtime switches between them), so that both see the same cache state."""
+    runs = []
+    for res in model_resolutions(model):
+        apply_resolution(model, res)
+        run = run_timed(model, cloud, per_layer=True)
+        counts = [LayerCounts(t.name, t.num_in, t.num_out) for t in run.layers]
+        runs.append(ValRun(index, res, run.times, counts, run_timed(model, cloud).times.total))
+    return runs
+
+
+class Interleaved:
+    """``calibrate(after_cloud=...)``: one val frame measured after every ``every`` calibration
+    clouds, so that the val drive spans the calibration and the fits and the frames they are
+    judged on share the host's speed of the moment (on this shared host it changed by 20-90%
+    within a 20-minute run, 2026-12-20)."""
+
+    def __init__(self, model: Detector, frames: list, clouds: int) -> None:
+        self.model, self.frames = model, frames
+        self.every = max(1, clouds // max(1, len(frames)))
+        self.clouds, self.runs = 0, []
+
+    def __call__(self) -> None:
+        self.clouds += 1
+        if self.clouds % self.every == 0:
+            self.next_frame()
+
+    def next_frame(self) -> bool:
+        k = len({r.frame for r in self.runs})
+        if k >= len(self.frames):
+            return False
+        self.runs += measure_frame(self.model, k, self.frames[k].cloud)
+        return True
+
+
+def replay(runs: list[ValRun], frames, mural: MuralPredictor, history: HistoryPredictor,
+           mural_ls: MuralPredictor, drift: DriftTracker) -> dict:
+    """The predictors over the measured runs in their order: each predicts a run from what it
+    had observed before it, then the history predictor and ``drift`` observe it (the history
+    predictor's "previous frame" is the previous one at that resolution). ``mural_ls`` is MURAL
+    with the same samples fitted by least squares instead of Huber's loss; ``drift`` corrects
+    ``mural`` as the runtime does."""
     corrected = DriftCorrected(mural, drift)
-    resolutions = model_resolutions(model)
-    rec: dict[str, dict[str, list[float]]] = {r.name: {} for r in resolutions}
+    rec: dict[str, dict[str, list[float]]] = {r.res.name: {} for r in runs}
 
     def add(res: str, key: str, value: float) -> None:
         rec[res].setdefault(key, []).append(value)
 
-    for frame in tqdm(frames, desc="val drive", unit="frame", leave=False):
-        for res in resolutions:
-            apply_resolution(model, res)
-            pm = mural.predict(frame.cloud, res)
-            ph = history.predict(frame.cloud, res)
-            pls = mural_ls.predict(frame.cloud, res)
-            pd = corrected.predict(frame.cloud, res)
-            run = run_timed(model, frame.cloud, per_layer=True)
-            drift.record(pd, run.times)
-            counts = [LayerCounts(t.name, t.num_in, t.num_out) for t in run.layers]
-            history.observe(run.times, counts, res, frame.cloud)
-            t = run.times
-            for stage in ("pfe", "sparse", "dense", "post"):
-                add(res.name, f"{stage}_mural", 1e3 * (getattr(pm, stage) - getattr(t, stage)))
-            add(res.name, "sparse_history", 1e3 * (ph.sparse - t.sparse))
-            add(res.name, "sparse_mural_ls", 1e3 * (pls.sparse - t.sparse))
-            add(res.name, "e2e_mural", 1e3 * (pm.total - t.total))
-            add(res.name, "e2e_history", 1e3 * (ph.total - t.total))
-            add(res.name, "e2e_mural_ls", 1e3 * (pls.total - t.total))
-            add(res.name, "sparse_mural_drift", 1e3 * (pd.sparse - t.sparse))
-            add(res.name, "e2e_mural_drift", 1e3 * (pd.total - t.total))
-            add(res.name, "sparse_ms", 1e3 * t.sparse)
-            add(res.name, "e2e_ms", 1e3 * t.total)
-            # the host's own jitter: the same frame again, right after (see noise_floor)
-            add(res.name, "repeat_diff", 1e3 * (run_timed(model, frame.cloud).times.total - t.total))
+    for run in runs:
+        cloud, res, t = frames[run.frame].cloud, run.res, run.times
+        pm, ph = mural.predict(cloud, res), history.predict(cloud, res)
+        pls, pd = mural_ls.predict(cloud, res), corrected.predict(cloud, res)
+        drift.record(pd, t)
+        history.observe(t, run.counts, res, cloud)
+        for stage in ("pfe", "sparse", "dense", "post"):
+            add(res.name, f"{stage}_mural", 1e3 * (getattr(pm, stage) - getattr(t, stage)))
+        add(res.name, "sparse_history", 1e3 * (ph.sparse - t.sparse))
+        add(res.name, "sparse_mural_ls", 1e3 * (pls.sparse - t.sparse))
+        add(res.name, "e2e_mural", 1e3 * (pm.total - t.total))
+        add(res.name, "e2e_history", 1e3 * (ph.total - t.total))
+        add(res.name, "e2e_mural_ls", 1e3 * (pls.total - t.total))
+        add(res.name, "sparse_mural_drift", 1e3 * (pd.sparse - t.sparse))
+        add(res.name, "e2e_mural_drift", 1e3 * (pd.total - t.total))
+        add(res.name, "sparse_ms", 1e3 * t.sparse)
+        add(res.name, "e2e_ms", 1e3 * t.total)
+        add(res.name, "repeat_diff", 1e3 * (run.repeat_total - t.total))
     out: dict[str, dict] = {}
     keys = ("sparse_mural", "sparse_history", "e2e_mural", "e2e_history", "sparse_mural_ls",
             "e2e_mural_ls", "sparse_mural_drift", "e2e_mural_drift")
@@ -196,6 +239,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (default: torch's own); the deadline sweeps and make "
                    "demo run 1, and benchmarks/thread_jitter.py compares the spread of 1 and 2")
+    p.add_argument("--interleave", action="store_true",
+                   help="time the val frames between calibration samples (one after every "
+                   "few clouds) instead of after the calibration: the fits and the frames "
+                   "then share the host's speed of the moment, which on a shared host drifts "
+                   "within the run (the host probes still say by how much)")
     p.add_argument("--max-drift", type=float, default=DEFAULT_TOLERANCE,
                    help="largest change of the host probe's block median between calibration "
                    f"and validation that still counts as one host (default {DEFAULT_TOLERANCE})")
@@ -210,16 +258,21 @@ def main(argv: list[str] | None = None) -> int:
     host = HostDrift(probe_res.name, args.max_drift)
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "before calibration"))
     path = args.out / "latency_model" / "latency.json"
+    val = Interleaved(model, val_frames, args.calib_samples * args.calib_passes)
     latency = calibrate(model, None, calib_frames, args.calib_samples, path, resume=False,
-                        passes=args.calib_passes)
+                        passes=args.calib_passes, after_cloud=val if args.interleave else None)
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after calibration"))
+    with tqdm(total=len(val_frames), initial=len({r.frame for r in val.runs}),
+              desc="val drive", unit="frame", leave=False) as bar:
+        while val.next_frame():
+            bar.update(1)
+    host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after the val drive"))
     emulator = MaxPoolEmulator.from_detector(model)
     least_squares = fit_latency(model, latency.resolutions, merge_passes(read_samples(path)),
                                 robust=False)
-    results = drive(model, val_frames, MuralPredictor(latency, emulator), HistoryPredictor(latency),
-                    MuralPredictor(least_squares, emulator),
-                    DriftTracker(RuntimeOptions().drift_alpha))
-    host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after the val drive"))
+    results = replay(val.runs, val_frames, MuralPredictor(latency, emulator),
+                     HistoryPredictor(latency), MuralPredictor(least_squares, emulator),
+                     DriftTracker(RuntimeOptions().drift_alpha))
     over = overhead(model, val_frames, latency, emulator)
     finest = min(results, key=float)
     share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}
@@ -229,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
         "model_sha256": sha256_file(Path(args.checkpoint)) if Path(args.checkpoint).is_file() else None,
         "calibration": {"samples_per_resolution": args.calib_samples, "passes": args.calib_passes,
                         "frames": len(calib_frames)},
-        "val_frames": len(val_frames), "resolutions": results,
+        "val_frames": len(val_frames), "interleaved": args.interleave, "resolutions": results,
         "overhead_ms": over, "overhead_share_of_finest_median_e2e": share,
         "host_drift": host.to_json(),
     })

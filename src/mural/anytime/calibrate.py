@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -292,6 +292,7 @@ def calibrate(
     plots: bool = True,
     variation: LoadVariation = LoadVariation(),
     passes: int = 1,
+    after_cloud: Callable[[], None] | None = None,
 ) -> LatencyModel:
     """Measure ``model`` at every resolution and write the latency model to ``out_path``.
 
@@ -300,7 +301,10 @@ def calibrate(
     the dense-CNN optimisation's dense and post stages. With ``passes`` > 1 every sample is
     measured again in later passes over all of them, and its dense and post times (all
     their variants) are the minimum over the passes (:func:`merge_passes`). The model is
-    left in eval mode at its first resolution.
+    left in eval mode at its first resolution. ``after_cloud`` is called each time a sample
+    cloud has run at every resolution (``benchmarks/latency.py --interleave`` times its
+    validation frames there, so that the fits and the frames they are judged on share the
+    host's speed of the moment).
     """
     from tqdm import tqdm
 
@@ -347,6 +351,8 @@ def calibrate(
         cloud_index, cloud = (-1, -1), None
         for k, i, r in todo:
             if (k, i) != cloud_index:
+                if after_cloud is not None and cloud is not None:
+                    after_cloud()
                 cloud_index = (k, i)
                 cloud = sample_cloud(frames, i, num_samples, config.point_range, seed, variation)
             assert cloud is not None
@@ -357,6 +363,8 @@ def calibrate(
             f.flush()
             samples.append(s)
             bar.update(1)
+    if after_cloud is not None and cloud is not None:
+        after_cloud()
     apply_resolution(model, res[0])
     wanted = merge_passes([s for s in samples if s.sample < num_samples and s.repeat < passes])
     latency = replace(fit_latency(model, res, wanted), passes=passes)
