@@ -115,7 +115,7 @@ class _Extents:
     half_s: np.ndarray  # (T,) half extent along the route
     half_d: np.ndarray  # (T,) half extent across it
     still: np.ndarray  # (T,) bool: held where it is (see the module doc)
-    along: np.ndarray  # (T,) m/s: velocity along the route where the track is (before `still`)
+    along: np.ndarray  # (T,) m/s: its velocity along the route there (even where still)
 
 
 def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Extents:
@@ -128,12 +128,12 @@ def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Exte
     still = np.hypot(vel[:, 0], vel[:, 1]) < np.maximum(cfg.static_speed, cfg.still_sigmas * sigma)
     young = np.array([t.name not in VULNERABLE and t.hits < cfg.young_hits for t in tracks])
     still &= ~young
-    moved = vel.copy()
+    measured = vel.copy()
     vel[still] = 0.0
     pts = xy0[:, None, :] + vel[:, None, :] * taus[None, :, None]
     s, d = route.frenet(pts)
     heading = np.array([route.heading_at(float(v)) for v in s[:, 0]])
-    along = moved[:, 0] * np.cos(heading) + moved[:, 1] * np.sin(heading)
+    along = measured[:, 0] * np.cos(heading) + measured[:, 1] * np.sin(heading)
     ln, wd = np.array([t.length for t in tracks]), np.array([t.width for t in tracks])
     yaws = [_sizing_yaw(t, h, narrow and cfg.still_narrowest_yaw)
             for t, h, narrow in zip(tracks, heading, still, strict=True)]
