@@ -106,14 +106,16 @@ def measure_frame(model: Detector, index: int, cloud: PointCloud) -> list[ValRun
 
 class Interleaved:
     """``calibrate(after_cloud=...)``: one val frame measured after every ``every`` calibration
-    clouds, so that the val drive spans the calibration and the fits and the frames they are
-    judged on share the host's speed of the moment (on this shared host it changed by 20-90%
-    within a 20-minute run, 2026-12-20)."""
+    clouds, so that the val drive spans the calibration and a host that changes speed once,
+    between the fits and the frames, changes it for both (this shared host's probe moved by
+    20-90% within each 20-minute run on 2026-12-20). It does not help against swings during
+    the calibration: the fits then mix the speeds and every frame is judged against the mix
+    (01:11 that day: probe 226 ms before, 142 ms after; e2e p95 27% of the median at 0.25 m)."""
 
     def __init__(self, model: Detector, frames: list, clouds: int) -> None:
         self.model, self.frames = model, frames
         self.every = max(1, clouds // max(1, len(frames)))
-        self.clouds, self.runs = 0, []
+        self.clouds, self.done, self.runs = 0, 0, []
 
     def __call__(self) -> None:
         self.clouds += 1
@@ -121,10 +123,10 @@ class Interleaved:
             self.next_frame()
 
     def next_frame(self) -> bool:
-        k = len({r.frame for r in self.runs})
-        if k >= len(self.frames):
+        if self.done >= len(self.frames):
             return False
-        self.runs += measure_frame(self.model, k, self.frames[k].cloud)
+        self.runs += measure_frame(self.model, self.done, self.frames[self.done].cloud)
+        self.done += 1
         return True
 
 
@@ -262,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     latency = calibrate(model, None, calib_frames, args.calib_samples, path, resume=False,
                         passes=args.calib_passes, after_cloud=val if args.interleave else None)
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after calibration"))
-    with tqdm(total=len(val_frames), initial=len({r.frame for r in val.runs}),
+    with tqdm(total=len(val_frames), initial=val.done,
               desc="val drive", unit="frame", leave=False) as bar:
         while val.next_frame():
             bar.update(1)
