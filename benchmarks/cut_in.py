@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +39,6 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from mural.anytime.timing import apply_resolution
 from mural.atomic import atomic_write_json
 from mural.closedloop.loop import ClosedLoop
 from mural.closedloop.methods import DEFAULT_SCORE, DetectionJob, JobOutcome, Oracle
@@ -46,6 +46,9 @@ from mural.closedloop.scenarios import EGO_Y, LANE1_Y, build_scenario
 from mural.closedloop.sensing import boxes_to_world
 from mural.eval.deadline import machine_info
 from mural.models.checkpoint import build_from_checkpoint, sha256_file
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from hazard_visibility import best_near  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -65,28 +68,25 @@ class CutProbe(Oracle):
     rows: list[dict[str, Any]] = field(default_factory=list)
 
     def run(self, job: DetectionJob) -> JobOutcome:
-        truth = boxes_to_world(job.gt_boxes[self.slot], job.pose)[0]
+        g = job.gt_boxes[self.slot]
+        truth = boxes_to_world(g, job.pose)[0]
         if truth[8] >= CUT_SPEED and truth[1] < EGO_Y:
             self.rows.append({"t": round(job.time, 3), "y": round(float(truth[1]), 3),
-                              "yaw": round(float(truth[6]), 3),
-                              "det": self._detections(job, truth)})
+                              "yaw": round(float(truth[6]), 3), "det": self._detections(job, g)})
         return super().run(job)
 
-    def _detections(self, job: DetectionJob, truth: np.ndarray) -> dict[str, Any]:
+    def _detections(self, job: DetectionJob, g: np.ndarray) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        pts = torch.from_numpy(job.keyframe.cloud.points)
-        for r in self.model.resolutions:
-            apply_resolution(self.model, r)
-            d = self.model.predict([pts])[0]
-            w = boxes_to_world(d.boxes, job.pose)
-            near = np.flatnonzero((np.hypot(w[:, 0] - truth[0], w[:, 1] - truth[1]) <= self.radius)
-                                  & (d.scores >= self.score_threshold))
-            if not len(near):
-                out[r.name] = None
+        found = best_near(self.model, job, g, self.radius, list(self.model.resolutions),
+                          self.score_threshold)
+        for name, hit in found.items():
+            if hit is None:
+                out[name] = None
                 continue
-            k = near[np.argmax(d.scores[near])]
-            out[r.name] = {"y": round(float(w[k, 1]), 3), "yaw": round(float(w[k, 6]), 3),
-                           "vy": round(float(w[k, 8]), 2), "score": round(float(d.scores[k]), 3)}
+            d, k = hit
+            w = boxes_to_world(d.boxes[k], job.pose)[0]
+            out[name] = {"y": round(float(w[1]), 3), "yaw": round(float(w[6]), 3),
+                         "vy": round(float(w[8]), 2), "score": round(float(d.scores[k]), 3)}
         return out
 
 

@@ -64,22 +64,33 @@ class Probe(Oracle):
         return super().run(job)
 
     def _best(self, job: DetectionJob, g: np.ndarray) -> dict[str, Any]:
-        out = {}
-        pts = torch.from_numpy(job.keyframe.cloud.points)
-        for r in self.model.resolutions:
-            if r.synthesized:
+        trained = [r for r in self.model.resolutions if not r.synthesized]
+        out: dict[str, Any] = {}
+        for name, found in best_near(self.model, job, g, self.radius, trained).items():
+            if found is None:
+                out[name] = None
                 continue
-            apply_resolution(self.model, r)
-            d = self.model.predict([pts])[0]
-            dist = np.hypot(d.boxes[:, 0] - g[0], d.boxes[:, 1] - g[1])
-            near = np.flatnonzero(dist <= self.radius)
-            if not len(near):
-                out[r.name] = None
-                continue
-            k = near[np.argmax(d.scores[near])]
-            out[r.name] = {"class": d.class_names[int(d.labels[k])],
-                           "score": round(float(d.scores[k]), 3), "dist": round(float(dist[k]), 2)}
+            d, k = found
+            dist = float(np.hypot(d.boxes[k, 0] - g[0], d.boxes[k, 1] - g[1]))
+            out[name] = {"class": d.class_names[int(d.labels[k])],
+                         "score": round(float(d.scores[k]), 3), "dist": round(dist, 2)}
         return out
+
+
+def best_near(model: Any, job: DetectionJob, g: np.ndarray, radius: float,
+              resolutions: list[Any], min_score: float = 0.0) -> dict[str, tuple[Any, int] | None]:
+    """Per resolution: the model's detections on the job's keyframe (ego frame) and the index
+    of the highest-scoring one at least ``min_score`` within ``radius`` m of the box ``g``
+    (None: nothing there). Shared with ``cut_in.py``."""
+    pts = torch.from_numpy(job.keyframe.cloud.points)
+    out: dict[str, tuple[Any, int] | None] = {}
+    for r in resolutions:
+        apply_resolution(model, r)
+        d = model.predict([pts])[0]
+        near = np.flatnonzero((np.hypot(d.boxes[:, 0] - g[0], d.boxes[:, 1] - g[1]) <= radius)
+                              & (d.scores >= min_score))
+        out[r.name] = (d, int(near[np.argmax(d.scores[near])])) if len(near) else None
+    return out
 
 
 def probe_run(model: Any, scenario: str, seed: int, radius: float) -> list[dict[str, Any]]:

@@ -3,7 +3,7 @@
 1. Calibrates the model on simulated train-recipe frames (``mural.anytime.calibrate``).
 2. Drives through simulated val scenes in order, each frame at every resolution in turn (as
    calibration runs its samples), after the calibration or, with ``--interleave``, one frame
-   after every few calibration clouds (:class:`Interleaved`). Then the runs are replayed in
+   after every few calibration clouds (:class:`ValDrive`). Then the runs are replayed in
    order (:func:`replay`): the MURAL and history predictors predict each run's sparse stage
    and end-to-end time from what they had observed before it, and the history predictor
    observes it. Errors are predicted minus measured; MURAL's are also given per stage, for
@@ -104,9 +104,10 @@ def measure_frame(model: Detector, index: int, cloud: PointCloud) -> list[ValRun
     return runs
 
 
-class Interleaved:
-    """``calibrate(after_cloud=...)``: one val frame measured after every ``every`` calibration
-    clouds, so that the val drive spans the calibration and a host that changes speed once,
+class ValDrive:
+    """The val drive, frame by frame in order (:meth:`next_frame`). As ``calibrate(after_cloud=
+    ...)`` (``--interleave``) it measures one frame after every ``every`` calibration clouds,
+    so that the drive spans the calibration and a host that changes speed once,
     between the fits and the frames, changes it for both (this shared host's probe moved by
     20-90% within each 20-minute run on 2026-12-20). It does not help against swings during
     the calibration: the fits then mix the speeds and every frame is judged against the mix
@@ -260,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     host = HostDrift(probe_res.name, args.max_drift)
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "before calibration"))
     path = args.out / "latency_model" / "latency.json"
-    val = Interleaved(model, val_frames, args.calib_samples * args.calib_passes)
+    val = ValDrive(model, val_frames, args.calib_samples * args.calib_passes)
     latency = calibrate(model, None, calib_frames, args.calib_samples, path, resume=False,
                         passes=args.calib_passes, after_cloud=val if args.interleave else None)
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after calibration"))

@@ -58,7 +58,7 @@ from mural.closedloop.cli import parse_vel_sigma
 from mural.closedloop.loop import DEFAULT_LOOP
 from mural.closedloop.methods import DEFAULT_SCORE
 from mural.closedloop.report import summarize
-from mural.closedloop.runner import StaleRunError, load_sim_setup, run_many
+from mural.closedloop.runner import ADDED_LOOP_FIELDS, StaleRunError, load_sim_setup, run_many
 from mural.closedloop.scenarios import SCENARIOS
 from mural.closedloop.score import ScoreThreshold, ScoreThresholdError
 from mural.eval.deadline import machine_info
@@ -93,9 +93,8 @@ def earlier_rows(path: Path, expect: dict[str, Any]) -> dict[ScoreThreshold, dic
     and planner (else ValueError naming the field): their runs need not exist any more."""
     d = json.loads(path.read_text())
     for key, want in expect.items():
-        # older files have no hold or creep: they ran without
-        have = d.get(key, 0.0 if key in ("stop_hold", "creep_speed") else
-                     False if key == "hold_ahead_only" else None)
+        # a planner setting older files lack: they ran with the value that reproduces them
+        have = d.get(key, ADDED_LOOP_FIELDS.get(("planner", key)))
         if have != want:
             raise ValueError(f"{path}: {key} {have!r}, not {want!r}; its rows answer another setup")
     return {ScoreThreshold.parse(t): row for t, row in d["thresholds"].items()}

@@ -17,12 +17,12 @@ def test_interleaved_measures_one_frame_every_few_clouds_in_order(monkeypatch) -
         return [latency.ValRun(index, None, None, [], 0.0)]
 
     monkeypatch.setattr(latency, "measure_frame", fake_measure)
-    val = latency.Interleaved(None, [SimpleNamespace(cloud=None)] * 3, clouds=10)  # every 3rd cloud
+    val = latency.ValDrive(None, [SimpleNamespace(cloud=None)] * 3, clouds=10)  # every 3rd cloud
     for _ in range(10):
         val()
     assert measured == [0, 1, 2]  # after clouds 3, 6 and 9, in drive order
     assert not val.next_frame()  # the drive is done; nothing is measured twice
-    short = latency.Interleaved(None, [SimpleNamespace(cloud=None)] * 4, clouds=2)  # more frames than clouds
+    short = latency.ValDrive(None, [SimpleNamespace(cloud=None)] * 4, clouds=2)  # more frames than clouds
     short(), short()
     assert [r.frame for r in short.runs] == [0, 1]
     while short.next_frame():  # the rest after the calibration

@@ -152,16 +152,16 @@ _DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoin
 
 #: Loop settings added after runs were recorded, with the value that reproduces those runs: a
 #: record without one is read as having that value (its behaviour then was that value's).
-_ADDED_LOOP_FIELDS: dict[tuple[str, str], Any] = {("tracker", "yaw_history"): 3,
-                                                  ("planner", "still_narrowest_yaw"): False,
-                                                  ("planner", "stop_hold"): 0.0,
-                                                  ("planner", "creep_speed"): 0.0,
-                                                  ("planner", "hold_ahead_only"): False}
+ADDED_LOOP_FIELDS: dict[tuple[str, str], Any] = {("tracker", "yaw_history"): 3,
+                                                 ("planner", "still_narrowest_yaw"): False,
+                                                 ("planner", "stop_hold"): 0.0,
+                                                 ("planner", "creep_speed"): 0.0,
+                                                 ("planner", "hold_ahead_only"): False}
 
 
 def _with_added_fields(loop: dict[str, Any]) -> dict[str, Any]:
     loop = {k: dict(v) if isinstance(v, dict) else v for k, v in loop.items()}
-    for (group, name), value in _ADDED_LOOP_FIELDS.items():
+    for (group, name), value in ADDED_LOOP_FIELDS.items():
         if isinstance(loop.get(group), dict):
             loop[group].setdefault(name, value)
     return loop
