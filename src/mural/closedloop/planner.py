@@ -215,7 +215,7 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         hold = (np.array([t.uid in held for t in tracks]) & holdable)[:, None]
         if cfg.hold_ahead_only:
             hold = hold & (near_end >= front)
-        conflict = relevant & ((lateral <= corridor) | hold)
+        conflict = own | (relevant & hold)
         creep = conflict & _creepable(tracks, ext, corridor, cfg)[:, None]
         stop = conflict & ~creep
         if stop.any():
