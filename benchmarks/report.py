@@ -361,6 +361,26 @@ def deadlines_section(d: dict, folder: str) -> list[str]:
             "`selection_rates.png`; tables `ablation.md`, `miss_rates.md` beside them.", ""]
 
 
+def runtime_ab_section(d: dict) -> list[str]:
+    """MURAL runtime variants side by side in measured timing."""
+    opts = {n: {k: v for k, v in o.items() if v != d["variants"].get("mural", {}).get(k)}
+            for n, o in d["variants"].items()}
+    deadlines = [q["deadline_s"] for q in d["results"][0]["points"]]
+    lines = ["## Runtime variants side by side, measured (`benchmarks/runtime_ab.py`)", "",
+             f"_{d['created']}, {_commit(d['commit'])}, {d['threads']} thread(s), "
+             f"`{d['checkpoint']}`, {d['num_frames']} val frames; every variant on every frame, "
+             "interleaved, with one latency file: mAP / miss rate per deadline. Across a row "
+             "is a setting's effect under the same host; between columns the host's phase "
+             "changes too._", "",
+             "| variant | " + " | ".join(f"{1e3 * x:.0f} ms" for x in deadlines) + " |",
+             "|---" * (len(deadlines) + 1) + "|"]
+    for r in d["results"]:
+        changed = ", ".join(f"{k}={v}" for k, v in opts.get(r["method"], {}).items())
+        cells = " | ".join(f"{q['mean_ap']:.3f} / {q['miss_rate']:.2f}" for q in r["points"])
+        lines.append(f"| {r['method']}{f' ({changed})' if changed else ''} | {cells} |")
+    return [*lines, ""]
+
+
 def late_frames_table(late: dict) -> list[str]:
     """MURAL's late frames per deadline, from the sweep's per-frame traces."""
     if not late:
@@ -500,6 +520,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "benchmarks/results/deadlines_pn_emulated --latency-dir benchmarks/results/deadlines_pn/latency "
      "--threads 1 --calib-samples 100 --deadlines 100:220:30",
      partial(deadlines_section, folder="deadlines_pn_emulated")),
+    ("runtime_ab_pp", "benchmarks/runtime_ab.py --deadlines 80,100,120,140,150 --variants mural "
+     "w30:overrun_window=30 w100:overrun_window=100 m20:time_margin=0.2", runtime_ab_section),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
     ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "
