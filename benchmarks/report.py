@@ -14,6 +14,7 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
+from mural.anytime.runtime import RuntimeOptions
 from mural.atomic import atomic_write_text
 from mural.eval.plots import ablation_table
 
@@ -363,8 +364,8 @@ def deadlines_section(d: dict, folder: str) -> list[str]:
 
 def runtime_ab_section(d: dict) -> list[str]:
     """MURAL runtime variants side by side in measured timing."""
-    opts = {n: {k: v for k, v in o.items() if v != d["variants"].get("mural", {}).get(k)}
-            for n, o in d["variants"].items()}
+    default = RuntimeOptions().to_dict()
+    opts = {n: {k: v for k, v in o.items() if v != default.get(k)} for n, o in d["variants"].items()}
     deadlines = [q["deadline_s"] for q in d["results"][0]["points"]]
     lines = ["## Runtime variants side by side, measured (`benchmarks/runtime_ab.py`)", "",
              f"_{d['created']}, {_commit(d['commit'])}, {d['threads']} thread(s), "
