@@ -45,22 +45,30 @@ def parse_variant(text: str) -> tuple[str, RuntimeOptions]:
     name, _, spec = text.partition(":")
     if not name:
         raise ValueError(f"variant {text!r}: give a name before the ':'")
-    fields = {f.name: f for f in dataclasses.fields(RuntimeOptions)}
+    fields = {f.name for f in dataclasses.fields(RuntimeOptions)}
     kw: dict[str, object] = {}
     for item in filter(None, spec.split(",")):
         key, eq, value = item.partition("=")
         if not eq or key not in fields:
             raise ValueError(f"variant {name!r}: {item!r} is not FIELD=VALUE with FIELD one of "
                              f"{sorted(fields)}")
-        kind = type(getattr(RuntimeOptions(), key))
-        try:
-            kw[key] = (value.lower() in ("1", "true", "yes")) if kind is bool else kind(value)
-        except ValueError:
-            raise ValueError(f"variant {name!r}: {key}={value!r}, expected {kind.__name__}") from None
+        kw[key] = _value(name, key, value)
     try:
         return name, RuntimeOptions(**kw)  # type: ignore[arg-type]
     except RuntimeOptionsError as err:
         raise ValueError(f"variant {name!r}: {err}") from None
+
+
+BOOLEANS = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+
+
+def _value(variant: str, key: str, text: str) -> object:
+    """``text`` as the type of ``RuntimeOptions``' field ``key``."""
+    kind = type(getattr(RuntimeOptions(), key))
+    try:
+        return BOOLEANS[text.lower()] if kind is bool else kind(text)
+    except (KeyError, ValueError):
+        raise ValueError(f"variant {variant!r}: {key}={text!r}, expected {kind.__name__}") from None
 
 
 def _shown(path: Path) -> str:

@@ -22,6 +22,7 @@ def test_a_variant_sets_the_named_fields_with_their_types() -> None:
     ("x:overrun=3", "not FIELD=VALUE"),
     ("x:overrun_window", "not FIELD=VALUE"),
     ("x:overrun_window=ten", "expected int"),
+    ("x:forecasting=maybe", "expected bool"),
     ("x:drift_alpha=2", "drift_alpha must be a weight"),
     (":time_margin=0.1", "give a name"),
 ])
