@@ -75,7 +75,7 @@ RESULTS = REPO / "benchmarks" / "results"
 METHODS = ("mural", "valo", "SS", "DS", "DS-APS", "DS-APS-DCO")
 
 
-def _frames(recipe: str, scenes: int, per_scene: int) -> list[Frame]:
+def recipe_frames(recipe: str, scenes: int, per_scene: int) -> list[Frame]:
     r = load_recipe(recipe)
     return list(iter_frames(r, recipe_seeds(r, scenes), per_scene))
 
@@ -85,8 +85,10 @@ def _latency_path(checkpoint: Path, folder: Path) -> Path:
     return folder / f"{sha256_file(checkpoint.with_suffix('.safetensors'))[:12]}.json"
 
 
-def _latency(model: nn.Module, checkpoint: Path, frames: list[Frame], samples: int,
-             folder: Path, passes: int) -> LatencyModel:
+def calibrated_latency(model: nn.Module, checkpoint: Path, frames: list[Frame], samples: int,
+                       folder: Path, passes: int) -> LatencyModel:
+    """The model's latency file in ``folder`` (keyed by its weights), calibrated on ``frames``
+    where missing or unfinished."""
     return calibrate(model, None, frames, samples, _latency_path(checkpoint, folder),
                      resume=True, plots=False, passes=passes)
 
@@ -284,12 +286,12 @@ def main(argv: list[str] | None = None) -> int:
         if (c := REPO / "runs" / f"pp_{s}" / "model.safetensors").exists()
     ]
     model = build_from_checkpoint(args.mural)
-    val = _frames("val", args.scenes, args.frames)
-    calib = _frames("train", args.calib_scenes, args.frames)
+    val = recipe_frames("val", args.scenes, args.frames)
+    calib = recipe_frames("train", args.calib_scenes, args.frames)
     latency_dir = args.latency_dir or args.out / "latency"
     mural_latency = _latency_path(args.mural, latency_dir)
     calibrated_now = not mural_latency.exists()
-    latency = _latency(model, args.mural, calib, args.calib_samples, latency_dir,
+    latency = calibrated_latency(model, args.mural, calib, args.calib_samples, latency_dir,
                        args.calib_passes)
     probe_res = min(model_resolutions(model), key=lambda r: r.pillar_size)
     host = HostDrift(probe_res.name, args.max_drift)
@@ -300,8 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     fixed_models = []
     for ck in fixed:
         m = build_from_checkpoint(ck)
-        fixed_models.append((_fixed_label(m), m, _latency(m, ck, calib, args.calib_samples,
-                                                          latency_dir, args.calib_passes)))
+        lat = calibrated_latency(m, ck, calib, args.calib_samples, latency_dir, args.calib_passes)
+        fixed_models.append((_fixed_label(m), m, lat))
     shas = {str(c): sha256_file(Path(c)) for c in [args.mural, *fixed]}
     spec = (_auto_deadlines_kept(model, [m for _, m, _ in fixed_models], val[: 2 * args.frames],
                                  args.out / "auto_deadlines.json", shas)

@@ -1,4 +1,5 @@
-"""Where a benchmark's numbers came from: the commit of this checkout.
+"""Where a benchmark's numbers came from: the commit of this checkout, and paths as a reader
+of the committed results can use them.
 
 Imported by the benchmark scripts as a sibling module (``python benchmarks/X.py`` puts this
 folder first on ``sys.path``).
@@ -29,3 +30,12 @@ def _git(*args: str) -> str:
     out = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, timeout=10,
                          check=True)
     return out.stdout.strip()
+
+
+def repo_path(path: Path) -> str:
+    """``path`` relative to the repository when inside it (results and READMEs are committed,
+    so an absolute path of one machine means nothing elsewhere), else as given."""
+    try:
+        return str(path.resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)

@@ -27,8 +27,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import torch
-from deadlines import _frames, _latency  # the same calibration and drive as the sweeps
-from provenance import git_commit
+from deadlines import calibrated_latency, recipe_frames  # the same as the sweeps'
+from provenance import git_commit, repo_path
 
 from mural.anytime.runtime import AnytimeDetector, RuntimeOptions, RuntimeOptionsError
 from mural.atomic import atomic_write_json
@@ -71,14 +71,6 @@ def _value(variant: str, key: str, text: str) -> object:
         raise ValueError(f"variant {variant!r}: {key}={text!r}, expected {kind.__name__}") from None
 
 
-def _shown(path: Path) -> str:
-    """The path as a reader of the results can use it: relative to the repository if inside."""
-    try:
-        return str(path.resolve().relative_to(REPO))
-    except ValueError:
-        return str(path)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, default=REPO / "reference" / "mural_pp_synth.safetensors")
@@ -99,9 +91,9 @@ def main(argv: list[str] | None = None) -> int:
         p.error(str(err))
     torch.set_num_threads(args.threads)
     model = build_from_checkpoint(args.checkpoint)
-    val = _frames("val", args.scenes, 10)
-    latency = _latency(model, args.checkpoint, _frames("train", 2, 10), args.calib_samples,
-                       args.latency_dir, args.calib_passes)
+    val = recipe_frames("val", args.scenes, 10)
+    latency = calibrated_latency(model, args.checkpoint, recipe_frames("train", 2, 10),
+                                 args.calib_samples, args.latency_dir, args.calib_passes)
     methods = [AnytimeDetector(model, latency, o, name=n) for n, o in variants]
 
     def report(deadline: float, points: list) -> None:  # each deadline takes minutes
@@ -114,14 +106,11 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(args.out, {
         "benchmark": "runtime_ab", "created": datetime.now(UTC).isoformat(timespec="seconds"),
         "commit": git_commit(), "machine": machine_info(), "threads": args.threads,
-        "checkpoint": _shown(args.checkpoint), "checkpoint_sha256": sha256_file(args.checkpoint),
+        "checkpoint": repo_path(args.checkpoint), "checkpoint_sha256": sha256_file(args.checkpoint),
         "latency_created": latency.created, "num_frames": len(val),
         "variants": {n: o.to_dict() for n, o in variants},
         "results": [r.to_dict() for r in results],
     })
-    for r in results:
-        print(f"{r.method:10s}", "  ".join(f"{1e3 * q.deadline_s:.0f} ms: mAP {q.mean_ap:.3f} "
-                                         f"miss {q.miss_rate:.2f}" for q in r.points))
     print(f"wrote {args.out}")
     return 0
 

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import repo_path  # noqa: E402
 from train_baselines import RUNS, Run  # noqa: E402
 
 from mural.anytime.synthesis import synthesize  # noqa: E402
@@ -219,14 +220,6 @@ class Entry:
     created: str = field(default_factory=lambda: time.strftime("%Y-%m-%dT%H:%M:%S%z"))
 
 
-def _shown(path: Path) -> str:
-    """``path`` relative to the repository when inside it (the README is committed)."""
-    try:
-        return str(path.resolve().relative_to(REPO))
-    except ValueError:
-        return str(path)
-
-
 def find_run(runs: Path, spec: Shipped) -> tuple[str, Path] | None:
     for name in spec.runs:
         if (runs / name / "model.safetensors").is_file():
@@ -332,7 +325,7 @@ def readme(man: dict[str, Any]) -> str:
             f"- data: simulator recipe `{r['data'].get('recipe')}`, "
             f"seeds {r['data'].get('seeds')}, "
             f"{r['data'].get('keyframes_per_scene')} keyframes per scene"
-            + (f", plus the frame caches {', '.join(_shown(Path(c)) for c in extra)}"
+            + (f", plus the frame caches {', '.join(repo_path(Path(c)) for c in extra)}"
                if (extra := r["data"].get("extra_caches")) else ""),
             f"- BatchNorm synthesis: {m['synthesis']}",
             *([f"- started from the final weights of run `{r['init_from']}`"
@@ -377,7 +370,7 @@ def ship(runs: Path, out: Path, limit: int = MAX_BYTES, specs: tuple[Shipped, ..
             continue
         found = find_run(runs, spec)
         if found is None:
-            msg = (f"{spec.name}: no finished run among {', '.join(spec.runs)} in {_shown(runs)} "
+            msg = (f"{spec.name}: no finished run among {', '.join(spec.runs)} in {repo_path(runs)} "
                    f"(no model.safetensors); skipped")
             if spec.required:
                 how = " or ".join(f"--runs {r}" for r in spec.runs)
@@ -388,7 +381,7 @@ def ship(runs: Path, out: Path, limit: int = MAX_BYTES, specs: tuple[Shipped, ..
             continue
         run, run_dir = found
         entry = build_one(spec, run, run_dir, out, recipes, limit)
-        print(f"{spec.name}: from {_shown(run_dir)} ({entry.size_bytes / 1e6:.2f} MB; "
+        print(f"{spec.name}: from {repo_path(run_dir)} ({entry.size_bytes / 1e6:.2f} MB; "
               f"{entry.synthesis})", flush=True)
         entries.append(entry)
     man = manifest(entries, skipped)
