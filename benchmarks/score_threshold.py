@@ -109,6 +109,9 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="multi-resolution model .safetensors")
     ap.add_argument("--latency", required=True, help="its latency JSON (`mural calibrate`)")
+    ap.add_argument("--force-latency", action="store_true",
+                    help="accept a latency JSON measured on other weights of the same model "
+                    "and grids (as closed_loop.py)")
     ap.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
                     help="the detector's velocity noise for the tracker (as closed_loop.py)")
     ap.add_argument("--thresholds", nargs="+", default=["0.3,0.4"],
@@ -148,7 +151,8 @@ def main() -> int:
         ap.error("--thresholds: give at least one")
 
     t0 = time.perf_counter()
-    base = load_sim_setup(args.checkpoint, args.latency, vel_sigma=args.vel_sigma)
+    base = load_sim_setup(args.checkpoint, args.latency, vel_sigma=args.vel_sigma,
+                          force_latency=args.force_latency)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     loop = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
         DEFAULT_LOOP.planner, still_narrowest_yaw=args.still_yaw == "narrowest",
@@ -170,6 +174,8 @@ def main() -> int:
         rows[thr] = summarize(records)["methods"][args.method]
     setup_info = {k: v for k, v in base.describe().items() if k != "score_threshold"}
     setup_info["latency_file"] = args.latency
+    if args.force_latency:  # only then: older outputs, all unforced, lack the field
+        setup_info["latency_forced"] = True
     expect = {"setup": setup_info, "method": args.method, "seeds": list(seeds),
               "still_yaw": args.still_yaw, "stop_hold": args.stop_hold,
               "creep_speed": args.creep_speed, "hold_ahead_only": not args.hold_anywhere}

@@ -14,15 +14,21 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from mural.atomic import atomic_write_bytes
 from mural.train.trainer import run_training
 
 REPO = Path(__file__).resolve().parents[1]
 
+
+
+class InitError(RuntimeError):
+    """A run's starting weights that cannot be had (the message says why)."""
 
 
 @dataclass(frozen=True)
@@ -32,7 +38,8 @@ class Run:
     shared_bn: bool = False
     epochs: int | None = None  # None: the config's
     # a run whose final weights start this one (fine-tuning), or a repository-relative
-    # .safetensors: a shipped model, whose synthesized slots a run can then train
+    # .safetensors: a shipped model, whose synthesized slots a run can then train; as
+    # PATH@REV, that file as committed at git revision REV (a shipped file this run replaced)
     init_from: str | None = None
     lr: float | None = None  # peak of the one-cycle schedule; None: the config's
     extra_caches: tuple[str, ...] = ()  # frame caches added to the data (repo-relative)
@@ -41,7 +48,26 @@ class Run:
 
     @property
     def starts_from_file(self) -> bool:
-        return self.init_from is not None and self.init_from.endswith(".safetensors")
+        return self.init_from is not None and self.init_from.partition("@")[0].endswith(".safetensors")
+
+    def init_file(self, runs_dir: Path) -> Path:
+        """The weights file this run starts from; a PATH@REV one is taken out of git into
+        ``runs_dir/.init`` (with its JSON beside it) the first time."""
+        assert self.init_from is not None and self.starts_from_file
+        path, _, rev = self.init_from.partition("@")
+        if not rev:
+            return REPO / path
+        out = runs_dir / ".init" / f"{Path(path).stem}@{rev}.safetensors"
+        for src, dst in ((path, out), (path.removesuffix(".safetensors") + ".json",
+                                       out.with_suffix(".json"))):
+            if not dst.exists():
+                blob = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:{src}"],
+                                      capture_output=True, check=False)
+                if blob.returncode:
+                    raise InitError(f"init_from {self.init_from}: git cannot show {rev}:{src} "
+                                     f"({blob.stderr.decode().strip()}); a full clone has it")
+                atomic_write_bytes(dst, blob.stdout)
+        return out
 
     def record_commands(self) -> list[str]:
         return [f"python benchmarks/drive_frames.py {a}" for a in self.record]
@@ -53,7 +79,7 @@ class Run:
         if self.lr is not None:
             out["lr"] = self.lr
         if self.init_from is not None:
-            out["init_from"] = str(REPO / self.init_from if self.starts_from_file
+            out["init_from"] = str(self.init_file(runs_dir) if self.starts_from_file
                                    else runs_dir / self.init_from / "model.safetensors")
         return out
 
@@ -140,15 +166,16 @@ RUNS: dict[str, Run] = {
     "mural_pp_drive4": Run(PP, ALL, epochs=1, init_from="mural_pp_drive3", lr=0.001,
                            extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
                            record=DRIVE4_RECORD),
-    # The shipped mural_pp_drive with 0.4 m trained instead of synthesized: at 8 m/s (a
-    # 150 ms deadline) MURAL runs the 0.4 m slot on 67% of its hazard frames (88% in its
-    # collision runs), and fixed 0.4 m alone collides 9/30, on four of the five truck and
-    # merge seeds where MURAL collides (2026-12-17). The slot starts from its synthesized
-    # BatchNorm; one gentle cycle on drive4's recordings. Not shipped: in the closed loop
-    # (10 seeds per hazard) MURAL with it collided 8/30 and fixed 0.4 m 9/30, against the
-    # shipped model's 7/30 and 9/30 (2026-12-17), so the synthesized slot is not the cause.
+    # The mural_pp_drive shipped until 2026-12-20 (run mural_pp_drive, commit 044968f) with
+    # 0.4 m trained instead of synthesized: at 8 m/s (a 150 ms deadline) MURAL runs the 0.4 m
+    # slot on most hazard frames, and its one collision left (merge seed 5) came from 0.4 m
+    # boxes that did not see the car cut in. The slot starts from its synthesized BatchNorm;
+    # one gentle cycle on drive4's recordings, recorded again under the planner of
+    # 2026-12-20 (under the planner of 2026-12-17 MURAL with it had collided 8/30, against
+    # the then shipped model's 7/30). Shipped as mural_pp_drive since 2026-12-20: closed-loop
+    # MURAL 0/30 in the hazards (docs/RESULTS.md).
     "mural_pp_drive04": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
-                            init_from="reference/mural_pp_drive.safetensors", lr=0.001,
+                            init_from="reference/mural_pp_drive.safetensors@044968f", lr=0.001,
                             extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
                             record=DRIVE4_RECORD),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
@@ -190,9 +217,13 @@ def main(argv: list[str] | None = None) -> int:
         if out.exists() and not resume:
             # A run that died before its first checkpoint: nothing to keep.
             shutil.rmtree(out)
+        try:
+            train_overrides = run.train_overrides(Path(args.out))
+        except InitError as err:
+            print(f"{name}: error: {err}", file=sys.stderr)
+            return 2
         result = run_training(REPO / run.config, out, resume=resume, resolutions_override=run.sizes,
-                              shared_bn=run.shared_bn,
-                              train_overrides=run.train_overrides(Path(args.out)),
+                              shared_bn=run.shared_bn, train_overrides=train_overrides,
                               data_overrides=run.data_overrides(),
                               head_overrides=run.head_overrides(), progress=False)
         print(f"{name}: {result.steps} steps, {(time.time() - t0) / 60:.1f} min this call", flush=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 from pathlib import Path
 
 import pytest
@@ -161,6 +162,31 @@ def test_a_run_started_from_a_shipped_model_is_its_own_chain(tmp_path: Path) -> 
         "python benchmarks/train_baselines.py --runs promote")
     start = runs["promote"].train_overrides(tmp_path)["init_from"]
     assert Path(start) == ship_models.REPO / "reference" / "mural_pp_drive.safetensors"
+
+
+def test_a_run_started_from_a_committed_file_takes_it_out_of_git(tmp_path: Path) -> None:
+    """PATH@REV: the file as committed at REV (a shipped model the run has since replaced),
+    with its JSON, so the retrain line reproduces the run; a revision git lacks is named."""
+    run = ship_models.Run("c.yaml", [0.25], init_from="reference/mural_pp_synth.safetensors@HEAD")
+    assert run.starts_from_file
+    start = Path(run.train_overrides(tmp_path)["init_from"])
+    assert start.parent == tmp_path / ".init"
+    assert sha256_file(start) == sha256_file(REPO / "reference" / "mural_pp_synth.safetensors")
+    assert load_meta(start).arch == "pointpillars"
+    bad = ship_models.Run("c.yaml", [0.25], init_from="reference/mural_pp_synth.safetensors@nosuchrev")
+    init_error = sys.modules[ship_models.Run.__module__].InitError  # train_baselines
+    with pytest.raises(init_error, match="git cannot show nosuchrev:reference/mural_pp_synth"):
+        bad.train_overrides(tmp_path)
+
+
+def test_a_model_may_name_its_synthesized_grids(tmp_path: Path) -> None:
+    """Shipped.grids replaces the rule (which would add one between every trained pair)."""
+    _fake_run(tmp_path / "runs" / "four", THREE | {"pillar_sizes": [0.2, 0.25, 0.4, 0.5]})
+    spec = ship_models.Shipped("m", ("four",), grids=(48,))
+    entry = ship_models.build_one(spec, "four", tmp_path / "runs" / "four", tmp_path, {})
+    assert [(r["grid"][0], r["kind"]) for r in entry.resolutions] == [
+        (80, "trained"), (64, "trained"), (40, "trained"), (32, "trained"), (48, "synthesized")]
+    assert entry.synthesis == "synthesized grids [48]"
 
 
 def test_refresh_commands_rewrites_only_the_retrain_lines(shipped: tuple[Path, dict],

@@ -326,9 +326,18 @@ def test_file_for_other_resolutions_is_refused(calibrated: tuple[Detector, Path]
     fewer = model_resolutions(model)[:2]
     with pytest.raises(LatencyFileError, match="0.500 m.*the model runs"):
         load_latency(out, model, fewer)
-    synth = [*fewer, Resolution(model_resolutions(model)[2].grid, synthesized=True)]
-    with pytest.raises(LatencyFileError, match="synthesized"):
+
+
+def test_a_slot_of_another_kind_is_stale_unless_forced(calibrated: tuple[Detector, Path]) -> None:
+    """Trained where the file has it synthesized (or the other way round): other weights at the
+    same grid, so refused as stale, accepted when forced, and looked up by its grid."""
+    model, out = calibrated
+    trained = model_resolutions(model)
+    synth = [*trained[:2], Resolution(trained[2].grid, synthesized=True)]
+    with pytest.raises(StaleLatencyError, match="0.500 m trained in the file, synthesized in the model"):
         load_latency(out, model, synth)
+    latency = load_latency(out, model, synth, force=True)
+    assert latency.entry(synth[2]) is latency.entry(trained[2])
 
 
 def test_stale_file_is_refused_unless_forced(calibrated: tuple[Detector, Path]) -> None:

@@ -10,7 +10,8 @@ at every resolution).
 
 On disk: JSON with a schema version, times in milliseconds (keys end in ``_ms``). In the
 library: seconds. :func:`load_latency` refuses a file for another model, another resolution
-list or another schema, and a stale one (weights changed since calibration) unless forced.
+list or another schema, and a stale one (weights changed since calibration, or a slot trained
+that was synthesized, or the other way round) unless forced.
 """
 
 from __future__ import annotations
@@ -348,14 +349,15 @@ def resolution_from_json(d: dict[str, Any]) -> Resolution:
 
 @functools.lru_cache(maxsize=1024)
 def resolution_key(r: Resolution) -> tuple[Any, ...]:
-    """What identifies a resolution across files: its grid and its BN slot kind. Memoised
-    (resolutions are frozen): the scheduler looks entries up per candidate, every frame."""
+    """What identifies a resolution's latency across files: its grid. Not its BN slot kind:
+    a trained and a synthesized slot at one grid run the same layers on the same cells, and
+    differ in weights only (which :func:`load_latency` checks apart). Memoised (resolutions
+    are frozen): the scheduler looks entries up per candidate, every frame."""
     g = r.grid
     return (
         g.shape,
         tuple(round(v, 6) for v in g.point_range),
         tuple(round(v, 9) for v in g.cell_size),
-        r.synthesized,
     )
 
 
@@ -553,7 +555,7 @@ def load_latency(
         if resolutions is None:
             resolutions = model_resolutions(model)
     if resolutions is not None:
-        _check_resolutions(path, latency, resolutions)
+        _check_resolutions(path, latency, resolutions, force)
     return latency
 
 
@@ -574,15 +576,30 @@ def _check_model(path: Path, latency: LatencyModel, model: nn.Module, force: boo
 
 
 def _check_resolutions(
-    path: Path, latency: LatencyModel, resolutions: Sequence[Resolution]
+    path: Path, latency: LatencyModel, resolutions: Sequence[Resolution], force: bool
 ) -> None:
-    have = [resolution_key(r) for r in latency.resolutions]
-    want = [resolution_key(r) for r in resolutions]
+    have = {resolution_key(r): r for r in latency.resolutions}
+    want = {resolution_key(r): r for r in resolutions}
     if sorted(have) != sorted(want):
         raise LatencyFileError(
             f"{path}: measured for resolutions [{_describe(latency.resolutions)}], the model "
             f"runs [{_describe(resolutions)}]; recalibrate"
         )
+    # Same grids, other slot kinds (e.g. a slot since trained): other weights, same cost.
+    kinds = [k for k in want if want[k].synthesized != have[k].synthesized]
+    if kinds and not force:
+        differ = ", ".join(
+            f"{want[k].name} m {_slot_kind(have[k])} in the file, {_slot_kind(want[k])} in the model"
+            for k in kinds
+        )
+        raise StaleLatencyError(
+            f"{path}: BatchNorm slots differ ({differ}); recalibrate, or pass force=True to "
+            "use it anyway (a grid's cost does not depend on its slot kind)"
+        )
+
+
+def _slot_kind(r: Resolution) -> str:
+    return "synthesized" if r.synthesized else "trained"
 
 
 def percentile(values: Sequence[float], q: float) -> float:
