@@ -6,8 +6,7 @@ made by ``benchmarks/train_baselines.py``) is copied, with BatchNorm slots synth
 three or more trained pillar sizes, one between each pair of neighbouring trained sizes
 (their geometric mean) and one coarser than the coarsest (x 1.28), each snapped to a grid that
 is a whole multiple of the network stride. PointPillars 0.25 / 0.32 / 0.5 m gets 0.286, 0.400
-and 0.615 m (grids 224, 160, 104). A model may name its grids instead (``Shipped.grids``): the
-closed loop's gets 224 and 104 beside its trained 0.4 m, the grids its latency profile has.
+and 0.615 m (grids 224, 160, 104).
 
 Writes ``OUT/NAME.{safetensors,json}`` per model (at most 10 MB each, else it stops and says
 so), ``OUT/MANIFEST.json`` (files, hashes, sizes, resolutions, the training recipe and its
@@ -66,21 +65,16 @@ class Shipped:
     runs: tuple[str, ...]
     required: bool = False
     description: str = ""
-    # grid sides to synthesize instead of the module doc's rule (kept to a latency profile's)
-    grids: tuple[int, ...] | None = None
 
 
 SHIPPED: tuple[Shipped, ...] = (
     Shipped("mural_pp_synth", ("mural_pp", "mural_pp_ft2", "mural_pp_ft"), True,
             "MURAL PointPillars: one set of weights for 0.25 / 0.32 / 0.5 m pillars "
             "(resolution-aware BatchNorm), plus synthesized resolutions"),
-    Shipped("mural_pp_drive", ("mural_pp_drive04", "mural_pp_drive"), False,
+    Shipped("mural_pp_drive", ("mural_pp_drive",), False,
             "MURAL PointPillars for the closed loop: mural_pp_ft after one more cycle on the "
             "train recipe plus keyframes of oracle drives through the closed-loop scenarios at "
-            "seeds 1000-1005 (evaluation uses 0-9), then (run mural_pp_drive04) 0.4 m trained "
-            "as a fourth size in one more cycle with the hazards' and dense urban's drives at "
-            "seeds 1000-1015 kept densely; synthesized at 0.286 and 0.615 m only, the grids of "
-            "the closed loop's latency profile", grids=(224, 104)),
+            "seeds 1000-1005 (evaluation uses 0-9)"),
     Shipped("pillarnet_synth", ("mural_pn", "mural_pn_ft2", "mural_pn_ft", "pn_0.250"), False,
             "PillarNet (sparse 2-D pillar backbone): MURAL multi-resolution from the first of "
             "mural_pn, mural_pn_ft2, mural_pn_ft that is trained, else the fixed 0.25 m baseline"),
@@ -261,7 +255,7 @@ def build_one(spec: Shipped, run: str, run_dir: Path, out: Path,
     src = run_dir / "model.safetensors"
     config, _, meta = load_checkpoint(src)
     why_not = can_synthesize(meta)
-    grids = [] if why_not else list(spec.grids) if spec.grids is not None else synthesis_grids(
+    grids = [] if why_not else synthesis_grids(
         config, [r for r in meta.resolutions if not r.synthesized], meta.resolutions)
     if spec.required and (why_not or len(grids) < 3):
         raise ShipError(f"{src}: {spec.name} needs at least 3 synthesized resolutions; "
@@ -334,7 +328,9 @@ def readme(man: dict[str, Any]) -> str:
             + (f", plus the frame caches {', '.join(repo_path(Path(c)) for c in extra)}"
                if (extra := r["data"].get("extra_caches")) else ""),
             f"- BatchNorm synthesis: {m['synthesis']}",
-            *([_started_from(r)] if r.get("init_from") else []),
+            *([f"- started from the final weights of run `{r['init_from']}`"
+               + (f" ({r['init_train_seconds'] / 3600:.2f} h of training)"
+                  if "init_train_seconds" in r else "")] if r.get("init_from") else []),
             f"- retrain: `{r['command']}`",
             "",
             "| pillar size (m) | grid | slot |",
@@ -346,15 +342,6 @@ def readme(man: dict[str, Any]) -> str:
     if man["skipped"]:
         lines += ["## Not built", ""] + [f"- {s}" for s in man["skipped"]] + [""]
     return "\n".join(lines)
-
-
-def _started_from(recipe: dict[str, Any]) -> str:
-    path, _, rev = recipe["init_from"].partition("@")
-    if path.endswith(".safetensors"):
-        return f"- started from `{path}`" + (f" as committed at `{rev}`" if rev else "")
-    return (f"- started from the final weights of run `{path}`"
-            + (f" ({recipe['init_train_seconds'] / 3600:.2f} h of training)"
-               if "init_train_seconds" in recipe else ""))
 
 
 def ship(runs: Path, out: Path, limit: int = MAX_BYTES, specs: tuple[Shipped, ...] = SHIPPED,

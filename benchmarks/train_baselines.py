@@ -166,14 +166,16 @@ RUNS: dict[str, Run] = {
     "mural_pp_drive4": Run(PP, ALL, epochs=1, init_from="mural_pp_drive3", lr=0.001,
                            extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
                            record=DRIVE4_RECORD),
-    # The mural_pp_drive shipped until 2026-12-20 (run mural_pp_drive, commit 044968f) with
-    # 0.4 m trained instead of synthesized: at 8 m/s (a 150 ms deadline) MURAL runs the 0.4 m
-    # slot on most hazard frames, and its one collision left (merge seed 5) came from 0.4 m
-    # boxes that did not see the car cut in. The slot starts from its synthesized BatchNorm;
-    # one gentle cycle on drive4's recordings, recorded again under the planner of
-    # 2026-12-20 (under the planner of 2026-12-17 MURAL with it had collided 8/30, against
-    # the then shipped model's 7/30). Shipped as mural_pp_drive since 2026-12-20: closed-loop
-    # MURAL 0/30 in the hazards (docs/RESULTS.md).
+    # The shipped mural_pp_drive (as committed at 044968f) with 0.4 m trained instead of
+    # synthesized: at 8 m/s (a 150 ms deadline) MURAL runs the 0.4 m slot on most hazard
+    # frames, and its one collision left (merge seed 5) came from 0.4 m boxes that did not
+    # see the car cut in. The slot starts from its synthesized BatchNorm; one gentle cycle on
+    # drive4's recordings. Not shipped (2026-12-17): MURAL with it collided 8/30 against the
+    # then shipped model's 7/30. Recorded and trained again under the planner of 2026-12-20:
+    # on the evaluation seeds MURAL 0/30 (dense urban 10/10, median 38.64 s), but on the
+    # selection seeds 2000-2009 (benchmarks/score_threshold.py, threshold 0.3 chosen over
+    # 0.4's 7/30) 4/30 (jaywalker 1, merge 2, truck 1) against the shipped model's 0/30:
+    # over all 60 hazard runs it is the worse model, so still not shipped.
     "mural_pp_drive04": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
                             init_from="reference/mural_pp_drive.safetensors@044968f", lr=0.001,
                             extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),

@@ -179,16 +179,6 @@ def test_a_run_started_from_a_committed_file_takes_it_out_of_git(tmp_path: Path)
         bad.train_overrides(tmp_path)
 
 
-def test_a_model_may_name_its_synthesized_grids(tmp_path: Path) -> None:
-    """Shipped.grids replaces the rule (which would add one between every trained pair)."""
-    _fake_run(tmp_path / "runs" / "four", THREE | {"pillar_sizes": [0.2, 0.25, 0.4, 0.5]})
-    spec = ship_models.Shipped("m", ("four",), grids=(48,))
-    entry = ship_models.build_one(spec, "four", tmp_path / "runs" / "four", tmp_path, {})
-    assert [(r["grid"][0], r["kind"]) for r in entry.resolutions] == [
-        (80, "trained"), (64, "trained"), (40, "trained"), (32, "trained"), (48, "synthesized")]
-    assert entry.synthesis == "synthesized grids [48]"
-
-
 def test_refresh_commands_rewrites_only_the_retrain_lines(shipped: tuple[Path, dict],
                                                           tmp_path: Path) -> None:
     ref, _ = shipped
