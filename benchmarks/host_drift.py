@@ -20,6 +20,7 @@ from dataclasses import asdict, dataclass, field
 
 from torch import nn
 
+from mural.anytime.heap import keep_freed_memory
 from mural.anytime.timing import apply_resolution, run_timed
 from mural.types import PointCloud, Resolution
 
@@ -68,8 +69,12 @@ class HostDrift:
 
 def probe(model: nn.Module, cloud: PointCloud, resolution: Resolution, label: str,
           runs: int = DEFAULT_RUNS) -> ProbeBlock:
-    """Time ``cloud`` end to end ``runs`` times at ``resolution`` (after one untimed run). The
-    model is left at ``resolution``."""
+    """Time ``cloud`` end to end ``runs`` times at ``resolution`` (after one untimed run), under
+    the malloc policy of calibration and measured timing. The model is left at ``resolution``."""
+    # Without the policy, the first block of a process (before calibration sets it) paid page
+    # faults the later ones did not: 159-215 ms against 119-124 ms after calibration (latency.py,
+    # PillarNet 0.32 m, 2026-12-20), a "drift" of 60% that was this script's own doing.
+    keep_freed_memory()
     apply_resolution(model, resolution)
     run_timed(model, cloud)  # the first run after a switch is slower
     ms = [1e3 * run_timed(model, cloud).times.total for _ in range(runs)]

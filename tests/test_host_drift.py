@@ -27,7 +27,9 @@ def test_a_steady_host_passes_and_a_drifting_one_is_named() -> None:
     assert json.loads(json.dumps(slowed.to_json()))["ok"] is False
 
 
-def test_probe_times_one_frame_in_a_block_and_leaves_the_resolution_set(tmp_path) -> None:  # noqa: ANN001
+def test_probe_times_one_frame_in_a_block_and_leaves_the_resolution_set(tmp_path, monkeypatch) -> None:  # noqa: ANN001
+    """Under calibration's malloc policy, set before the first timed run: a block before
+    calibration must time the same process as the blocks after it."""
     from _tiny_runtime import build_tiny, random_cloud
 
     from mural.anytime.latency import model_resolutions
@@ -35,9 +37,14 @@ def test_probe_times_one_frame_in_a_block_and_leaves_the_resolution_set(tmp_path
     torch.set_num_threads(1)
     model, _ = build_tiny(tmp_path)
     coarsest = max(model_resolutions(model), key=lambda r: r.pillar_size)
+    events: list[str] = []
+    monkeypatch.setattr(hd, "keep_freed_memory", lambda: events.append("policy") or True)
+    timed = hd.run_timed
+    monkeypatch.setattr(hd, "run_timed", lambda m, c: events.append("run") or timed(m, c))
     block = hd.probe(model, random_cloud(2000, 1), coarsest, "before", runs=4)
     assert block.label == "before" and len(block.runs_ms) == 4 and block.median_ms > 0
     assert model.grid == coarsest.grid
+    assert events == ["policy"] + ["run"] * 5  # one untimed run, then the block
 
 
 def test_the_calibration_probe_is_kept_beside_the_latency_file(tmp_path) -> None:  # noqa: ANN001
