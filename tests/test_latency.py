@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from mural.anytime import calibrate as calib
-from mural.anytime.calibrate import CalibrationError, calibrate, sample_cloud
+from mural.anytime.calibrate import CalibrationError, calibrate, merge_passes, sample_cloud
 from mural.anytime.latency import (
     SCHEMA_VERSION,
     FitError,
@@ -27,7 +27,7 @@ from mural.anytime.latency import (
 from mural.models.config import ModelConfig
 from mural.models.detector import Detector
 from mural.ops.sparse import sparse_convs
-from mural.types import PointCloud, Resolution
+from mural.types import PointCloud, Resolution, StageTimes
 
 SIZES = [0.25, 0.4, 0.5]
 
@@ -433,6 +433,25 @@ def test_passes_take_each_samples_fastest_dense_and_post(
                     plots=False, dense_width_samples=2, passes=1)
     assert one.passes == 1
     assert next(e for e in one.entries if e.resolution.name == "0.400").stage_p99.dense > 1.0
+
+
+def test_passes_take_each_samples_median_pfe_and_sparse_layers() -> None:
+    """One slow pass (a host phase, a process warming up) is outvoted by two others."""
+    from mural.anytime.timing import LayerTiming
+
+    def sample(repeat: int, pfe: float, layer: float) -> calib.Sample:
+        return calib.Sample(0, "0.250", 100, StageTimes(pfe, 2 * layer, 0.05 + repeat, 0.01),
+                            (LayerTiming("a", 10, 10, layer), LayerTiming("b", 10, 5, layer)),
+                            repeat=repeat)
+
+    (merged,) = merge_passes([sample(0, 0.030, 0.014), sample(1, 0.020, 0.010),
+                              sample(2, 0.021, 0.011)])
+    assert merged.times.pfe == 0.021 and merged.times.sparse == 0.022
+    assert [t.seconds for t in merged.layers] == [0.011, 0.011]
+    assert [t.num_out for t in merged.layers] == [10, 5]
+    assert merged.times.dense == 0.05  # dense and post: still the fastest pass
+    two = merge_passes([sample(0, 0.030, 0.014), sample(1, 0.020, 0.010)])[0]
+    assert two.times.pfe == pytest.approx(0.025)
 
 
 def test_zero_passes_is_refused(tmp_path: Path) -> None:

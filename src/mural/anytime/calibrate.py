@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from statistics import median
 from typing import Any
 
 import numpy as np
@@ -299,8 +300,9 @@ def calibrate(
     ``resolutions`` default to :func:`model_resolutions`. ``dense_widths`` crop widths are
     timed on the first ``dense_width_samples`` samples; with ``dco`` every sample also times
     the dense-CNN optimisation's dense and post stages. With ``passes`` > 1 every sample is
-    measured again in later passes over all of them, and its dense and post times (all
-    their variants) are the minimum over the passes (:func:`merge_passes`). The model is
+    measured again in later passes over all of them; its dense and post times (all their
+    variants) are the minimum over the passes, its PFE and sparse-layer times the median
+    (:func:`merge_passes`). The model is
     left in eval mode at its first resolution. ``after_cloud`` is called each time a sample
     cloud has run at every resolution (``benchmarks/latency.py --interleave`` times its
     validation frames there, so that the fits and the frames they are judged on share the
@@ -397,33 +399,41 @@ def _finished(path: Path, model: nn.Module, res: Sequence[Resolution],
 def merge_passes(samples: Sequence[Sample]) -> list[Sample]:
     """One sample per (sample, resolution): the first pass's, with its dense and post times
     (full width, per crop width, and on the dense-CNN optimisation's path) the minimum over
-    the passes that measured it.
+    the passes that measured it, and its PFE and sparse-layer times the median.
 
-    Why the minimum: those stages run the same convolutions whatever the cloud (at one crop
-    width), so their spread across samples on a shared host is mostly other programs taking
-    the cores; their p99, the scheduler's bound, is then set by one or two interrupted
-    samples (15 ms above the typical dense time at PillarNet's 0.25 m, 2026-12-17).
-    Passes run minutes apart, so a burst of load rarely hits one sample in both. PFE and the
-    sparse layers keep the first pass's times: their fits are robust to interrupted samples
-    (:func:`mural.anytime.latency.fit_quadratic`), and the runtime's margin covers their
-    noise."""
+    Why the minimum for dense and post: those stages run the same convolutions whatever the
+    cloud (at one crop width), so their spread across samples on a shared host is mostly
+    other programs taking the cores; their p99, the scheduler's bound, is then set by one or
+    two interrupted samples (15 ms above the typical dense time at PillarNet's 0.25 m,
+    2026-12-17). Passes run minutes apart, so a burst of load rarely hits one sample in both.
+
+    Why the median for PFE and the sparse layers: their fits predict a frame's typical time,
+    so the minimum would be optimistic; but the first pass alone carries whatever phase the
+    host was in. In five three-pass PillarNet calibrations here (2026-12-20) the first pass's
+    sparse time was more than 10% off the sample's median in 22-39% of the samples and more
+    than 20% off in 4-30% (one run: 23-43% slower on its first 75 samples, the same on the
+    rest). The median of three outvotes one pass's phase; of two it is their mean."""
     groups: dict[tuple[int, str], list[Sample]] = {}
     for s in samples:
         groups.setdefault((s.sample, s.resolution), []).append(s)
-    out = []
-    for group in groups.values():
-        first = min(group, key=lambda s: s.repeat)
-        if len(group) == 1:
-            out.append(first)
-            continue
-        times = replace(first.times, dense=min(s.times.dense for s in group),
-                        post=min(s.times.post for s in group))
-        widths = {w: min(s.dense_by_width[w] for s in group if w in s.dense_by_width)
-                  for w in first.dense_by_width}
-        dcos = [s.dco for s in group if s.dco is not None]
-        dco = (min(d[0] for d in dcos), min(d[1] for d in dcos)) if dcos else None
-        out.append(replace(first, times=times, dense_by_width=widths, dco=dco))
-    return out
+    return [_merged(group) for group in groups.values()]
+
+
+def _merged(group: list[Sample]) -> Sample:
+    first = min(group, key=lambda s: s.repeat)
+    if len(group) == 1:
+        return first
+    times = replace(first.times, pfe=median(s.times.pfe for s in group),
+                    sparse=median(s.times.sparse for s in group),
+                    dense=min(s.times.dense for s in group),
+                    post=min(s.times.post for s in group))
+    layers = tuple(replace(layer, seconds=median(s.layers[i].seconds for s in group))
+                   for i, layer in enumerate(first.layers))
+    widths = {w: min(s.dense_by_width[w] for s in group if w in s.dense_by_width)
+              for w in first.dense_by_width}
+    dcos = [s.dco for s in group if s.dco is not None]
+    dco = (min(d[0] for d in dcos), min(d[1] for d in dcos)) if dcos else None
+    return replace(first, times=times, layers=layers, dense_by_width=widths, dco=dco)
 
 
 def _warm_up(model: nn.Module, res: Sequence[Resolution], cloud: PointCloud, n: int) -> None:
