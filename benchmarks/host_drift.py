@@ -71,9 +71,8 @@ def probe(model: nn.Module, cloud: PointCloud, resolution: Resolution, label: st
           runs: int = DEFAULT_RUNS) -> ProbeBlock:
     """Time ``cloud`` end to end ``runs`` times at ``resolution`` (after one untimed run), under
     the malloc policy of calibration and measured timing. The model is left at ``resolution``."""
-    # Without the policy, the first block of a process (before calibration sets it) paid page
-    # faults the later ones did not: 159-215 ms against 119-124 ms after calibration (latency.py,
-    # PillarNet 0.32 m, 2026-12-20), a "drift" of 60% that was this script's own doing.
+    # The block before calibration would otherwise time another malloc policy than the blocks
+    # after it (calibration sets it), and compare the two as the host's drift.
     keep_freed_memory()
     apply_resolution(model, resolution)
     run_timed(model, cloud)  # the first run after a switch is slower
