@@ -43,7 +43,13 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from mural.anytime.calibrate import calibrate, fit_latency, merge_passes, read_samples  # noqa: E402
+from mural.anytime.calibrate import (  # noqa: E402
+    PASS_MERGE,
+    calibrate,
+    fit_latency,
+    merge_passes,
+    read_samples,
+)
 from mural.anytime.emulate import LayerCounts, MaxPoolEmulator  # noqa: E402
 from mural.anytime.latency import model_resolutions  # noqa: E402
 from mural.anytime.predictors import (  # noqa: E402
@@ -233,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="used with random weights when the checkpoint does not exist")
     p.add_argument("--calib-samples", type=int, default=60)
     p.add_argument("--calib-passes", type=int, default=2,
-                   help="calibration passes (dense and post: each sample's minimum over them)")
+                   help="calibration passes (dense and post: each sample's minimum over them; "
+                   "PFE and sparse: the median)")
     p.add_argument("--calib-scenes", type=int, default=3)
     p.add_argument("--val-scenes", type=int, default=2)
     p.add_argument("--frames", type=int, default=10, help="keyframes per scene")
@@ -284,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine(), "model": source, "arch": model.config.arch,
         "model_sha256": sha256_file(Path(args.checkpoint)) if Path(args.checkpoint).is_file() else None,
         "calibration": {"samples_per_resolution": args.calib_samples, "passes": args.calib_passes,
-                        "frames": len(calib_frames)},
+                        "pass_merge": PASS_MERGE, "frames": len(calib_frames)},
         "val_frames": len(val_frames), "interleaved": args.interleave, "resolutions": results,
         "overhead_ms": over, "overhead_share_of_finest_median_e2e": share,
         "host_drift": host.to_json(),

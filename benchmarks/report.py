@@ -201,12 +201,17 @@ def multires_section(d: dict) -> list[str]:
     return lines
 
 
+#: latency.json files from before it recorded ``calibration.pass_merge``
+OLD_PASS_MERGE = "dense and post: each sample's minimum over them; PFE and sparse: the first pass's"
+
+
 def latency_section(d: dict) -> list[str]:
     lines = ["## Latency prediction and scheduling overhead (`benchmarks/latency.py`)", "",
              _machine_line(d), "", f"Model: {d['model']} ({d['arch']}); calibration "
              f"{d['calibration']['samples_per_resolution']} samples per resolution on train "
-             f"frames in {d['calibration'].get('passes', 1)} pass(es) (dense and post: each "
-             f"sample's minimum over them); {d['val_frames']} val frames per resolution"
+             f"frames in {d['calibration'].get('passes', 1)} pass(es) ("
+             f"{d['calibration'].get('pass_merge', OLD_PASS_MERGE)}); "
+             f"{d['val_frames']} val frames per resolution"
              f"{' timed between calibration samples (`--interleave`)' if d.get('interleaved') else ''}"
              "; torch on "
              f"{d.get('machine', {}).get('threads', '?')} thread(s). p95 of |predicted - "

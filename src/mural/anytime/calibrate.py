@@ -396,6 +396,11 @@ def _finished(path: Path, model: nn.Module, res: Sequence[Resolution],
     return latency if same else None
 
 
+#: How :func:`merge_passes` combines passes, as benchmark outputs record it (files without
+#: the record: dense and post the minimum, PFE and sparse the first pass's).
+PASS_MERGE = "dense and post: each sample's minimum over them; PFE and sparse: the median"
+
+
 def merge_passes(samples: Sequence[Sample]) -> list[Sample]:
     """One sample per (sample, resolution): the first pass's, with its dense and post times
     (full width, per crop width, and on the dense-CNN optimisation's path) the minimum over
