@@ -258,8 +258,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="calibration samples per resolution (default 40; the p99s of so few "
                    "are close to their maximum, so on a noisy host use more)")
     p.add_argument("--calib-passes", type=int, default=2,
-                   help="calibration passes; dense and post times are each sample's minimum "
-                   "over them (default 2, see mural calibrate --passes)")
+                   help="calibration passes (default 2, see mural calibrate --passes)")
     p.add_argument("--out", type=Path, default=RESULTS / "deadlines_pp",
                    help="folder for per-method results, latency files, figures and tables")
     p.add_argument("--methods", nargs="+", default=list(METHODS),

@@ -239,8 +239,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="used with random weights when the checkpoint does not exist")
     p.add_argument("--calib-samples", type=int, default=60)
     p.add_argument("--calib-passes", type=int, default=2,
-                   help="calibration passes (dense and post: each sample's minimum over them; "
-                   "PFE and sparse: the median)")
+                   help=f"calibration passes ({PASS_MERGE})")
     p.add_argument("--calib-scenes", type=int, default=3)
     p.add_argument("--val-scenes", type=int, default=2)
     p.add_argument("--frames", type=int, default=10, help="keyframes per scene")

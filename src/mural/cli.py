@@ -356,7 +356,8 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--passes", type=int, default=2,
                      help="passes over the samples; dense and post times are each sample's "
                      "minimum over them, so that another program's burst of load does not "
-                     "set their p99 (default 2; 1: one pass, as the paper)")
+                     "set their p99, and PFE and sparse times the median, so that no one "
+                     "pass's host phase sets their fits (default 2; 1: one pass, as the paper)")
     cal.add_argument("--device", default="cpu", help="cpu or cuda (default cpu)")
     cal.add_argument("--no-resume", action="store_true", help="start over instead of resuming")
     cal.add_argument("--no-progress", action="store_true", help="no progress bar")
