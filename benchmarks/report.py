@@ -218,11 +218,13 @@ def latency_section(d: dict) -> list[str]:
              "measured| in ms (`benchmarks/results/latency_error_cdf.png`). Dense error: median of "
              "predicted (the stage's calibration p99) - measured, how far the p99 stands above "
              "the typical dense time; noise floor: p95 of |rerun - run| / sqrt 2 of one frame's "
-             "end-to-end time, what even a perfect predictor would miss by.", "",
+             "end-to-end time, what even a perfect predictor would miss by (over the median "
+             "e2e: the least share of it the e2e MURAL p95 could reach on this host).", "",
              *_host_drift_lines(d, "the errors below measure the host, not the predictor"),
              "| resolution | sparse MURAL | sparse history | e2e MURAL | e2e history "
-             "| median e2e ms | e2e MURAL p95 / median e2e | dense error ms | noise floor ms |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "| median e2e ms | e2e MURAL p95 / median e2e | dense error ms | noise floor ms "
+             "| noise floor / median e2e |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in d["resolutions"].items():
         e = r["p95_abs_error_ms"]
         dense = r.get("median_stage_error_ms", {}).get("dense")
@@ -230,7 +232,8 @@ def latency_section(d: dict) -> list[str]:
         lines.append(f"| {name} | {e['sparse_mural']:.1f} | {e['sparse_history']:.1f} "
                      f"| {e['e2e_mural']:.1f} | {e['e2e_history']:.1f} | {r['median_e2e_ms']:.0f} "
                      f"| {r['e2e_mural_p95_over_median_e2e']:.3f} | {_f(dense, '.1f')} "
-                     f"| {_f(floor, '.1f')} |")
+                     f"| {_f(floor, '.1f')} "
+                     f"| {_f(None if floor is None else floor / r['median_e2e_ms'], '.3f')} |")
     lines += _fit_loss_table(d)
     lines += _drift_table(d)
     lines += ["", "| scheduler variant | median ms per frame | share of finest median e2e |",
