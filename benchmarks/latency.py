@@ -18,8 +18,14 @@
    ``host_drift.ok: false``, and the script exits with status 3: a host that changed speed
    between the fits and the frames shows up as prediction error that no predictor could fix.
 
-Writes ``latency.json``, ``latency_error_cdf.png`` and the latency model (``latency_model/``) in
-``--out`` (default ``benchmarks/results``).
+Writes ``latency.json``, ``latency_error_cdf.png`` and the latency model (``latency_model/``, with
+the calibration samples and the measured val drive, ``val_runs.jsonl``) in ``--out`` (default
+``benchmarks/results``).
+
+5. ``--rescore`` times nothing: it fits the samples in ``--out`` again with this code and
+   replays the kept val drive, into ``latency_rescored.json`` (the measured run's times,
+   overhead and host probes as they were). On a host whose speed rarely holds, a change of
+   the fits is judged on a run that was steady, without waiting for another steady window.
 
     python benchmarks/latency.py --checkpoint reference/pillarnet_synth.safetensors \
         --calib-samples 200 --threads 1 [--interleave]
@@ -28,11 +34,12 @@ Writes ``latency.json``, ``latency_error_cdf.png`` and the latency model (``late
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import statistics
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import matplotlib
@@ -45,13 +52,14 @@ from tqdm import tqdm  # noqa: E402
 
 from mural.anytime.calibrate import (  # noqa: E402
     PASS_MERGE,
+    CalibrationError,
     calibrate,
     fit_latency,
     merge_passes,
     read_samples,
 )
 from mural.anytime.emulate import LayerCounts, MaxPoolEmulator  # noqa: E402
-from mural.anytime.latency import model_resolutions  # noqa: E402
+from mural.anytime.latency import load_latency, model_resolutions, now_iso  # noqa: E402
 from mural.anytime.predictors import (  # noqa: E402
     DriftCorrected,
     DriftTracker,
@@ -96,6 +104,37 @@ class ValRun:
     times: StageTimes
     counts: list[LayerCounts]
     repeat_total: float  # s: the same frame again, right after (the host's own jitter)
+
+    def to_json(self) -> dict:
+        return {"frame": self.frame, "resolution": self.res.name, **self.times.as_ms(),
+                "counts": [[c.name, c.num_in, c.num_out] for c in self.counts],
+                "repeat_total_ms": 1e3 * self.repeat_total}
+
+    @staticmethod
+    def from_json(d: dict, resolutions: dict[str, Resolution]) -> ValRun:
+        times = StageTimes(*(1e-3 * float(d[f"{s}_ms"]) for s in ("pfe", "sparse", "dense", "post")))
+        counts = [LayerCounts(str(n), int(a), int(b)) for n, a, b in d["counts"]]
+        return ValRun(int(d["frame"]), resolutions[d["resolution"]], times, counts,
+                      1e-3 * float(d["repeat_total_ms"]))
+
+
+class RescoreError(RuntimeError):
+    """A folder that ``--rescore`` cannot score again (the message says what is missing)."""
+
+
+def write_val_runs(path: Path, runs: list[ValRun], val_scenes: int, frames: int) -> None:
+    """The measured val drive, so that :func:`rescore` can predict it again under a new fit."""
+    header = {"val_scenes": val_scenes, "frames_per_scene": frames}
+    atomic_write(path, lambda p: p.write_text(
+        "".join(json.dumps(x) + "\n" for x in [header, *(r.to_json() for r in runs)])))
+
+
+def read_val_runs(path: Path, resolutions: dict[str, Resolution]) -> tuple[dict, list[ValRun]]:
+    if not path.is_file():
+        raise RescoreError(f"{path}: no measured val drive to rescore (latency.py writes it "
+                           "since 2026-12-20)")
+    lines = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return lines[0], [ValRun.from_json(d, resolutions) for d in lines[1:]]
 
 
 def measure_frame(model: Detector, index: int, cloud: PointCloud) -> list[ValRun]:
@@ -256,10 +295,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-drift", type=float, default=DEFAULT_TOLERANCE,
                    help="largest change of the host probe's block median between calibration "
                    f"and validation that still counts as one host (default {DEFAULT_TOLERANCE})")
+    p.add_argument("--rescore", action="store_true",
+                   help="time nothing: fit the calibration samples in --out again with this "
+                   "code and predict its measured val drive again, into "
+                   "--out/latency_rescored.json (to judge a change of the fits on a run whose "
+                   "host was steady, without timing on a host that is not)")
     args = p.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     model, source = load_model(args.checkpoint, args.config)
+    if args.rescore:
+        try:
+            return rescore(model, args.out)
+        except (RescoreError, CalibrationError, OSError, KeyError, ValueError) as err:
+            print(f"latency: error: --rescore {args.out}: {err}", file=sys.stderr)
+            return 2
+    return measure(model, source, args)
+
+
+def measure(model: Detector, source: str, args: argparse.Namespace) -> int:
     train, val = load_recipe("train"), load_recipe("val")
     calib_frames = list(iter_frames(train, recipe_seeds(train, args.calib_scenes), args.frames))
     val_frames = list(iter_frames(val, recipe_seeds(val, args.val_scenes), args.frames))
@@ -276,12 +330,9 @@ def main(argv: list[str] | None = None) -> int:
         while val.next_frame():
             bar.update(1)
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after the val drive"))
+    write_val_runs(path.with_name("val_runs.jsonl"), val.runs, args.val_scenes, args.frames)
     emulator = MaxPoolEmulator.from_detector(model)
-    least_squares = fit_latency(model, latency.resolutions, merge_passes(read_samples(path)),
-                                robust=False)
-    results = replay(val.runs, val_frames, MuralPredictor(latency, emulator),
-                     HistoryPredictor(latency), MuralPredictor(least_squares, emulator),
-                     DriftTracker(RuntimeOptions().drift_alpha))
+    results = score(model, latency, read_samples(path), val.runs, val_frames, emulator)
     over = overhead(model, val_frames, latency, emulator)
     finest = min(results, key=float)
     share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}
@@ -295,12 +346,51 @@ def main(argv: list[str] | None = None) -> int:
         "overhead_ms": over, "overhead_share_of_finest_median_e2e": share,
         "host_drift": host.to_json(),
     })
-    for name, r in results.items():
-        print(name, {k: round(v, 2) for k, v in r["p95_abs_error_ms"].items()},
-              f"median e2e {r['median_e2e_ms']:.1f} ms")
+    _print_results(results)
     print({k: round(v, 2) for k, v in over.items()})
     print(host.verdict(), file=sys.stdout if host.ok else sys.stderr)
     return 0 if host.ok else 3
+
+
+def score(model: Detector, latency, samples, runs: list[ValRun], frames,
+          emulator: MaxPoolEmulator) -> dict:
+    """Replay the measured runs under ``latency`` (Huber fits) and a least-squares fit of the
+    same samples."""
+    least_squares = fit_latency(model, latency.resolutions, merge_passes(samples), robust=False)
+    return replay(runs, frames, MuralPredictor(latency, emulator), HistoryPredictor(latency),
+                  MuralPredictor(least_squares, emulator),
+                  DriftTracker(RuntimeOptions().drift_alpha))
+
+
+def rescore(model: Detector, out: Path) -> int:
+    """``--rescore``: the run in ``out`` fitted again with this code; its measurements (val
+    times, overhead, host probes) stay as they were."""
+    measured = json.loads((out / "latency.json").read_text())
+    path = out / "latency_model" / "latency.json"
+    old = load_latency(path, model, force=True)
+    samples = read_samples(path)
+    latency = replace(fit_latency(model, old.resolutions, merge_passes(samples)), passes=old.passes)
+    header, runs = read_val_runs(path.with_name("val_runs.jsonl"),
+                                 {r.name: r for r in old.resolutions})
+    val = load_recipe("val")
+    frames = list(iter_frames(val, recipe_seeds(val, header["val_scenes"]),
+                              header["frames_per_scene"]))
+    results = score(model, latency, samples, runs, frames, MaxPoolEmulator.from_detector(model))
+    measured["calibration"]["pass_merge"] = PASS_MERGE
+    atomic_write_json(out / "latency_rescored.json", {
+        **measured, "resolutions": results,
+        "rescored": {"created": now_iso(), "from": str(out / "latency.json"),
+                     "note": "fits of this code on the run's own samples; every time measured "
+                     "then (val drive, overhead, host probes) as it was"}})
+    _print_results(results)
+    print(f"wrote {out / 'latency_rescored.json'}")
+    return 0
+
+
+def _print_results(results: dict) -> None:
+    for name, r in results.items():
+        print(name, {k: round(v, 2) for k, v in r["p95_abs_error_ms"].items()},
+              f"median e2e {r['median_e2e_ms']:.1f} ms")
 
 
 if __name__ == "__main__":

@@ -28,3 +28,35 @@ def test_interleaved_measures_one_frame_every_few_clouds_in_order(monkeypatch) -
     while short.next_frame():  # the rest after the calibration
         pass
     assert [r.frame for r in short.runs] == [0, 1, 2, 3]
+
+
+def test_rescore_predicts_the_measured_drive_again_under_the_fits_of_this_code(tmp_path) -> None:
+    """A run's val drive is kept; --rescore refits its own samples and replays it. With the
+    code unchanged, the rescored errors are the measured run's; a run without a kept drive
+    is named, not a traceback."""
+    import json
+
+    import torch
+    from _tiny_runtime import build_tiny
+
+    from mural.models.checkpoint import save_checkpoint
+
+    torch.set_num_threads(1)
+    model, _ = build_tiny(tmp_path / "tiny")
+    save_checkpoint(tmp_path / "tiny" / "model", model)
+    ckpt = tmp_path / "tiny" / "model.safetensors"
+    out = tmp_path / "run"
+    common = ["--checkpoint", str(ckpt), "--out", str(out), "--threads", "1"]
+    rc = latency.main([*common, "--calib-samples", "4", "--calib-passes", "2", "--calib-scenes",
+                       "1", "--val-scenes", "1", "--frames", "1", "--max-drift", "100"])
+    assert rc == 0 and (out / "latency_model" / "val_runs.jsonl").is_file()
+    assert latency.main([*common, "--rescore"]) == 0
+    measured = json.loads((out / "latency.json").read_text())
+    again = json.loads((out / "latency_rescored.json").read_text())
+    assert again["rescored"]["from"].endswith("latency.json")
+    assert again["host_drift"] == measured["host_drift"]
+    for name, r in measured["resolutions"].items():
+        for key in ("e2e_mural", "sparse_mural", "e2e_history"):
+            assert again["resolutions"][name]["errors_ms"][key] == r["errors_ms"][key]
+    (out / "latency_model" / "val_runs.jsonl").unlink()
+    assert latency.main([*common, "--rescore"]) == 2
