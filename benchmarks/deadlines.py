@@ -50,7 +50,7 @@ from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
 from mural.anytime.scheduler import sort_finest_first
 from mural.atomic import atomic_write_json
 from mural.baselines.fixed import fixed_detector
-from mural.data.sim import iter_frames, load_recipe, recipe_seeds
+from mural.data.sim import recipe_frames
 from mural.eval.deadline import (
     DEFAULT_PERIOD,
     build_methods,
@@ -73,11 +73,6 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 # "mural" is the full runtime, i.e. the ablation's last row: not run twice.
 METHODS = ("mural", "valo", "SS", "DS", "DS-APS", "DS-APS-DCO")
-
-
-def recipe_frames(recipe: str, scenes: int, per_scene: int) -> list[Frame]:
-    r = load_recipe(recipe)
-    return list(iter_frames(r, recipe_seeds(r, scenes), per_scene))
 
 
 def _latency_path(checkpoint: Path, folder: Path) -> Path:

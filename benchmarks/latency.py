@@ -70,7 +70,7 @@ from mural.anytime.runtime import RuntimeOptions, prepare_cloud  # noqa: E402
 from mural.anytime.scheduler import DynamicScheduler, StaticScheduler  # noqa: E402
 from mural.anytime.timing import apply_resolution, run_timed  # noqa: E402
 from mural.atomic import atomic_write, atomic_write_json  # noqa: E402
-from mural.data.sim import iter_frames, load_recipe, recipe_seeds  # noqa: E402
+from mural.data.sim import recipe_frames  # noqa: E402
 from mural.models.checkpoint import build_from_checkpoint, sha256_file  # noqa: E402
 from mural.models.detector import Detector  # noqa: E402
 from mural.train.config import load_run_config  # noqa: E402
@@ -314,9 +314,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def measure(model: Detector, source: str, args: argparse.Namespace) -> int:
-    train, val = load_recipe("train"), load_recipe("val")
-    calib_frames = list(iter_frames(train, recipe_seeds(train, args.calib_scenes), args.frames))
-    val_frames = list(iter_frames(val, recipe_seeds(val, args.val_scenes), args.frames))
+    calib_frames = recipe_frames("train", args.calib_scenes, args.frames)
+    val_frames = recipe_frames("val", args.val_scenes, args.frames)
     probe_res = min(model_resolutions(model), key=lambda r: r.pillar_size)
     host = HostDrift(probe_res.name, args.max_drift)
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "before calibration"))
@@ -332,7 +331,8 @@ def measure(model: Detector, source: str, args: argparse.Namespace) -> int:
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after the val drive"))
     write_val_runs(path.with_name("val_runs.jsonl"), val.runs, args.val_scenes, args.frames)
     emulator = MaxPoolEmulator.from_detector(model)
-    results = score(model, latency, read_samples(path), val.runs, val_frames, emulator)
+    results = score(model, latency, merge_passes(read_samples(path)), val.runs, val_frames,
+                    emulator)
     over = overhead(model, val_frames, latency, emulator)
     finest = min(results, key=float)
     share = {k: v / results[finest]["median_e2e_ms"] for k, v in over.items()}
@@ -352,11 +352,11 @@ def measure(model: Detector, source: str, args: argparse.Namespace) -> int:
     return 0 if host.ok else 3
 
 
-def score(model: Detector, latency, samples, runs: list[ValRun], frames,
+def score(model: Detector, latency, merged, runs: list[ValRun], frames,
           emulator: MaxPoolEmulator) -> dict:
     """Replay the measured runs under ``latency`` (Huber fits) and a least-squares fit of the
-    same samples."""
-    least_squares = fit_latency(model, latency.resolutions, merge_passes(samples), robust=False)
+    same samples (``merged``: :func:`merge_passes` of them)."""
+    least_squares = fit_latency(model, latency.resolutions, merged, robust=False)
     return replay(runs, frames, MuralPredictor(latency, emulator), HistoryPredictor(latency),
                   MuralPredictor(least_squares, emulator),
                   DriftTracker(RuntimeOptions().drift_alpha))
@@ -368,14 +368,12 @@ def rescore(model: Detector, out: Path) -> int:
     measured = json.loads((out / "latency.json").read_text())
     path = out / "latency_model" / "latency.json"
     old = load_latency(path, model, force=True)
-    samples = read_samples(path)
-    latency = replace(fit_latency(model, old.resolutions, merge_passes(samples)), passes=old.passes)
+    merged = merge_passes(read_samples(path))
+    latency = replace(fit_latency(model, old.resolutions, merged), passes=old.passes)
     header, runs = read_val_runs(path.with_name("val_runs.jsonl"),
                                  {r.name: r for r in old.resolutions})
-    val = load_recipe("val")
-    frames = list(iter_frames(val, recipe_seeds(val, header["val_scenes"]),
-                              header["frames_per_scene"]))
-    results = score(model, latency, samples, runs, frames, MaxPoolEmulator.from_detector(model))
+    frames = recipe_frames("val", header["val_scenes"], header["frames_per_scene"])
+    results = score(model, latency, merged, runs, frames, MaxPoolEmulator.from_detector(model))
     measured["calibration"]["pass_merge"] = PASS_MERGE
     atomic_write_json(out / "latency_rescored.json", {
         **measured, "resolutions": results,

@@ -27,11 +27,12 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import torch
-from deadlines import calibrated_latency, recipe_frames  # the same as the sweeps'
+from deadlines import calibrated_latency  # the same calibration as the sweeps'
 from provenance import git_commit, repo_path
 
 from mural.anytime.runtime import AnytimeDetector, RuntimeOptions, RuntimeOptionsError
 from mural.atomic import atomic_write_json
+from mural.data.sim import recipe_frames
 from mural.eval.deadline import machine_info, model_max_dist, run_deadline_benchmarks
 from mural.models.checkpoint import build_from_checkpoint, sha256_file
 

@@ -3,7 +3,7 @@
 from mural.data.sim.geometry import points_in_boxes, points_in_boxes_mask
 from mural.data.sim.lidar import CastScene, Lidar, MeshLayer, Scan
 from mural.data.sim.recipe import Recipe, RecipeError, load_recipe, recipe_names, recipe_seeds
-from mural.data.sim.scene import EgoPath, generate_world, iter_frames, simulate_scene
+from mural.data.sim.scene import EgoPath, generate_world, iter_frames, recipe_frames, simulate_scene
 from mural.data.sim.world import SceneObject, World, build_cast_scene, make_distractor, make_target
 
 __all__ = [
@@ -22,6 +22,7 @@ __all__ = [
     "load_recipe",
     "make_distractor",
     "make_target",
+    "recipe_frames",
     "points_in_boxes",
     "points_in_boxes_mask",
     "recipe_names",

@@ -40,7 +40,7 @@ from mural.data.sim.geometry import (
     yaw_of,
 )
 from mural.data.sim.lidar import Lidar, Scan
-from mural.data.sim.recipe import Recipe
+from mural.data.sim.recipe import Recipe, load_recipe, recipe_seeds
 from mural.data.sim.world import (
     CLASS_MEAN_SIZE,
     CYCLE_HEIGHT,
@@ -620,3 +620,9 @@ def iter_frames(recipe: Recipe, seeds: Iterable[int], num_keyframes: int) -> Ite
         for _, frame in _run(recipe, seed, num_keyframes, scene_name(recipe, seed), False, False):
             if frame is not None:
                 yield frame
+
+
+def recipe_frames(recipe: str, scenes: int, keyframes: int) -> list[Frame]:
+    """The keyframes of the first ``scenes`` scenes of the named recipe (its seeds in order)."""
+    r = load_recipe(recipe)
+    return list(iter_frames(r, recipe_seeds(r, scenes), keyframes))
