@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from mural.atomic import atomic_write_json
-from mural.data.sim import iter_frames, load_recipe, recipe_seeds
+from mural.data.sim import recipe_frames
 from mural.eval.evaluate import evaluate_model
 from mural.models.checkpoint import build_from_checkpoint
 from mural.train.log import read_training_log
@@ -70,8 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenes", type=int, default=10, help="val scenes (default 10)")
     p.add_argument("--frames", type=int, default=10, help="keyframes per val scene (default 10)")
     args = p.parse_args(argv)
-    recipe = load_recipe("val")
-    frames = list(iter_frames(recipe, recipe_seeds(recipe, args.scenes), args.frames))
+    frames = recipe_frames("val", args.scenes, args.frames)
     results: dict[str, object] = {}
     for run_dir in sorted(Path(args.runs_dir).iterdir()):
         ckpt = run_dir / "model.safetensors"

@@ -31,7 +31,7 @@ import torch
 from mural.anytime.dense_opt import run_dense_optimised
 from mural.anytime.timing import apply_resolution
 from mural.atomic import atomic_write_json
-from mural.data.sim import iter_frames, load_recipe, recipe_seeds
+from mural.data.sim import recipe_frames
 from mural.eval.metrics import evaluate
 from mural.models.checkpoint import build_from_checkpoint
 from mural.models.detector import Detector
@@ -177,8 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
-    recipe = load_recipe("val")
-    frames = list(iter_frames(recipe, recipe_seeds(recipe, args.scenes), args.keyframes))
+    frames = recipe_frames("val", args.scenes, args.keyframes)
     torch.manual_seed(0)
     random_model = Detector(load_run_config(CONFIG).model).eval()
     results: dict[str, object] = {

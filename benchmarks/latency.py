@@ -17,6 +17,8 @@
    block medians differ by more than ``--max-drift`` the JSON is still written, marked
    ``host_drift.ok: false``, and the script exits with status 3: a host that changed speed
    between the fits and the frames shows up as prediction error that no predictor could fix.
+   Each block, the calibration and the val drive also record the CPU steal share (the
+   hypervisor's; ``host_drift.StealMeter``).
 
 Writes ``latency.json``, ``latency_error_cdf.png`` and the latency model (``latency_model/``, with
 the calibration samples and the measured val drive, ``val_runs.jsonl``) in ``--out`` (default
@@ -78,7 +80,7 @@ from mural.types import PointCloud, Resolution, StageTimes  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from baselines import machine  # noqa: E402
-from host_drift import DEFAULT_TOLERANCE, HostDrift, probe  # noqa: E402
+from host_drift import DEFAULT_TOLERANCE, HostDrift, StealMeter, probe  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -321,13 +323,17 @@ def measure(model: Detector, source: str, args: argparse.Namespace) -> int:
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "before calibration"))
     path = args.out / "latency_model" / "latency.json"
     val = ValDrive(model, val_frames, args.calib_samples * args.calib_passes)
+    steal = StealMeter()
     latency = calibrate(model, None, calib_frames, args.calib_samples, path, resume=False,
                         passes=args.calib_passes, after_cloud=val if args.interleave else None)
+    host.phase_steal["calibration"] = steal.share()
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after calibration"))
+    steal = StealMeter()
     with tqdm(total=len(val_frames), initial=val.done,
               desc="val drive", unit="frame", leave=False) as bar:
         while val.next_frame():
             bar.update(1)
+    host.phase_steal["the val drive"] = steal.share()
     host.blocks.append(probe(model, val_frames[0].cloud, probe_res, "after the val drive"))
     write_val_runs(path.with_name("val_runs.jsonl"), val.runs, args.val_scenes, args.frames)
     emulator = MaxPoolEmulator.from_detector(model)

@@ -39,7 +39,7 @@ def child(checkpoint: Path, latency: Path, scenes: int, frames: int, policy: boo
     import mural.anytime.runtime as runtime_module
     from mural.anytime.heap import keep_freed_memory
     from mural.anytime.latency import load_latency
-    from mural.data.sim import iter_frames, load_recipe, recipe_seeds
+    from mural.data.sim import recipe_frames
     from mural.models.checkpoint import build_from_checkpoint
 
     torch.set_num_threads(1)
@@ -48,8 +48,7 @@ def child(checkpoint: Path, latency: Path, scenes: int, frames: int, policy: boo
         runtime_module.keep_freed_memory = lambda: False
     model = build_from_checkpoint(checkpoint)
     runtime = runtime_module.AnytimeDetector(model, load_latency(latency, model))
-    recipe = load_recipe("val")
-    drive = list(iter_frames(recipe, recipe_seeds(recipe, scenes), frames))
+    drive = recipe_frames("val", scenes, frames)
     rows = []
     for i, frame in enumerate(drive * 2):  # the first pass warms up; the second counts
         deadline = DEADLINES_MS[i % len(DEADLINES_MS)] / 1e3

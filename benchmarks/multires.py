@@ -36,7 +36,7 @@ from baselines import evaluate_at, machine  # noqa: E402
 from mural.anytime.synthesis import bn_parameter_means, synthesize  # noqa: E402
 from mural.anytime.synthesis_plot import plot_bn_parameters  # noqa: E402
 from mural.atomic import atomic_write_json  # noqa: E402
-from mural.data.sim import iter_frames, load_recipe, recipe_seeds  # noqa: E402
+from mural.data.sim import recipe_frames  # noqa: E402
 from mural.models.checkpoint import build_from_checkpoint  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -180,8 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--archs: unknown {sorted(bad)}; choose from {', '.join(ARCHS)}")
     if args.mural_run and len(archs) != 1:
         p.error("--mural-run names one architecture's run: give --archs too")
-    recipe = load_recipe("val")
-    frames = list(iter_frames(recipe, recipe_seeds(recipe, args.scenes), args.frames))
+    frames = recipe_frames("val", args.scenes, args.frames)
     out = RESULTS / "multires.json"
     old = earlier_tables(out, len(frames))
     tables = {a: t for a, t in old.items() if a not in archs}

@@ -248,10 +248,20 @@ def _host_drift_lines(d: dict, consequence: str) -> list[str]:
     h = d.get("host_drift")
     if h is None:
         return ["Host probe: not recorded (this run predates `benchmarks/host_drift.py`).", ""]
-    meds = ", ".join(f"{b['label']} {b['median_ms']:.1f} ms" for b in h["blocks"])
+    meds = ", ".join(f"{b['label']} {b['median_ms']:.1f} ms{_steal(b.get('steal_share'))}"
+                     for b in h["blocks"])
     verdict = "steady" if h["ok"] else f"**DRIFTED: {consequence}**"
-    return [f"Host probe ({h['resolution']} m, one val frame end to end): {meds}; drift "
-            f"{100 * h['drift']:.1f}% against a tolerance of {100 * h['tolerance']:.0f}%: {verdict}.", ""]
+    lines = [f"Host probe ({h['resolution']} m, one val frame end to end): {meds}; drift "
+             f"{100 * h['drift']:.1f}% against a tolerance of {100 * h['tolerance']:.0f}%: {verdict}."]
+    if phases := h.get("phase_steal"):
+        lines.append("CPU steal (the hypervisor's share of the VM's CPU time): " + ", ".join(
+            f"{'n/a' if v is None else f'{100 * v:.1f}%'} over {k}" for k, v in phases.items()) + ".")
+    return [*lines, ""]
+
+
+def _steal(share: float | None) -> str:
+    """A probe block's steal share (runs before it was recorded have none)."""
+    return "" if share is None else f" (steal {100 * share:.1f}%)"
 
 
 def _fit_loss_table(d: dict) -> list[str]:

@@ -64,3 +64,38 @@ def test_the_calibration_probe_is_kept_beside_the_latency_file(tmp_path) -> None
     # a later invocation reuses the calibration, so it reads the probe of its time back
     assert deadlines._calibration_probe(block, path, calibrated_now=False) == fresh
     assert taken == ["after calibration"]
+
+
+def _stat_file(tmp_path, steal: int, total_rest: int):  # noqa: ANN001, ANN202
+    """A /proc/stat whose first line has ``steal`` and, in user time, ``total_rest``."""
+    path = tmp_path / "stat"
+    path.write_text(f"cpu  {total_rest} 0 0 0 0 0 0 {steal} 50 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n")
+    return path
+
+
+def test_the_steal_share_is_the_hypervisors_part_of_the_cpu_time_between_reads(tmp_path) -> None:  # noqa: ANN001
+    stat = _stat_file(tmp_path, steal=100, total_rest=900)
+    assert hd.cpu_jiffies(stat) == (100, 1000)  # guest time (50) is already in user: not added
+    meter = hd.StealMeter(stat)
+    assert meter.share() is None  # no CPU time has passed: no share, not a division by zero
+    _stat_file(tmp_path, steal=130, total_rest=1170)  # 300 jiffies more, 30 of them stolen
+    assert abs(meter.share() - 0.1) < 1e-12
+    # a kernel without the file or with another layout: unknown, never a crash
+    assert hd.cpu_jiffies(tmp_path / "missing") is None
+    (tmp_path / "odd").write_text("intr 1 2 3\n")
+    assert hd.cpu_jiffies(tmp_path / "odd") is None and hd.StealMeter(tmp_path / "odd").share() is None
+
+
+def test_the_verdict_and_json_carry_the_steal_of_blocks_and_phases() -> None:
+    drift = _with([200.0, 300.0])
+    drift.blocks[0].steal_share = 0.012
+    drift.phase_steal = {"calibration": 0.25, "the val drive": None}
+    v = drift.verdict()
+    assert "b0 200.0 ms (steal 1.2%)" in v and "b1 300.0 ms (steal n/a)" in v
+    assert "steal 25.0% over calibration" in v and "steal n/a over the val drive" in v
+    back = json.loads(json.dumps(drift.to_json()))
+    assert back["phase_steal"] == {"calibration": 0.25, "the val drive": None}
+    assert back["blocks"][0]["steal_share"] == 0.012
+    # a probe file written before the field existed still loads
+    old = {k: v for k, v in back["blocks"][1].items() if k != "steal_share"}
+    assert hd.ProbeBlock(**old).steal_share is None

@@ -30,3 +30,15 @@ def test_latency_table_gives_the_noise_floor_as_a_share_of_the_median() -> None:
     row = next(line for line in report.latency_section(d) if line.startswith(f"| {name} |"))
     want = r["e2e_noise_floor_p95_ms"] / r["median_e2e_ms"]
     assert row.rstrip(" |").endswith(f"{want:.3f}")
+
+
+def test_host_lines_give_the_cpu_steal_where_the_run_recorded_it() -> None:
+    block = {"label": "before calibration", "at": "t", "median_ms": 150.0, "runs_ms": [150.0]}
+    d = {"host_drift": {"resolution": "0.250", "tolerance": 0.05, "drift": 0.0, "ok": True,
+                        "blocks": [block]}}
+    assert not any("steal" in line for line in report._host_drift_lines(d, "why"))  # older run
+    block["steal_share"] = 0.031
+    d["host_drift"]["phase_steal"] = {"calibration": 0.2, "the val drive": None}
+    text = "\n".join(report._host_drift_lines(d, "why"))
+    assert "before calibration 150.0 ms (steal 3.1%)" in text
+    assert "20.0% over calibration" in text and "n/a over the val drive" in text

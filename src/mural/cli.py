@@ -103,10 +103,9 @@ def _eval_frames(args: argparse.Namespace) -> list:
         from mural.data.sources import open_source
 
         return list(open_source(args.data, split=args.split, sweeps=args.sweeps))
-    from mural.data.sim import iter_frames, load_recipe, recipe_seeds
+    from mural.data.sim import recipe_frames
 
-    recipe = load_recipe(args.recipe)
-    return list(iter_frames(recipe, recipe_seeds(recipe, args.scenes), args.frames))
+    return recipe_frames(args.recipe, args.scenes, args.frames)
 
 
 # ---------------------------------------------------------------- train / eval

@@ -173,11 +173,10 @@ def velocity_sigma(model: Any, scenes: int = 4, frames: int = 10) -> float:
     reference models learn velocity poorly (mAVE of several m/s), and trusting their
     near-zero velocity for a crossing truck hides its approach until it is in the lane.
     1 m/s (the tracker's default) when the keyframes give no estimate (no true positives)."""
-    from mural.data.sim import iter_frames, load_recipe, recipe_seeds
+    from mural.data.sim import recipe_frames
     from mural.eval.evaluate import evaluate_model
 
-    recipe = load_recipe("val")
-    val = list(iter_frames(recipe, recipe_seeds(recipe, scenes), frames))
+    val = recipe_frames("val", scenes, frames)
     finest = min((r for r in model.resolutions if not r.synthesized), key=lambda r: r.pillar_size)
     vel = float(evaluate_model(model, val, finest.pillar_size).metrics.tp.vel)
     return vel if math.isfinite(vel) and vel > 0 else 1.0
