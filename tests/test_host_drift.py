@@ -99,3 +99,13 @@ def test_the_verdict_and_json_carry_the_steal_of_blocks_and_phases() -> None:
     # a probe file written before the field existed still loads
     old = {k: v for k, v in back["blocks"][1].items() if k != "steal_share"}
     assert hd.ProbeBlock(**old).steal_share is None
+
+
+def test_host_watch_summary_ranks_block_medians_against_steal() -> None:
+    watch = load_benchmark("host_watch")
+    s = watch.summary([100.0, 130.0, 110.0, 150.0], [0.01, 0.05, 0.02, 0.08])
+    assert s["spearman_median_vs_steal"] == 1.0  # slower block, more steal, every time
+    assert s["slowest_over_fastest"] == 1.5 and abs(s["mean_steal_share"] - 0.04) < 1e-12
+    flat = watch.summary([100.0, 130.0, 110.0], [0.02, 0.02, 0.02])
+    assert flat["spearman_median_vs_steal"] is None  # no steal change: nothing to rank
+    assert watch.summary([100.0, 120.0], [])["mean_steal_share"] is None  # kernel without it
