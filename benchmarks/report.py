@@ -341,6 +341,29 @@ def thread_jitter_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+def host_watch_section(d: dict) -> list[str]:
+    s = d["summary"]
+    rho = s["spearman_median_vs_steal"]
+    steal = s["mean_steal_share"]
+    minutes = d["blocks"][-1]["minute"] if d["blocks"] else 0.0
+    return ["## The host's speed and its CPU steal (`benchmarks/host_watch.py`)", "",
+            _machine_line(d), "",
+            f"Model: {d['checkpoint']} at {d['resolution']} m, one val frame end to end, "
+            f"{d['runs_per_block']} runs a block, blocks back to back for {minutes:.1f} minutes "
+            f"({d['threads']} torch thread(s)). Steal: of the VM's CPU time in the block, the "
+            "part the hypervisor gave to other guests.", "",
+            "| blocks | fastest ms | slowest ms | slowest / fastest | mean steal | max steal "
+            "| rank correlation, median vs steal |", "|---|---|---|---|---|---|---|",
+            f"| {s['blocks']} | {s['fastest_ms']:.1f} | {s['slowest_ms']:.1f} "
+            f"| {s['slowest_over_fastest']:.2f} | {_pct(steal)} | {_pct(s['max_steal_share'])} "
+            f"| {'n/a' if rho is None else f'{rho:.2f}'} |", "",
+            "Figure: `benchmarks/results/host_watch.png` (block median and steal over time).", ""]
+
+
+def _pct(share: float | None) -> str:
+    return "n/a" if share is None else f"{100 * share:.1f}%"
+
+
 def deadlines_section(d: dict, folder: str) -> list[str]:
     ds = [f"{x:.0f} ms" for x in d["deadlines_ms"]]
     ref = d["reference"]
@@ -526,6 +549,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("latency", "benchmarks/latency.py", latency_section),
     ("malloc_policy", "benchmarks/malloc_policy.py", malloc_policy_section),
     ("thread_jitter", "benchmarks/thread_jitter.py", thread_jitter_section),
+    ("host_watch", "benchmarks/host_watch.py --minutes 15 --out benchmarks/results",
+     host_watch_section),
     # the figures of a sweep lie in the folder named like its JSON (deadlines.py --out)
     ("deadlines_pp", "benchmarks/deadlines.py", partial(deadlines_section, folder="deadlines_pp")),
     ("deadlines_pn", "benchmarks/deadlines.py --mural reference/pillarnet_synth.safetensors",

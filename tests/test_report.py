@@ -42,3 +42,14 @@ def test_host_lines_give_the_cpu_steal_where_the_run_recorded_it() -> None:
     text = "\n".join(report._host_drift_lines(d, "why"))
     assert "before calibration 150.0 ms (steal 3.1%)" in text
     assert "20.0% over calibration" in text and "n/a over the val drive" in text
+
+
+def test_host_watch_section_reads_its_summary() -> None:
+    d = {"machine": {"platform": "p", "cpu_count": 2, "torch": "t", "torch_threads": 1},
+         "checkpoint": "c", "resolution": "0.250", "runs_per_block": 15, "threads": 1,
+         "blocks": [{"minute": 0.0}, {"minute": 14.9}],
+         "summary": {"blocks": 2, "fastest_ms": 150.0, "slowest_ms": 210.0,
+                     "slowest_over_fastest": 1.4, "mean_steal_share": 0.021,
+                     "max_steal_share": 0.05, "spearman_median_vs_steal": None}}
+    row = next(line for line in report.host_watch_section(d) if line.startswith("| 2 |"))
+    assert row == "| 2 | 150.0 | 210.0 | 1.40 | 2.1% | 5.0% | n/a |"
