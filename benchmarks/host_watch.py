@@ -40,6 +40,12 @@ from mural.models.checkpoint import build_from_checkpoint
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _shown(path: Path) -> str:
+    """A path inside the repository relative to it (results are read on other machines)."""
+    full = path.resolve()
+    return str(full.relative_to(REPO)) if full.is_relative_to(REPO) else str(path)
+
+
 def summary(medians: list[float], steal: list[float]) -> dict[str, float | None]:
     """Spread of the block medians, mean steal and their rank correlation (None if undefined)."""
     fast, slow = min(medians), max(medians)
@@ -100,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         steal = []
     args.out.mkdir(parents=True, exist_ok=True)
     result = {
-        "benchmark": "host_watch", "checkpoint": str(args.checkpoint), "resolution": res.name,
+        "benchmark": "host_watch", "checkpoint": _shown(args.checkpoint), "resolution": res.name,
         "commit": git_commit(), "timestamp": datetime.now(UTC).isoformat(timespec="seconds"),
         "machine": machine_info(), "threads": args.threads, "runs_per_block": args.runs,
         "whole_steal_share": whole.share(), "summary": summary(medians, steal),
