@@ -44,7 +44,7 @@ from host_drift import DEFAULT_TOLERANCE, HostDrift, ProbeBlock, probe
 from provenance import git_commit
 from torch import nn
 
-from mural.anytime.calibrate import calibrate
+from mural.anytime.calibrate import calibrate, samples_path
 from mural.anytime.latency import LatencyModel, model_resolutions
 from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
 from mural.anytime.scheduler import sort_finest_first
@@ -86,6 +86,12 @@ def calibrated_latency(model: nn.Module, checkpoint: Path, frames: list[Frame], 
     where missing or unfinished."""
     return calibrate(model, None, frames, samples, _latency_path(checkpoint, folder),
                      resume=True, plots=False, passes=passes)
+
+
+def _samples_size(latency_file: Path) -> int | None:
+    """Bytes of the calibration's samples file (None: none), to tell whether a call timed."""
+    path = samples_path(latency_file)
+    return path.stat().st_size if path.exists() else None
 
 
 def _calibration_probe(probe_block: Callable[[str], ProbeBlock], path: Path,
@@ -284,9 +290,10 @@ def main(argv: list[str] | None = None) -> int:
     calib = recipe_frames("train", args.calib_scenes, args.frames)
     latency_dir = args.latency_dir or args.out / "latency"
     mural_latency = _latency_path(args.mural, latency_dir)
-    calibrated_now = not mural_latency.exists()
+    before = _samples_size(mural_latency)
     latency = calibrated_latency(model, args.mural, calib, args.calib_samples, latency_dir,
                        args.calib_passes)
+    calibrated_now = _samples_size(mural_latency) != before  # timed now, not reused or refitted
     probe_res = min(model_resolutions(model), key=lambda r: r.pillar_size)
     host = HostDrift(probe_res.name, args.max_drift)
     probe_block = (None if args.timing == "emulated" else

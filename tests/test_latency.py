@@ -435,6 +435,35 @@ def test_passes_take_each_samples_fastest_dense_and_post(
     assert next(e for e in one.entries if e.resolution.name == "0.400").stage_p99.dense > 1.0
 
 
+def test_a_file_merged_by_an_older_rule_is_refitted_or_measured_again(
+    calibrated: tuple[Detector, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Multi-pass files from before the pass merge was recorded took PFE and sparse from the
+    first pass: reusing one as finished would mix the old rule into a run of this code."""
+    model, _ = calibrated
+    out = tmp_path / "lat.json"
+    real = calib._measure
+    measured: list[int] = []
+    monkeypatch.setattr(calib, "_measure", lambda *a: measured.append(a[3]) or real(*a))
+    lat = calibrate(model, None, frames(), num_samples=8, out_path=out, progress=False,
+                    plots=False, dense_width_samples=2, passes=2)
+    assert lat.pass_merge == calib.PASS_MERGE and load_latency(out, model).pass_merge == lat.pass_merge
+    one = tmp_path / "one.json"
+    assert calibrate(model, None, frames(), 8, one, progress=False, plots=False,
+                     dense_width_samples=2).pass_merge == ""  # one pass: nothing was merged
+    measured.clear()
+    old = lambda d: d.pop("pass_merge")  # noqa: E731
+    _rewrite(out, out, old)
+    refit = calibrate(model, None, frames(), num_samples=8, out_path=out, progress=False,
+                      plots=False, dense_width_samples=2, passes=2)
+    assert not measured and refit.pass_merge == calib.PASS_MERGE  # samples there: refitted
+    _rewrite(out, out, old)
+    calib.samples_path(out).unlink()
+    again = calibrate(model, None, frames(), num_samples=8, out_path=out, progress=False,
+                      plots=False, dense_width_samples=2, passes=2)
+    assert len(measured) == 2 * 8 * len(SIZES) and again.pass_merge == calib.PASS_MERGE
+
+
 def test_passes_take_each_samples_median_pfe_and_sparse_layers() -> None:
     """One slow pass (a host phase, a process warming up) is outvoted by two others."""
     from mural.anytime.timing import LayerTiming

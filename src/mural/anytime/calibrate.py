@@ -369,7 +369,8 @@ def calibrate(
         after_cloud()
     apply_resolution(model, res[0])
     wanted = merge_passes([s for s in samples if s.sample < num_samples and s.repeat < passes])
-    latency = replace(fit_latency(model, res, wanted), passes=passes)
+    latency = replace(fit_latency(model, res, wanted), passes=passes,
+                      pass_merge=PASS_MERGE if passes > 1 else "")
     save_latency(out_path, latency)
     if plots:
         write_fit_plots(latency, wanted, fits_folder(out_path))
@@ -378,8 +379,8 @@ def calibrate(
 
 def _finished(path: Path, model: nn.Module, res: Sequence[Resolution],
               num_samples: int | None = None, passes: int = 1) -> LatencyModel | None:
-    """The latency file a finished run of ``passes`` wrote, if it is there and fits ``model``
-    and ``res`` (and, where ``num_samples`` is given, was fitted on that many samples per
+    """The latency file a finished run of ``passes`` wrote, if it is there, merged them by
+    this code's rule and fits ``model`` and ``res`` (and, where ``num_samples`` is given, was fitted on that many samples per
     resolution with this process's torch thread count)."""
     if not path.exists():
         return None
@@ -388,6 +389,10 @@ def _finished(path: Path, model: nn.Module, res: Sequence[Resolution],
     except LatencyFileError:
         return None
     if latency.passes != passes:
+        return None
+    if passes > 1 and latency.pass_merge != PASS_MERGE:
+        # merged by another rule (files from before 2026-12-20 took PFE and sparse from the
+        # first pass): refit from the samples, or measure again where they are gone
         return None
     if num_samples is None:
         return latency

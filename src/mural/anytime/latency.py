@@ -433,6 +433,9 @@ class LatencyModel:
     schema_version: int = SCHEMA_VERSION
     mural_version: str = ""  # of the code that measured it ("" in files from before 0.1.0)
     passes: int = 1  # calibration passes whose minimum gave the dense and post times
+    # how the passes were merged (calibrate.PASS_MERGE); "" for one pass, and in files of
+    # several from before it was recorded, whose PFE and sparse times were the first pass's
+    pass_merge: str = ""
 
     @property
     def resolutions(self) -> list[Resolution]:
@@ -457,6 +460,7 @@ class LatencyModel:
             "created": self.created,
             "mural_version": self.mural_version,
             "passes": self.passes,
+            "pass_merge": self.pass_merge,
             "resolutions": [e.to_json() for e in self.entries],
             "lookup_table": self.lookup.to_json() if self.lookup is not None else None,
         }
@@ -476,6 +480,7 @@ class LatencyModel:
             schema_version=int(d["schema_version"]),
             mural_version=str(d.get("mural_version", "")),
             passes=int(d.get("passes", 1)),  # files from before passes were single-pass
+            pass_merge=str(d.get("pass_merge", "")),
         )
 
 
