@@ -29,7 +29,7 @@ the calibration samples and the measured val drive, ``val_runs.jsonl``) in ``--o
    overhead and host probes as they were). On a host whose speed rarely holds, a change of
    the fits is judged on a run that was steady, without waiting for another steady window.
 
-    python benchmarks/latency.py --checkpoint reference/pillarnet_synth.safetensors \
+    python benchmarks/latency.py --checkpoint reference/pillarnet_synth.safetensors \\
         --calib-samples 200 --threads 1 [--interleave]
 """
 

@@ -13,8 +13,8 @@ default runtime. The model is calibrated first (as ``deadlines.py`` does, cached
 weights' hash in ``--latency-dir``). Writes one JSON: per variant and deadline the mAP, NDS,
 miss rate and resolution selection.
 
-    .venv/bin/python benchmarks/runtime_ab.py --checkpoint reference/mural_pp_synth.safetensors \
-        --deadlines 120,140,150 --variants mural w100:overrun_window=100 m20:time_margin=0.2 \
+    .venv/bin/python benchmarks/runtime_ab.py --checkpoint reference/mural_pp_synth.safetensors \\
+        --deadlines 120,140,150 --variants mural w100:overrun_window=100 m20:time_margin=0.2 \\
         --out benchmarks/results/runtime_ab_pp.json
 """
 
