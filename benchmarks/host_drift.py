@@ -52,7 +52,7 @@ def cpu_jiffies(stat: Path = PROC_STAT) -> tuple[int, int] | None:
 
 
 class StealMeter:
-    """The CPU steal share since it was made (or last restarted): see the module doc."""
+    """The CPU steal share of the time since it was made: see the module doc."""
 
     def __init__(self, stat: Path = PROC_STAT) -> None:
         self.stat = stat

@@ -4,11 +4,12 @@ The measured benchmarks here read this shared host slowing down and speeding up 
 within a run (``host_drift.py``). A guest can see one cause directly: CPU steal, the time the
 hypervisor ran other guests on its vCPUs (``host_drift.StealMeter``). This script times one
 val frame end to end at one resolution in back-to-back blocks for ``--minutes`` and records
-each block's median and steal share, then the rank correlation between the two. A strong
-correlation says the slow phases are other guests taking the CPU (a dedicated-CPU machine
-would cure them); a weak one, with the speed still moving, says the cause is what a guest
-cannot see (neighbours on the shared caches and memory bus, the host's clock), which only a
-machine of its own cures.
+each block's median and steal share, then the rank correlation between the two. Steal as
+large as the slowdown (a block 30% slower with about a third of its core stolen) says the
+slow phases are other guests taking our CPU, which dedicated vCPUs would cure. Steal that
+rises with the slow phases but stays far below them says other guests' load reaches us
+through what a guest cannot see (the shared caches and memory bus, the host's clock), which
+only a machine of its own cures.
 
     .venv/bin/python benchmarks/host_watch.py --minutes 10 --out DIR
 
@@ -63,11 +64,11 @@ def plot(minutes: list[float], medians: list[float], steal: list[float], path: P
 
     fig = Figure(figsize=(8, 3.5))
     ax = fig.add_subplot()
-    ax.plot(minutes, medians, "o-", ms=3, color="tab:blue", label="block median")
+    ax.plot(minutes, medians, "o-", ms=3, color="tab:blue")
     ax.set_xlabel("minutes since start")
     ax.set_ylabel("end-to-end ms (block median)", color="tab:blue")
     ax2 = ax.twinx()
-    ax2.plot(minutes, [100 * s for s in steal], "s-", ms=3, color="tab:red", label="steal")
+    ax2.plot(minutes, [100 * s for s in steal], "s-", ms=3, color="tab:red")
     ax2.set_ylabel("CPU steal, % of the VM's CPU time", color="tab:red")
     ax.set_title("One frame timed in blocks: the host's speed and its CPU steal")
     fig.tight_layout()

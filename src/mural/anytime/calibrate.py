@@ -380,8 +380,8 @@ def calibrate(
 def _finished(path: Path, model: nn.Module, res: Sequence[Resolution],
               num_samples: int | None = None, passes: int = 1) -> LatencyModel | None:
     """The latency file a finished run of ``passes`` wrote, if it is there, merged them by
-    this code's rule and fits ``model`` and ``res`` (and, where ``num_samples`` is given, was fitted on that many samples per
-    resolution with this process's torch thread count)."""
+    this code's rule and fits ``model`` and ``res`` (and, where ``num_samples`` is given,
+    was fitted on that many samples per resolution with this process's torch thread count)."""
     if not path.exists():
         return None
     try:
