@@ -239,6 +239,14 @@ def _fixed_label(model: nn.Module) -> str:
     return f"fixed-{res.name}"
 
 
+def _checked_deadlines(spec: str | list[float]) -> tuple[list[float], float]:
+    """The sweep's deadlines (s, checked) and its frame period: the default, or the longest
+    deadline where that is longer."""
+    deadlines = parse_deadlines_ms(spec)
+    period = max(DEFAULT_PERIOD, max(deadlines))
+    return check_deadlines(deadlines, period), period
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -249,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
                    "runs/pp_0.250, pp_0.320, pp_0.500 where they exist; with none, the MURAL "
                    "checkpoint held at each trained slot)")
     p.add_argument("--deadlines", default="auto",
-                   help="ms, start:stop:step (inclusive), or auto (see above)")
+                   help="ms: start:stop:step (inclusive), a comma-separated list, or auto "
+                   "(see above)")
     p.add_argument("--scenes", type=int, default=10,
                    help="val scenes (default 10: 100 keyframes, so that a 1%% miss rate is "
                    "one frame)")
@@ -279,6 +288,11 @@ def main(argv: list[str] | None = None) -> int:
                    "(calibration, before and after each deadline) that still counts as one "
                    f"host (default {DEFAULT_TOLERANCE}); beyond it the exit status is 3")
     args = p.parse_args(argv)
+    if args.deadlines != "auto":
+        try:  # before minutes of calibration, not after
+            _checked_deadlines(args.deadlines)
+        except ValueError as err:
+            p.error(f"--deadlines: {err}")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     fixed = args.fixed if args.fixed is not None else [
@@ -309,9 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     spec = (_auto_deadlines_kept(model, [m for _, m, _ in fixed_models], val[: 2 * args.frames],
                                  args.out / "auto_deadlines.json", shas)
             if args.deadlines == "auto" else args.deadlines)
-    deadlines = parse_deadlines_ms(spec)
-    period = max(DEFAULT_PERIOD, max(deadlines))
-    ds = check_deadlines(deadlines, period)
+    ds, period = _checked_deadlines(spec)
     print("deadlines (ms):", [round(1e3 * d) for d in ds], f"period {1e3 * period:.0f} ms")
     # Without separately trained checkpoints, "fixed" is the MURAL model held at each trained
     # slot: the same network at the same size, so the same time, and more accurate than a

@@ -81,8 +81,11 @@ def test_parse_deadlines() -> None:
     assert got == pytest.approx([x * 1e-3 for x in range(60, 241, 30)])
     assert parse_deadlines_ms([100, 150]) == pytest.approx([0.1, 0.15])
     assert parse_deadlines_ms("120") == pytest.approx([0.12])
+    assert parse_deadlines_ms("80,100,150") == pytest.approx([0.08, 0.1, 0.15])
     with pytest.raises(ValueError, match="start:stop:step"):
         parse_deadlines_ms("60:abc")
+    with pytest.raises(ValueError, match="comma-separated"):
+        parse_deadlines_ms("80,x")
     with pytest.raises(ValueError, match="exceed the period"):
         check_deadlines([0.1, 0.3], period=0.25)
 
@@ -243,3 +246,19 @@ def test_spread_deadlines_never_repeat_one() -> None:
     assert spread_ms(0.110, 0.140, 5) == [110.0, 120.0, 125.0, 130.0, 140.0]
     narrow = spread_ms(0.100, 0.104, 5)
     assert len(set(narrow)) == len(narrow) < 5
+
+
+def test_the_sweep_refuses_bad_deadlines_before_it_calibrates(capsys, monkeypatch) -> None:  # noqa: ANN001
+    """A typo in --deadlines is a usage error at once, not a traceback after minutes of
+    calibration (2026-12-20: `--deadlines 80,100,...` failed so, after calibrating)."""
+    from _benchmarks import load_benchmark
+
+    sweep = load_benchmark("deadlines")
+    monkeypatch.setattr(sweep, "build_from_checkpoint",
+                        lambda *a: pytest.fail("the model must not be loaded first"))
+    for bad, why in (("80,x", "comma-separated"), ("80,-5", "positive"),
+                     ("60:abc", "start:stop:step")):
+        with pytest.raises(SystemExit) as stop:
+            sweep.main(["--deadlines", bad])
+        assert stop.value.code == 2 and why in capsys.readouterr().err
+    assert sweep._checked_deadlines("80,100,150") == (pytest.approx([0.08, 0.1, 0.15]), 0.25)

@@ -112,15 +112,17 @@ def spread_ms(lo: float, hi: float, count: int) -> list[float]:
 
 
 def parse_deadlines_ms(spec: str | Sequence[float]) -> list[float]:
-    """``"60:240:30"`` (start:stop:step, stop inclusive) or a list, in ms; returns seconds."""
+    """``"60:240:30"`` (start:stop:step, stop inclusive), ``"80,100,150"`` or a list, in ms;
+    returns seconds."""
     if not isinstance(spec, str):
         return [float(v) * 1e-3 for v in spec]
-    parts = spec.split(":")
+    usage = "expected start:stop:step or a comma-separated list in ms, e.g. 60:240:30 or 80,100,150"
     try:
-        nums = [float(p) for p in parts]
+        if "," in spec:
+            return [float(v) * 1e-3 for v in spec.split(",")]
+        nums = [float(p) for p in spec.split(":")]
     except ValueError:
-        raise ValueError(f"deadlines {spec!r}: expected start:stop:step in ms, e.g. 60:240:30"
-                         ) from None
+        raise ValueError(f"deadlines {spec!r}: {usage}") from None
     if len(nums) == 1:
         return [nums[0] * 1e-3]
     if len(nums) != 3 or nums[2] <= 0 or nums[1] < nums[0]:
