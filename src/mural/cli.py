@@ -401,7 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
     bd.add_argument("--data", required=True, help="data folder or file, frames in drive order")
     bd.add_argument("--latency", required=True, help="latency JSON from `mural calibrate`")
     bd.add_argument("--deadlines", default="60:240:30",
-                    help="start:stop:step in ms, stop included (default 60:240:30)")
+                    help="ms: start:stop:step, stop included, or a comma-separated list "
+                    "(default 60:240:30)")
     bd.add_argument("--methods", type=lambda t: [m for m in t.split(",") if m],
                     default=["mural", "fixed", "valo"], help="comma-separated (default mural,fixed,valo)")
     bd.add_argument("--fixed", nargs="*", default=[], help="separately trained fixed-resolution checkpoints")
