@@ -33,7 +33,12 @@ from provenance import git_commit, repo_path
 from mural.anytime.runtime import AnytimeDetector, RuntimeOptions, RuntimeOptionsError
 from mural.atomic import atomic_write_json
 from mural.data.sim import recipe_frames
-from mural.eval.deadline import machine_info, model_max_dist, run_deadline_benchmarks
+from mural.eval.deadline import (
+    machine_info,
+    model_max_dist,
+    parse_deadlines_ms,
+    run_deadline_benchmarks,
+)
 from mural.models.checkpoint import build_from_checkpoint, sha256_file
 
 REPO = Path(__file__).resolve().parents[1]
@@ -75,7 +80,8 @@ def _value(variant: str, key: str, text: str) -> object:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, default=REPO / "reference" / "mural_pp_synth.safetensors")
-    p.add_argument("--deadlines", default="120,140,150", help="ms, comma-separated")
+    p.add_argument("--deadlines", default="120,140,150",
+                   help="ms: comma-separated, or start:stop:step (inclusive)")
     p.add_argument("--variants", nargs="+", default=["mural", "w100:overrun_window=100"],
                    help="NAME or NAME:FIELD=VALUE,... (RuntimeOptions fields)")
     p.add_argument("--scenes", type=int, default=10, help="val scenes of 10 keyframes")
@@ -87,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         variants = [parse_variant(v) for v in args.variants]
-        deadlines = [float(d) / 1e3 for d in args.deadlines.split(",")]
+        deadlines = parse_deadlines_ms(args.deadlines)
     except ValueError as err:
         p.error(str(err))
     torch.set_num_threads(args.threads)
