@@ -41,7 +41,7 @@ import math
 import statistics
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -57,6 +57,7 @@ from mural.anytime.calibrate import (  # noqa: E402
     CalibrationError,
     calibrate,
     fit_latency,
+    fit_merged,
     merge_passes,
     read_samples,
 )
@@ -375,7 +376,7 @@ def rescore(model: Detector, out: Path) -> int:
     path = out / "latency_model" / "latency.json"
     old = load_latency(path, model, force=True)
     merged = merge_passes(read_samples(path))
-    latency = replace(fit_latency(model, old.resolutions, merged), passes=old.passes)
+    latency = fit_merged(model, old.resolutions, merged, old.passes)
     header, runs = read_val_runs(path.with_name("val_runs.jsonl"),
                                  {r.name: r for r in old.resolutions})
     frames = recipe_frames("val", header["val_scenes"], header["frames_per_scene"])

@@ -255,13 +255,13 @@ def _host_drift_lines(d: dict, consequence: str) -> list[str]:
              f"{100 * h['drift']:.1f}% against a tolerance of {100 * h['tolerance']:.0f}%: {verdict}."]
     if phases := h.get("phase_steal"):
         lines.append("CPU steal (the hypervisor's share of the VM's CPU time): " + ", ".join(
-            f"{'n/a' if v is None else f'{100 * v:.1f}%'} over {k}" for k, v in phases.items()) + ".")
+            f"{_pct(v)} over {k}" for k, v in phases.items()) + ".")
     return [*lines, ""]
 
 
 def _steal(share: float | None) -> str:
     """A probe block's steal share (runs before it was recorded have none)."""
-    return "" if share is None else f" (steal {100 * share:.1f}%)"
+    return "" if share is None else f" (steal {_pct(share)})"
 
 
 def _fit_loss_table(d: dict) -> list[str]:

@@ -369,8 +369,7 @@ def calibrate(
         after_cloud()
     apply_resolution(model, res[0])
     wanted = merge_passes([s for s in samples if s.sample < num_samples and s.repeat < passes])
-    latency = replace(fit_latency(model, res, wanted), passes=passes,
-                      pass_merge=PASS_MERGE if passes > 1 else "")
+    latency = fit_merged(model, res, wanted, passes)
     save_latency(out_path, latency)
     if plots:
         write_fit_plots(latency, wanted, fits_folder(out_path))
@@ -404,6 +403,14 @@ def _finished(path: Path, model: nn.Module, res: Sequence[Resolution],
 #: How :func:`merge_passes` combines passes, as benchmark outputs record it (files without
 #: the record: dense and post the minimum, PFE and sparse the first pass's).
 PASS_MERGE = "dense and post: each sample's minimum over them; PFE and sparse: the median"
+
+
+def fit_merged(model: nn.Module, res: Sequence[Resolution], merged: Sequence[Sample],
+               passes: int) -> LatencyModel:
+    """The latency model of samples :func:`merge_passes` merged from ``passes`` passes,
+    recording the passes and (for more than one) the merge rule."""
+    return replace(fit_latency(model, res, merged), passes=passes,
+                   pass_merge=PASS_MERGE if passes > 1 else "")
 
 
 def merge_passes(samples: Sequence[Sample]) -> list[Sample]:
