@@ -280,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--latency-dir", type=Path, default=None,
                    help="where the latency files are cached (default OUT/latency); an emulated "
                    "sweep can reuse a measured sweep's, e.g. benchmarks/results/deadlines_pn/latency")
+    p.add_argument("--device", default="cpu",
+                   help="cpu or cuda (default cpu; benchmarks/gpu_check.py runs it on a GPU)")
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads (default: torch's own; on a machine shared with another "
                    "job, 1, or the job and the benchmark slow each other down many times over)")
@@ -299,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         c for s in ("0.250", "0.320", "0.500")
         if (c := REPO / "runs" / f"pp_{s}" / "model.safetensors").exists()
     ]
-    model = build_from_checkpoint(args.mural)
+    model = build_from_checkpoint(args.mural, args.device)
     val = recipe_frames("val", args.scenes, args.frames)
     calib = recipe_frames("train", args.calib_scenes, args.frames)
     latency_dir = args.latency_dir or args.out / "latency"
@@ -316,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
                                       calibrated_now) if probe_block else None)
     fixed_models = []
     for ck in fixed:
-        m = build_from_checkpoint(ck)
+        m = build_from_checkpoint(ck, args.device)
         lat = calibrated_latency(m, ck, calib, args.calib_samples, latency_dir, args.calib_passes)
         fixed_models.append((_fixed_label(m), m, lat))
     shas = {str(c): sha256_file(Path(c)) for c in [args.mural, *fixed]}

@@ -87,10 +87,10 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 
 
-def load_model(checkpoint: str | None, config: str) -> tuple[Detector, str]:
+def load_model(checkpoint: str | None, config: str, device: str = "cpu") -> tuple[Detector, str]:
     if checkpoint and Path(checkpoint).exists():
-        return build_from_checkpoint(checkpoint), str(checkpoint)
-    model = Detector(load_run_config(REPO / config).model).eval()
+        return build_from_checkpoint(checkpoint, device), str(checkpoint)
+    model = Detector(load_run_config(REPO / config).model).to(device).eval()
     return model, f"random weights from {config} (no checkpoint given or found)"
 
 
@@ -279,6 +279,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--checkpoint", default=str(REPO / "runs" / "pn_0.250" / "model.safetensors"))
     p.add_argument("--config", default="configs/pillarnet_synth.yaml",
                    help="used with random weights when the checkpoint does not exist")
+    p.add_argument("--device", default="cpu",
+                   help="cpu or cuda (default cpu; benchmarks/gpu_check.py runs it on a GPU)")
     p.add_argument("--calib-samples", type=int, default=60)
     p.add_argument("--calib-passes", type=int, default=2,
                    help=f"calibration passes ({PASS_MERGE})")
@@ -306,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    model, source = load_model(args.checkpoint, args.config)
+    model, source = load_model(args.checkpoint, args.config, args.device)
     if args.rescore:
         try:
             return rescore(model, args.out)

@@ -539,6 +539,27 @@ def hazard_reaction_section(d: dict) -> list[str]:
             table, ""]
 
 
+def stage_mix_section(d: dict) -> list[str]:
+    """Per-stage predictions of the closed loop's emulated device at every resolution."""
+    from stage_mix import StageRow, table  # a sibling script (benchmarks/ is on the path)
+
+    rows = [StageRow(**r) for r in d["rows"]]
+    coarsest = [r.over_finest for r in rows if r.resolution == rows[-1].resolution]
+    return ["## The closed loop's emulated device, stage by stage (`benchmarks/stage_mix.py`)", "",
+            f"_{_commit(d.get('commit'))}; profile `{d['latency']}` ({d['latency_device']}), "
+            f"scaled by {d['device_factor']:.3f} so that the finest size takes "
+            f"{d['finest_latency_ms']:g} ms on dense urban's start keyframe without the dense "
+            "crop, as the fixed baselines run it._", "",
+            "MURAL's scheduler's prediction per stage (ms, the dense stage cropped as its "
+            "runtime crops it) on each scenario's start keyframe; `/ finest`: the total as a "
+            "share of the finest size's on the same keyframe.", "", table(rows), "",
+            f"The coarsest size costs {min(coarsest):.2f} of the finest here; the paper's closed "
+            f"loop ran its coarsest fixed PillarNet at {d['paper_coarsest_over_finest']:.2f} of "
+            "its finest (average latencies). One factor keeps the calibrating device's stage "
+            "mix, so a profile calibrated on a GPU (`benchmarks/gpu_check.py`) would show "
+            "whether a GPU's mix spreads the sizes as far.", ""]
+
+
 SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("baselines", "benchmarks/baselines.py", baselines_section),
     ("sim_speed", "benchmarks/sim_speed.py", sim_section),
@@ -567,6 +588,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("runtime_ab_pp", "benchmarks/runtime_ab.py --deadlines 80,100,120,140,150 --variants mural "
      "w30:overrun_window=30 w100:overrun_window=100 m20:time_margin=0.2", runtime_ab_section),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
+    ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
     ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "
      "benchmarks/results/score_threshold_hold_ahead.json", score_threshold_section),

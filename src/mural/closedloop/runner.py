@@ -99,13 +99,14 @@ def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | Non
                     sha256_file(Path(checkpoint)))
 
 
-def reference_cloud() -> Any:
-    """A typical keyframe: dense_urban seed 0, the ego standing at its start (10 sweeps)."""
+def reference_cloud(scenario: str = "dense_urban", seed: int = 0) -> Any:
+    """A typical keyframe (the device factor's, by default): ``scenario`` at ``seed``, the ego
+    standing at its start (10 sweeps)."""
     from mural.closedloop.sensing import Sensing
     from mural.closedloop.vehicle import sensor_pose
 
-    sc = build_scenario("dense_urban", 0)
-    sensing = Sensing(sc.world, seed=0)
+    sc = build_scenario(scenario, seed)
+    sensing = Sensing(sc.world, seed=seed)
     for j in range(10):
         sensing.sweep(0.05 * j, sensor_pose(sc.start))
     return sensing.keyframe().cloud

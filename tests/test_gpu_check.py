@@ -1,0 +1,75 @@
+"""benchmarks/gpu_check.py (the prepared device run) and benchmarks/stage_mix.py."""
+
+from __future__ import annotations
+
+import json
+import sys
+import tarfile
+from pathlib import Path
+
+import pytest
+
+from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
+from tests._benchmarks import load_benchmark
+from tests._tiny_runtime import build_tiny, random_cloud
+
+gpu_check = load_benchmark("gpu_check")
+stage_mix = load_benchmark("stage_mix")
+
+
+def test_the_check_runs_each_step_in_its_limit_skips_what_does_not_fit_and_packs_the_rest(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    py = sys.executable
+
+    def fake_steps(work: Path, device: str, sizes: object) -> list:
+        return [
+            ("ok", [py, "-c", f"open({str(work / 'result.json')!r}, 'w').write('{{}}')"], 20),
+            ("fails", [py, "-c", "import sys; print('bad input'); sys.exit(2)"], 20),
+            ("hangs", [py, "-c", "import time; time.sleep(30)"], 1),
+            ("late", [py, "-c", "print('never')"], 25),
+        ]
+
+    monkeypatch.setattr(gpu_check, "steps", fake_steps)
+    work, out = tmp_path / "work", tmp_path / "out"
+    rc = gpu_check.main(["--out", str(out), "--work", str(work), "--device", "cpu",
+                         "--budget-s", "22"])
+    assert rc == 1  # not every step passed
+    summary = json.loads((out / "gpu_check.json").read_text())
+    steps = {s["name"]: s for s in summary["steps"]}
+    assert steps["ok"]["returncode"] == 0
+    assert steps["fails"]["returncode"] == 2 and "bad input" in steps["fails"]["log_tail"]
+    assert steps["hangs"]["returncode"] is None and "limit" in steps["hangs"]["note"]
+    # about 20 s were left for a step allowed 25: skipped, not started and cut off
+    assert steps["late"]["note"].startswith("skipped")
+    with tarfile.open(out / "gpu_check.tar.gz") as tar:
+        names = set(tar.getnames())
+    assert {"result.json", "gpu_check.json", "logs/ok.log", "logs/fails.log"} <= names
+
+
+def test_the_check_needs_an_out_folder_unless_it_only_fetches(capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as err:
+        gpu_check.main(["--device", "cpu"])
+    assert err.value.code == 2 and "--out" in capsys.readouterr().err
+
+
+def test_the_device_steps_cover_the_three_issues_measurements() -> None:
+    names = [name for name, _, _ in gpu_check.steps(Path("/tmp/w"), "cuda")]
+    assert names[:3] == ["env", "frames", "calibrate"]
+    assert {"stage_mix", "latency", "deadlines", "latency_cpu"} <= set(names)
+    argv = {name: cmd for name, cmd, _ in gpu_check.steps(Path("/tmp/w"), "cuda")}
+    assert argv["calibrate"][argv["calibrate"].index("--device") + 1] == "cuda"
+    assert argv["latency_cpu"][argv["latency_cpu"].index("--device") + 1] == "cpu"
+
+
+def test_the_stage_mix_is_the_schedulers_prediction_per_stage(tmp_path: Path) -> None:
+    model, latency = build_tiny(tmp_path)
+    det = AnytimeDetector(model, latency, RuntimeOptions(timing="emulated", forecasting=False))
+    rows = stage_mix.stage_rows(det, "random", random_cloud(3000))
+    assert [r.resolution for r in rows] == [r.name for r in det.resolutions]
+    assert rows[0].over_finest == pytest.approx(1.0)
+    for r in rows:
+        assert r.total_ms == pytest.approx(r.pfe_ms + r.sparse_ms + r.dense_ms + r.post_ms)
+        assert r.pfe_post_share == pytest.approx((r.pfe_ms + r.post_ms) / r.total_ms)
+        assert r.points == 3000
+    assert rows[-1].total_ms < rows[0].total_ms  # the tiny model's costs grow with the grid
+    assert "| random |" in stage_mix.table(rows)
