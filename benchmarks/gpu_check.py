@@ -49,17 +49,18 @@ import subprocess
 import sys
 import tarfile
 import time
+import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-#: What the device image lacks, at the versions our venv pins (pyproject and their own needs;
-#: nuscenes-devkit's imports on our paths, not its whole requirement list).
-DEVICE_WHEELS = (
-    "pydantic==2.14.4", "pydantic-core==2.50.5", "annotated-types==0.8.0",
-    "typing-inspection==0.4.5", "trimesh==5.2.4", "embreex==4.4.0.post1",
-    "pyquaternion==0.9.9", "nuscenes-devkit==1.2.0", "shapely==2.0.7", "cachetools==8.0.5",
-)
+#: Our dependencies (pyproject.toml, at its pins) that the device image lacks; spconv and cumm
+#: stay behind (too large to carry), so sparse convs run on the native backend there.
+DEVICE_LACKS = ("pydantic", "trimesh", "embreex", "pyquaternion", "nuscenes-devkit")
+#: Their own needs that the image lacks, at the versions our venv resolves (nuscenes-devkit's
+#: imports on our paths, not its whole requirement list).
+TRANSITIVE = ("pydantic-core==2.50.5", "annotated-types==0.8.0", "typing-inspection==0.4.5",
+              "shapely==2.0.7", "cachetools==8.0.5")
 PLATFORMS = ("manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_17_x86_64",
              "manylinux2014_x86_64", "manylinux1_x86_64", "any")
 SITE = Path("/tmp/mural_site")
@@ -77,14 +78,24 @@ class StepResult:
     log_tail: str
 
 
+def device_wheels() -> list[str]:
+    """Requirements to fetch: :data:`DEVICE_LACKS` at pyproject's pins, and :data:`TRANSITIVE`."""
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    pins = {d.split("==")[0].strip().lower(): d for d in deps}
+    missing = [n for n in DEVICE_LACKS if n not in pins]
+    if missing:
+        raise SystemExit(f"pyproject.toml no longer pins {missing}; update DEVICE_LACKS")
+    return [pins[n] for n in DEVICE_LACKS] + list(TRANSITIVE)
+
+
 def fetch_wheels(dest: Path, python_version: str) -> int:
-    """pip download of :data:`DEVICE_WHEELS` for the device's interpreter into ``dest``."""
+    """pip download of :func:`device_wheels` for the device's interpreter into ``dest``."""
     dest.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
            "--python-version", python_version, "--implementation", "cp", "-d", str(dest)]
     for p in PLATFORMS:
         cmd += ["--platform", p]
-    rc = subprocess.call([*cmd, *DEVICE_WHEELS])
+    rc = subprocess.call([*cmd, *device_wheels()])
     size = sum(f.stat().st_size for f in dest.glob("*.whl")) / 2**20
     print(f"{dest}: {len(list(dest.glob('*.whl')))} wheels, {size:.1f} MiB")
     return rc
@@ -95,9 +106,12 @@ def install_wheels(wheels: Path) -> None:
     if not files:
         raise SystemExit(f"--wheels {wheels}: no .whl files there; fetch them first "
                          "(--fetch-wheels) and carry the folder")
-    subprocess.check_call([sys.executable, "-m", "pip", "install", "-q", "--no-index",
-                           "--no-deps", "--no-compile", "--no-cache-dir", "--upgrade",
-                           "--target", str(SITE), *files])
+    rc = subprocess.call([sys.executable, "-m", "pip", "install", "-q", "--no-index",
+                          "--no-deps", "--no-compile", "--no-cache-dir", "--upgrade",
+                          "--target", str(SITE), *files])
+    if rc != 0:
+        raise SystemExit(f"--wheels {wheels}: pip install into {SITE} failed (exit status {rc}); "
+                         "were they fetched for this interpreter's version (--python-version)?")
 
 
 def child_env(with_site: bool) -> dict[str, str]:

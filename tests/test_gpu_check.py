@@ -73,3 +73,13 @@ def test_the_stage_mix_is_the_schedulers_prediction_per_stage(tmp_path: Path) ->
         assert r.points == 3000
     assert rows[-1].total_ms < rows[0].total_ms  # the tiny model's costs grow with the grid
     assert "| random |" in stage_mix.table(rows)
+
+
+def test_the_wheels_to_fetch_follow_pyprojects_pins() -> None:
+    import tomllib
+
+    deps = tomllib.loads((gpu_check.ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    wanted = gpu_check.device_wheels()
+    assert [w for w in wanted if w.split("==")[0] in gpu_check.DEVICE_LACKS] == [
+        d for name in gpu_check.DEVICE_LACKS for d in deps if d.startswith(name + "==")]
+    assert not any(w.startswith(("spconv", "cumm", "torch", "numpy")) for w in wanted)
