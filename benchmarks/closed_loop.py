@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from mural.anytime.latency import LatencyFileError
 from mural.atomic import atomic_write
 from mural.closedloop.cli import parse_score_threshold, parse_vel_sigma  # noqa: E402
 from mural.closedloop.methods import DEFAULT_SCORE  # noqa: E402
@@ -39,6 +40,7 @@ from mural.closedloop.report import method_order, write_report  # noqa: E402
 from mural.closedloop.runner import StaleRunError, load_sim_setup, run_many  # noqa: E402
 from mural.closedloop.scenarios import SCENARIOS  # noqa: E402
 from mural.eval.deadline import machine_info  # noqa: E402
+from mural.models.checkpoint import CheckpointError  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -105,9 +107,12 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    setup = load_sim_setup(args.checkpoint, args.latency, "emulated", None,
-                           args.finest_latency_ms, args.score_threshold, args.force_latency,
-                           args.vel_sigma)
+    try:
+        setup = load_sim_setup(args.checkpoint, args.latency, "emulated", None,
+                               args.finest_latency_ms, args.score_threshold, args.force_latency,
+                               args.vel_sigma)
+    except (OSError, CheckpointError, LatencyFileError) as err:
+        sys.exit(f"closed_loop: error: {err}")
     methods = args.methods.split(",") if args.methods else default_methods(setup.model)
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()
