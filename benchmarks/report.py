@@ -462,6 +462,31 @@ def closed_loop_section(d: dict) -> list[str]:
             "method: `closed_loop_latency.png`.", ""]
 
 
+def closed_loop_more_section(d: dict, folder: str) -> list[str]:
+    """The closed loop's hazards on more seeds than the evaluation's ten, same setup."""
+    tables = (RESULTS / folder / "closed_loop.md").read_text().strip().splitlines()
+    body = [line for line in tables if not line.startswith(("# ", "## ", "- ", "Targets:"))]
+    body = [line for i, line in enumerate(body) if line or (i and body[i - 1])]  # one blank
+    while body and not body[-1]:
+        body.pop()
+    last = d["first_seed"] + d["seeds"] - 1
+    lines = [f"## Closed-loop hazards on seeds {d['first_seed']}-{last} "
+             "(`benchmarks/closed_loop.py`)", "",
+             f"_Measured {d['created']}; the evaluation's setup (model "
+             f"`{d['setup'].get('checkpoint')}`, profile `{d['setup'].get('latency_file')}`, "
+             f"emulated latency) on the {d['seeds']} seeds after its ten, for how often each "
+             "method collides: hazard scenarios only, so the dense-urban columns are empty._",
+             "", *body]
+    main = _load("closed_loop")
+    if main and main.get("first_seed") == 0 and main.get("seeds") == d["first_seed"]:
+        both = [f"{m} {main['methods'][m]['hazard']['collisions'] + x['hazard']['collisions']}/"
+                f"{main['methods'][m]['hazard']['runs'] + x['hazard']['runs']}"
+                for m, x in d["methods"].items() if m in main["methods"]]
+        lines += ["", f"With the evaluation's seeds 0-{d['first_seed'] - 1} (the table above), "
+                  f"hazard collisions over seeds 0-{last}: {', '.join(both)}."]
+    return [*lines, ""]
+
+
 def score_threshold_section(d: dict) -> list[str]:
     """The closed loop's score threshold, chosen on seeds the evaluation does not use."""
     seeds = d["seeds"]
@@ -588,6 +613,10 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("runtime_ab_pp", "benchmarks/runtime_ab.py --deadlines 80,100,120,140,150 --variants mural "
      "w30:overrun_window=30 w100:overrun_window=100 m20:time_margin=0.2", runtime_ab_section),
     ("closed_loop", "benchmarks/closed_loop.py", closed_loop_section),
+    ("closed_loop_seeds10_29/closed_loop", "benchmarks/closed_loop.py --scenarios "
+     "truck,merge,jaywalker --first-seed 10 --seeds 20 --work W --out "
+     "benchmarks/results/closed_loop_seeds10_29",
+     partial(closed_loop_more_section, folder="closed_loop_seeds10_29")),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
     ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "

@@ -1,4 +1,4 @@
-"""benchmarks/report.py: the latency section says how calibration passes were merged."""
+"""benchmarks/report.py: sections render what their JSON holds (pass merge, noise floor, steal, more seeds)."""
 
 from __future__ import annotations
 
@@ -53,3 +53,22 @@ def test_host_watch_section_reads_its_summary() -> None:
                      "max_steal_share": 0.05, "spearman_median_vs_steal": None}}
     row = next(line for line in report.host_watch_section(d) if line.startswith("| 2 |"))
     assert row == "| 2 | 150.0 | 210.0 | 1.40 | 2.1% | 5.0% | n/a |"
+
+
+def test_more_seeds_section_adds_its_collisions_to_the_evaluations(tmp_path, monkeypatch) -> None:
+    (tmp_path / "more").mkdir()
+    (tmp_path / "more" / "closed_loop.md").write_text(
+        "## Closed loop\n\n| Method | Collisions |\n|---|---|\n| mural | 2/6 |\n\n\nTargets:\n\n"
+        "- mural_no_hazard_collision: False\n")
+    (tmp_path / "closed_loop.json").write_text(json.dumps({
+        "first_seed": 0, "seeds": 10,
+        "methods": {"mural": {"hazard": {"collisions": 1, "runs": 30}}}}))
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    d = {"first_seed": 10, "seeds": 2, "created": "now", "setup": {"checkpoint": "c"},
+         "methods": {"mural": {"hazard": {"collisions": 2, "runs": 6}},
+                     "fixed:9": {"hazard": {"collisions": 0, "runs": 6}}}}
+    text = "\n".join(report.closed_loop_more_section(d, "more"))
+    assert "seeds 10-11" in text and "| mural | 2/6 |" in text
+    assert "Targets" not in text and "\n\n\n" not in text
+    # only methods the evaluation ran too are summed
+    assert text.rstrip().endswith("over seeds 0-11: mural 3/36.")
