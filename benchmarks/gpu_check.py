@@ -9,7 +9,7 @@ there from the network. So the packages they lack travel as wheels, fetched here
 
 and then, on the device machine (one `run` call, `carry: [".whl"]`, timeout 600 s):
 
-    PYTHONUNBUFFERED=1 python3 benchmarks/gpu_check.py --wheels .whl --out $OUT --budget-s 500
+    PYTHONUNBUFFERED=1 python3 benchmarks/gpu_check.py --wheels .whl --out $OUT --budget-s 480
 
 spconv stays behind (its CUDA wheel alone is over the 64 MiB a call may carry): PillarNet
 runs on the torch-native sparse backend there. Steps, each a subprocess with its own log and
