@@ -487,6 +487,32 @@ def closed_loop_more_section(d: dict, folder: str) -> list[str]:
     return [*lines, ""]
 
 
+def aps_ab_section(d: dict) -> list[str]:
+    """MURAL's hazards under one profile, with and without two more synthesized sizes."""
+    folder = RESULTS / "closed_loop_aps_ab"
+    lines = ["## Closed loop: two more synthesized sizes, one profile (`benchmarks/closed_loop.py`)",
+             "", "_MURAL only, hazards, emulated latency. `eight`: `mural synthesize "
+             "reference/mural_pp_drive.safetensors --grids 192,184` (0.333 and 0.348 m added), "
+             "calibrated with `mural calibrate --samples 100 --passes 3` "
+             "(`stage_mix_recal/profile_b_eight_slots.json`); `six`: the shipped model on the "
+             "same profile restricted to its six sizes (`stage_mix_recal/profile_b.json`, "
+             "`--force-latency`). Seeds 0-9 (`eval`) and 10-29 (`more`)._", "",
+             "| model | seeds | jaywalker | merge | truck | all | hazard latency (ms) | "
+             "most-used size |", "|---" * 8 + "|"]
+    for name in ("six_eval", "six_more", "eight_eval", "eight_more"):
+        path = folder / f"{name}.json"
+        if not path.exists():
+            continue
+        h = json.loads(path.read_text())["methods"]["mural"]["hazard"]
+        per = h["per_scenario"]
+        cells = [f"{per[k]['collisions']}/{per[k]['runs']}" for k in ("jaywalker", "merge", "truck")]
+        size, share = max(h["resolution_share"].items(), key=lambda kv: kv[1])
+        model, seeds = name.split("_")
+        lines.append(f"| {model} | {seeds} | {' | '.join(cells)} | {h['collisions']}/{h['runs']} "
+                     f"| {h['mean_latency_ms']:.1f} | {size} m ({share:.0%}) |")
+    return [*lines, ""]
+
+
 def score_threshold_section(d: dict) -> list[str]:
     """The closed loop's score threshold, chosen on seeds the evaluation does not use."""
     seeds = d["seeds"]
@@ -641,6 +667,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "benchmarks/results/closed_loop_seeds10_29",
      partial(closed_loop_more_section, folder="closed_loop_seeds10_29")),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
+    ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
     ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "
      "benchmarks/results/score_threshold_hold_ahead.json", score_threshold_section),

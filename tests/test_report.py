@@ -72,3 +72,16 @@ def test_more_seeds_section_adds_its_collisions_to_the_evaluations(tmp_path, mon
     assert "Targets" not in text and "\n\n\n" not in text
     # only methods the evaluation ran too are summed
     assert text.rstrip().endswith("over seeds 0-11: mural 3/36.")
+
+
+def test_aps_section_gives_each_runs_collisions_and_most_used_size(tmp_path, monkeypatch) -> None:
+    (tmp_path / "closed_loop_aps_ab").mkdir()
+    hazard = {"runs": 30, "collisions": 2, "mean_latency_ms": 151.0,
+              "resolution_share": {"0.250": 0.2, "0.333": 0.8},
+              "per_scenario": {k: {"collisions": c, "runs": 10}
+                               for k, c in (("jaywalker", 2), ("merge", 0), ("truck", 0))}}
+    (tmp_path / "closed_loop_aps_ab" / "eight_eval.json").write_text(
+        json.dumps({"methods": {"mural": {"hazard": hazard}}}))
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    rows = [line for line in report.aps_ab_section({}) if line.startswith("| eight")]
+    assert rows == ["| eight | eval | 2/10 | 0/10 | 0/10 | 2/30 | 151.0 | 0.333 m (80%) |"]
