@@ -608,10 +608,10 @@ def stage_mix_section(d: dict) -> list[str]:
             f"loop ran its coarsest fixed PillarNet at {d['paper_coarsest_over_finest']:.2f} of "
             "its finest (average latencies). One factor keeps the calibrating device's stage "
             "mix, so a profile calibrated on a GPU (`benchmarks/gpu_check.py`) would show "
-            "whether a GPU's mix spreads the sizes as far.", "", *_recalibrations(rows)]
+            "whether a GPU's mix spreads the sizes as far.", "", *_recalibrations(d)]
 
 
-def _recalibrations(committed: list) -> list[str]:
+def _recalibrations(committed: dict) -> list[str]:
     """The same keyframe under other calibrations of the same architecture (this host)."""
     from stage_mix import StageRow
 
@@ -621,10 +621,8 @@ def _recalibrations(committed: list) -> list[str]:
     lines = ["Other calibrations of the same architecture on this host, dense urban's start "
              "keyframe, each scaled the same way (`benchmarks/results/stage_mix_recal/`):", "",
              "| profile | passes | 0.320 m (ms) | coarsest / finest |", "|---|---:|---:|---:|"]
-    for f in [None, *files]:
-        d = _load("stage_mix") if f is None else json.loads(f.read_text())
-        rows = committed if f is None else [StageRow(**r) for r in d["rows"]]
-        rows = [r for r in rows if r.scenario == "dense_urban"]
+    for d in [committed, *(json.loads(f.read_text()) for f in files)]:
+        rows = [StageRow(**r) for r in d["rows"] if r["scenario"] == "dense_urban"]
         mid = next(r.total_ms for r in rows if r.resolution == "0.320")
         profile = json.loads((REPO / d["latency"]).read_text())
         passes = profile.get("passes", 1)

@@ -2,14 +2,14 @@
 
 The closed loop scales one latency profile (a `mural calibrate` of its model) by one factor,
 so that the finest resolution takes ``--finest-latency-ms`` on the reference keyframe without
-the dense crop (as the fixed baselines run), as the paper emulated an Orin. One factor keeps the calibrating device's stage mix: where PFE and
-post do not shrink with the grid (a CPU), the coarsest resolution costs a large share of the
-finest, and the deadline at 8 m/s (150 ms) admits only coarse ones. This script prints that
-mix: for each scenario's start keyframe (seed 0, the ego standing; by default dense urban's,
-on which the factor is set, and merge's), the scheduler's
-prediction per stage at every resolution of the checkpoint (the dense stage cropped as the
-runtime crops it), each total as a share of the finest, and PFE + post as a share of each
-total. Run it on a profile calibrated on a GPU (`mural calibrate --device cuda`,
+the dense crop (as the fixed baselines run), as the paper emulated an Orin. One factor keeps
+the calibrating device's stage mix: where PFE and post do not shrink with the grid (a CPU),
+the coarsest resolution costs a large share of the finest, and the deadline at 8 m/s (150
+ms) admits only coarse ones. This script prints that mix: for each scenario's start keyframe
+(seed 0, the ego standing; by default dense urban's, on which the factor is set, and
+merge's), the scheduler's prediction per stage at every resolution of the checkpoint (the
+dense stage cropped as the runtime crops it), each total as a share of the finest, and PFE +
+post as a share of each total. Run it on a profile calibrated on a GPU (`mural calibrate --device cuda`,
 `benchmarks/gpu_check.py`) to see whether a GPU's mix spreads the sizes as the paper's did
 (its closed loop: coarsest fixed PillarNet 99.9 ms against the finest's 247.8 ms on average,
 0.40; a per-run average there, a per-keyframe prediction here).
@@ -17,8 +17,7 @@ total. Run it on a profile calibrated on a GPU (`mural calibrate --device cuda`,
     .venv/bin/python benchmarks/stage_mix.py --checkpoint reference/mural_pp_drive.safetensors \\
         --latency benchmarks/results/closed_loop_latency_profile.json
 
-writes ``benchmarks/results/stage_mix.json`` (``--out``); the name of the profile's device
-goes into the file name when it is not this host's CPU profile (``--tag``).
+writes ``benchmarks/results/stage_mix.json`` (``--out``).
 """
 
 from __future__ import annotations
@@ -100,20 +99,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=RESULTS / "stage_mix.json")
     args = p.parse_args(argv)
 
-    import torch
-
-    from mural.anytime.latency import load_latency
+    from mural.anytime.latency import LatencyFileError
     from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
-    from mural.closedloop.methods import device_factor_for
-    from mural.closedloop.runner import reference_cloud
-    from mural.models.checkpoint import build_from_checkpoint
+    from mural.closedloop.runner import load_sim_setup, reference_cloud
+    from mural.models.checkpoint import CheckpointError
 
-    torch.set_num_threads(1)
-    model = build_from_checkpoint(args.checkpoint)
-    latency = load_latency(args.latency, model, force=args.force_latency)
-    factor = (device_factor_for(latency, args.finest_latency_ms, model, reference_cloud())
-              if args.finest_latency_ms > 0 else 1.0)
-    detector = AnytimeDetector(model, latency, RuntimeOptions(
+    try:  # the closed loop's own setup: the same factor from the same keyframe
+        setup = load_sim_setup(args.checkpoint, args.latency, "emulated",
+                               finest_ms=args.finest_latency_ms or None,
+                               force_latency=args.force_latency)
+    except (OSError, CheckpointError, LatencyFileError) as err:
+        sys.exit(f"stage_mix: error: {err}")
+    latency, factor = setup.latency, setup.device_factor
+    detector = AnytimeDetector(setup.model, latency, RuntimeOptions(
         timing="emulated", forecasting=False, emulate_device_factor=factor))
     rows = [row for name in args.scenarios.split(",")
             for row in stage_rows(detector, name, reference_cloud(name))]
