@@ -43,7 +43,6 @@ check it before a GPU session spends its minutes on it.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -54,6 +53,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))  # run by the device's python3, where mural is not installed
+from mural.atomic import atomic_write_json  # noqa: E402  (stdlib only: imports before the wheels)
+
 #: Our dependencies (pyproject.toml, at its pins) that the device image lacks; spconv and cumm
 #: stay behind (too large to carry), so sparse convs run on the native backend there.
 DEVICE_LACKS = ("pydantic", "trimesh", "embreex", "pyquaternion", "nuscenes-devkit")
@@ -142,13 +144,19 @@ def steps(work: Path, device: str, n: Sizes = Sizes()) -> list[tuple[str, list[s
     py = sys.executable
     frames, profile = work / "train_bin", work / f"closed_loop_latency_profile_{device}.json"
     imports = "; ".join(f"import {m}" for m in CHECKED_IMPORTS)
-    env_probe = (f"{imports}; import torch, numpy; print('torch', torch.__version__, 'numpy', "
+    env_probe = (f"{imports}; print('torch', torch.__version__, 'numpy', "
                  "numpy.__version__); print('cuda', torch.cuda.is_available() and "
                  "torch.cuda.get_device_name(0)); import trimesh.ray.ray_pyembree as e; "
                  "print('embree ray engine ok')")
     bench = ROOT / "benchmarks"
-    pillarnet = str(ROOT / "reference" / "pillarnet_synth.safetensors")
-    scenes = ["--val-scenes", str(n.scenes), "--calib-scenes", str(min(3, n.scenes))]
+
+    def latency(on: str, samples: int, out: Path) -> list[str]:
+        return [py, str(bench / "latency.py"), "--checkpoint",
+                str(ROOT / "reference" / "pillarnet_synth.safetensors"), "--device", on,
+                "--calib-samples", str(samples), "--calib-passes", "2", "--val-scenes",
+                str(n.scenes), "--calib-scenes", str(min(3, n.scenes)), "--threads", "1",
+                "--out", str(out)]
+
     return [
         ("env", [py, "-c", env_probe], 60),
         ("frames", [py, "-m", "mural.cli", "data", "synth", "--recipe", "train", "--scenes",
@@ -160,16 +168,11 @@ def steps(work: Path, device: str, n: Sizes = Sizes()) -> list[tuple[str, list[s
                        "--passes", "2", "--out", str(profile), "--no-progress"], 180),
         ("stage_mix", [py, str(bench / "stage_mix.py"), "--latency", str(profile),
                        "--out", str(work / f"stage_mix_{device}.json")], 60),
-        ("latency", [py, str(bench / "latency.py"), "--checkpoint", pillarnet, "--device", device,
-                     "--calib-samples", str(n.calib_samples), "--calib-passes", "2", *scenes,
-                     "--threads", "1", "--out", str(work / f"latency_{device}")], 180),
+        ("latency", latency(device, n.calib_samples, work / f"latency_{device}"), 180),
         ("deadlines", [py, str(bench / "deadlines.py"), "--device", device, "--threads", "1",
                        "--calib-samples", str(n.sweep_samples), "--scenes", str(n.scenes),
                        "--out", str(work / f"deadlines_pp_{device}")], 240),
-        ("latency_cpu", [py, str(bench / "latency.py"), "--checkpoint", pillarnet, "--device",
-                         "cpu", "--calib-samples", str(n.cpu_samples), "--calib-passes", "2",
-                         *scenes, "--threads", "1", "--out", str(work / "latency_host_cpu")],
-         300),
+        ("latency_cpu", latency("cpu", n.cpu_samples, work / "latency_host_cpu"), 300),
     ]
 
 
@@ -211,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--work", type=Path, default=Path("/tmp/mural_gpu_check"),
                    help="scratch folder of the steps (default /tmp/mural_gpu_check)")
     p.add_argument("--device", default=None, help="cuda (default where available) or cpu")
-    p.add_argument("--budget-s", type=float, default=500.0,
+    p.add_argument("--budget-s", type=float, default=480.0,
                    help="seconds for all steps together; a step that does not fit is skipped")
     p.add_argument("--only", default=None, help="comma-separated step names to run")
     p.add_argument("--quick", action="store_true",
@@ -245,8 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     summary = {"benchmark": "gpu_check", "device": device, "budget_s": args.budget_s,
                "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                "steps": [asdict(r) for r in results]}
-    (args.work / "gpu_check.json").write_text(json.dumps(summary, indent=2) + "\n")
-    (args.out / "gpu_check.json").write_text(json.dumps(summary, indent=2) + "\n")
+    for folder in (args.work, args.out):  # packed with the rest, and readable on its own
+        atomic_write_json(folder / "gpu_check.json", summary)
     print(f"wrote {pack(args.work, args.out)} and {args.out / 'gpu_check.json'}")
     return 0 if all(r.returncode == 0 for r in results) else 1
 
