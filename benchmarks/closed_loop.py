@@ -34,8 +34,12 @@ import numpy as np
 
 from mural.anytime.latency import LatencyFileError
 from mural.atomic import atomic_write
-from mural.closedloop.cli import parse_score_threshold, parse_vel_sigma  # noqa: E402
-from mural.closedloop.methods import DEFAULT_SCORE  # noqa: E402
+from mural.closedloop.cli import (  # noqa: E402
+    parse_association_score,
+    parse_score_threshold,
+    parse_vel_sigma,
+)
+from mural.closedloop.methods import DEFAULT_ASSOCIATION_SCORE, DEFAULT_SCORE  # noqa: E402
 from mural.closedloop.report import method_order, write_report  # noqa: E402
 from mural.closedloop.runner import StaleRunError, load_sim_setup, run_many  # noqa: E402
 from mural.closedloop.scenarios import SCENARIOS  # noqa: E402
@@ -89,6 +93,10 @@ def main() -> None:
     ap.add_argument("--score-threshold", type=parse_score_threshold, default=DEFAULT_SCORE,
                     help="detections below it never reach the tracker: one score or per "
                     f"class, e.g. 0.3,car=0.4 (default {DEFAULT_SCORE})")
+    ap.add_argument("--association-score", type=parse_association_score,
+                    default=DEFAULT_ASSOCIATION_SCORE,
+                    help="boxes under the threshold but at least this may keep a track alive, "
+                    "never start one (RuntimeMethod.association_score); 'none': dropped")
     ap.add_argument("--methods", default=None, help="comma-separated (default: mural, each "
                     "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
@@ -110,7 +118,7 @@ def main() -> None:
     try:
         setup = load_sim_setup(args.checkpoint, args.latency, "emulated", None,
                                args.finest_latency_ms, args.score_threshold, args.force_latency,
-                               args.vel_sigma)
+                               args.vel_sigma, args.association_score)
     except (OSError, CheckpointError, LatencyFileError) as err:
         sys.exit(f"closed_loop: error: {err}")
     methods = args.methods.split(",") if args.methods else default_methods(setup.model)

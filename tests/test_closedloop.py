@@ -150,6 +150,70 @@ def test_tracker_confirms_after_min_hits_and_drops_stale_tracks() -> None:
     assert tr.tracks == []
 
 
+def test_tentative_boxes_confirm_a_track_but_never_start_one_or_change_its_class() -> None:
+    """ByteTrack's second stage: a pedestrian read once with confidence and then under the
+    threshold (as the drive model reads one stepping out at 0.4 m) is confirmed by the weak
+    boxes; weak boxes alone start nothing, and a weak box of another class keeps the class."""
+    tr = Tracker(TrackerConfig(min_hits=2))
+    ped = np.array([[20.0, -5.0, 0.0, 0.7, 0.7, 1.7, 0.0, 0.0, 1.5]])
+    weak_bike = ped.copy()
+    weak_bike[0, 1] += 0.2
+    weak_bike[0, 3:7] = (1.8, 0.6, 1.5, 1.2)
+    elsewhere = np.array([[5.0, 8.0, 0.0, 0.7, 0.7, 1.7, 0.0, 0.0, 0.0]])
+    tr.update(Observation(ped, ["pedestrian"], np.ones(1), 0.0))
+    tr.update(Observation(np.zeros((0, 9)), [], np.zeros(0), 0.15,
+                          tentative=np.vstack([weak_bike, elsewhere])))
+    (view,) = tr.confirmed(0.15)
+    assert view.name == "pedestrian" and view.hits == 2
+    assert (view.length, view.yaw) == (pytest.approx(0.7), 0.0)
+    assert abs(view.y - (-4.8)) < 0.2 and len(tr.tracks) == 1
+    # without the weak box the same track stays unconfirmed
+    lone = Tracker(TrackerConfig(min_hits=2))
+    lone.update(Observation(ped, ["pedestrian"], np.ones(1), 0.0))
+    lone.update(Observation(np.zeros((0, 9)), [], np.zeros(0), 0.15))
+    assert lone.confirmed(0.15) == []
+
+
+def test_confident_boxes_take_their_tracks_before_tentative_ones() -> None:
+    """Tracks at x = 0 and 3.5, a confident box at 1.0 and a weak one at 0.2: one assignment
+    over both would give the weak box the first track and the confident one the second; in
+    two stages the confident box takes its nearest track, and the weak one has none left in
+    its gate."""
+    tr = Tracker(TrackerConfig(min_hits=1, gate=3.0))
+    a = np.array([[0.0, 0.0, 0.0, 4.5, 1.9, 1.7, 0.0, 0.0, 0.0]])
+    b = a.copy()
+    b[0, 0] = 3.5
+    tr.update(Observation(np.vstack([a, b]), ["car", "car"], np.ones(2), 0.0))
+    confident, weak = a.copy(), a.copy()
+    confident[0, 0], weak[0, 0] = 1.0, 0.2
+    tr.update(Observation(confident, ["car"], np.ones(1), 0.1, tentative=weak))
+    first, second = sorted(tr.tracks, key=lambda t: t.uid)
+    assert first.hits == 2 and 0.2 < first.x[0] < 1.0
+    assert second.hits == 1 and second.x[0] == pytest.approx(3.5)
+
+
+def test_runtime_method_passes_boxes_between_the_association_score_and_the_threshold() -> None:
+    from types import SimpleNamespace
+
+    from mural.closedloop.methods import DetectionJob, RuntimeMethod
+    from mural.closedloop.score import ScoreThreshold
+
+    boxes = np.arange(27, dtype=np.float64).reshape(3, 9)
+    dets = SimpleNamespace(boxes=boxes, scores=np.array([0.5, 0.2, 0.05]),
+                           labels=np.array([0, 0, 0]), class_names=["car"])
+    result = SimpleNamespace(detections=dets, resolution=None, latency=0.1, deadline_met=True,
+                             reason="")
+    detector = SimpleNamespace(detect=lambda *a, **k: result, warm_up=lambda cloud: None)
+    job = DetectionJob(SimpleNamespace(cloud=None, time=0.0, pose=np.eye(4)), 0.2,
+                       np.zeros((0, 9)), [], np.zeros(0))
+    out = RuntimeMethod(detector, "mural", ScoreThreshold(0.3), association_score=0.1).run(job)
+    assert out.scores.tolist() == [0.5] and out.tentative.tolist() == [boxes[1].tolist()]
+    off = RuntimeMethod(detector, "mural", ScoreThreshold(0.3)).run(job)
+    assert off.tentative.shape == (0, 9)
+    with pytest.raises(MethodError, match="association score"):
+        build_method("mural", object(), object(), association_score=1.5)
+
+
 def test_track_speed_sigma_shrinks_with_updates() -> None:
     tr = Tracker(TrackerConfig(min_hits=1))
     box = np.array([[10.0, -5.0, 0.0, 5.5, 2.1, 2.6, 0.0, 0.0, 0.0]])
@@ -714,3 +778,22 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
         run_many(setup, ["truck"], ["oracle:50"], [0], tmp_path, looser, progress=False)
     fresh = run_many(setup, ["truck"], ["oracle:50"], [0], tmp_path, progress=False)
     assert fresh[0] == rec  # the same setup and scenario: read back, not run again
+
+
+def test_a_run_recorded_before_tentative_boxes_answers_none_and_not_a_score() -> None:
+    import dataclasses
+
+    from mural.closedloop.runner import RECORD_VERSION, SimSetup, _loop_dict, stale_reason
+    from mural.closedloop.scenarios import scenario_sha256
+
+    digest = scenario_sha256("truck", 0)
+    setup = SimSetup(checkpoint="a.safetensors", checkpoint_sha256="aaa")
+    old = setup.describe()
+    del old["association_score"]  # records written before 2026-12-22 lack the field
+    rec = {"version": RECORD_VERSION, "setup": old, "scenario_sha256": digest,
+           "loop": _loop_dict(DEFAULT_LOOP)}
+    assert stale_reason(rec, setup, DEFAULT_LOOP, "mural", digest) is None
+    scored = dataclasses.replace(setup, association_score=0.1)
+    assert "association_score None, not 0.1" in stale_reason(rec, scored, DEFAULT_LOOP,
+                                                             "mural", digest)
+    assert stale_reason(rec, scored, DEFAULT_LOOP, "oracle", digest) is None

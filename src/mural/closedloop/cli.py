@@ -7,9 +7,10 @@ The lead wires it into :mod:`mural.cli` with one line in ``build_parser``:
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
-from mural.closedloop.methods import DEFAULT_SCORE
+from mural.closedloop.methods import DEFAULT_ASSOCIATION_SCORE, DEFAULT_SCORE
 from mural.closedloop.scenarios import HAZARD_SCENARIOS, SCENARIOS
 from mural.closedloop.score import ScoreThreshold, ScoreThresholdError
 
@@ -80,6 +81,11 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
     p.add_argument("--score-threshold", type=parse_score_threshold, default=DEFAULT_SCORE,
                    help="detections below this score are dropped: one score, or a default "
                    f"and per-class scores, e.g. 0.3,car=0.4 (default {DEFAULT_SCORE})")
+    p.add_argument("--association-score", type=parse_association_score,
+                   default=DEFAULT_ASSOCIATION_SCORE,
+                   help="boxes under --score-threshold but at least this may keep a track "
+                   "alive (never start one), as in ByteTrack; 'none' drops them (default "
+                   f"{DEFAULT_ASSOCIATION_SCORE if DEFAULT_ASSOCIATION_SCORE is not None else 'none'})")
     p.add_argument("--force-latency", action="store_true",
                    help="use a latency file measured on other weights of the same model")
     p.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
@@ -90,6 +96,19 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sim)
     return p
+
+
+def parse_association_score(text: str) -> float | None:
+    """``--association-score``: a score in [0, 1], or ``none``."""
+    if text.strip().lower() == "none":
+        return None
+    try:
+        score = float(text)
+    except ValueError:
+        score = math.nan
+    if not 0.0 <= score <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a score in [0, 1] or none, got {text!r}")
+    return score
 
 
 def parse_score_threshold(text: str) -> ScoreThreshold:
@@ -137,7 +156,7 @@ def cmd_sim(args: argparse.Namespace) -> None:
         raise ValueError("--checkpoint is needed for methods other than oracle")
     setup = load_sim_setup(args.checkpoint, args.latency, args.timing, args.device_factor,
                            args.finest_latency_ms, args.score_threshold, args.force_latency,
-                           args.vel_sigma if uses_model else None)
+                           args.vel_sigma if uses_model else None, args.association_score)
     config = replace(DEFAULT_LOOP, deadline=_deadline(args.deadline))
     seeds = list(range(args.seed, args.seed + args.runs))
     records = run_many(setup, args.scenario, args.method, seeds, args.out, config,

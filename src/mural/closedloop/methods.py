@@ -30,6 +30,8 @@ DEFAULT_ORACLE_MS = 50.0
 # now (ahead of the bumper, not oncoming) 0.3 collided in 0 of 30 and 0.4 in 7
 # (score_threshold_hold_ahead.json)
 DEFAULT_SCORE = 0.3
+# RuntimeMethod.association_score unless told (None: no tentative boxes)
+DEFAULT_ASSOCIATION_SCORE: float | None = None
 # the oracle's velocities are the true ones; a small noise keeps the filter well conditioned
 ORACLE_VEL_SIGMA = 0.1
 
@@ -65,6 +67,9 @@ class JobOutcome:
     deadline_met: bool
     reason: str = ""
     vel_sigma: float | None = None  # m/s: noise of the boxes' velocities (None: the tracker's)
+    # boxes (J, 9) under the score threshold but at least the method's association score: they
+    # may keep a track alive but never start one (see RuntimeMethod.association_score)
+    tentative: np.ndarray = field(default_factory=lambda: np.zeros((0, 9)))
 
 
 class ClosedLoopMethod(Protocol):
@@ -83,6 +88,11 @@ class RuntimeMethod:
     name: str
     score_threshold: ScoreThreshold = ScoreThreshold(DEFAULT_SCORE)
     vel_sigma: float | None = None  # m/s: the model's measured velocity error (see velocity_sigma)
+    # ByteTrack's second association: a box scoring at least this but under the threshold goes
+    # to the tracker as tentative (None: dropped, as before 2026-12-22). At 0.4 m the drive
+    # model reads a pedestrian stepping out or a truck pulling out from behind cover at 0.1-0.3
+    # on most frames, and the track its one confident box started died unconfirmed.
+    association_score: float | None = None
     warmed: bool = False  # the detector has run each of its resolutions once (measured timing)
 
     def reset(self, seed: int) -> None:
@@ -103,9 +113,13 @@ class RuntimeMethod:
         keep = self.score_threshold.keep(all_names, d.scores)
         names = [n for n, k in zip(all_names, keep, strict=True) if k]
         res = r.resolution.name if r.resolution is not None else "none"
+        tentative = np.zeros(len(keep), dtype=bool)
+        if self.association_score is not None:
+            tentative = ~keep & (np.asarray(d.scores) >= self.association_score)
         # a frame the model did not run on (empty cloud) still costs no time: result at once
         return JobOutcome(d.boxes[keep].astype(np.float64), names, d.scores[keep], float(r.latency),
-                          res, bool(r.deadline_met), r.reason, self.vel_sigma)
+                          res, bool(r.deadline_met), r.reason, self.vel_sigma,
+                          d.boxes[tentative].astype(np.float64).reshape(-1, 9))
 
 
 @dataclass
@@ -134,6 +148,11 @@ class Oracle:
         names = [n for n, s in zip(job.gt_names, seen, strict=True) if s]
         return JobOutcome(boxes, names, np.ones(len(boxes)), self.latency, self.name,
                           self.latency <= job.deadline, vel_sigma=ORACLE_VEL_SIGMA)
+
+
+def check_association_score(score: float | None) -> None:
+    if score is not None and not 0.0 <= score <= 1.0:
+        raise MethodError(f"association score must be in [0, 1] (or none), got {score}")
 
 
 def parse_oracle(spec: str) -> Oracle:
@@ -185,13 +204,16 @@ def velocity_sigma(model: Any, scenes: int = 4, frames: int = 10) -> float:
 def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: str = "emulated",
                  device_factor: float = 1.0, seed: int = 0,
                  score_threshold: float | str | ScoreThreshold = DEFAULT_SCORE,
-                 vel_sigma: float | None = None) -> ClosedLoopMethod:
+                 vel_sigma: float | None = None,
+                 association_score: float | None = None) -> ClosedLoopMethod:
     """A method by name (see the module doc); detectors need ``model`` and ``latency``;
-    ``score_threshold`` is one score or per class (:class:`ScoreThreshold`)."""
+    ``score_threshold`` is one score or per class (:class:`ScoreThreshold`);
+    ``association_score``: see :attr:`RuntimeMethod.association_score`."""
     if spec == "oracle" or spec.startswith("oracle:"):
         return parse_oracle(spec)
     if model is None:
         raise MethodError(f"method {spec!r} needs a checkpoint (--checkpoint)")
+    check_association_score(association_score)
     score_threshold = ScoreThreshold.parse(score_threshold)
     score_threshold.check_classes(model.config.class_names)
     if latency is None and (timing == "emulated" or spec == "mural"):
@@ -203,7 +225,7 @@ def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: s
         opts = RuntimeOptions(forecasting=False, timing=timing, seed=seed,
                               emulate_device_factor=device_factor)
         return RuntimeMethod(AnytimeDetector(model, latency, opts, name="mural"), "mural",
-                             score_threshold, vel_sigma)
+                             score_threshold, vel_sigma, association_score)
     if spec.startswith("fixed:"):
         from mural.baselines.fixed import fixed_detector
         from mural.models.multires import ResolutionError
@@ -215,6 +237,6 @@ def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: s
         except (ValueError, ResolutionError) as err:
             names = ", ".join(r.name for r in model.resolutions)
             raise MethodError(f"method {spec!r}: {err} (the checkpoint runs {names})") from None
-        return RuntimeMethod(det, spec, score_threshold, vel_sigma)
+        return RuntimeMethod(det, spec, score_threshold, vel_sigma, association_score)
     raise MethodError(f"unknown method {spec!r}; use mural, fixed:SIZE (e.g. fixed:0.25), "
                       "oracle or oracle:MS")

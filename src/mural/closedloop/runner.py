@@ -21,6 +21,7 @@ from mural.closedloop.methods import (
     DEFAULT_SCORE,
     ClosedLoopMethod,
     build_method,
+    check_association_score,
     device_factor_for,
     velocity_sigma,
 )
@@ -47,6 +48,7 @@ class SimSetup:
     checkpoint: str | None = None
     vel_sigma: float | None = None  # m/s: the detector's velocity noise for the tracker
     checkpoint_sha256: str | None = None
+    association_score: float | None = None  # tentative boxes for the tracker (None: none)
 
     def __post_init__(self) -> None:
         self.score_threshold = ScoreThreshold.parse(self.score_threshold)  # a number is one too
@@ -54,7 +56,8 @@ class SimSetup:
     def method(self, spec: str, seed: int = 0) -> ClosedLoopMethod:
         return build_method(spec, self.model, self.latency, timing=self.timing,
                             device_factor=self.device_factor, seed=seed,
-                            score_threshold=self.score_threshold, vel_sigma=self.vel_sigma)
+                            score_threshold=self.score_threshold, vel_sigma=self.vel_sigma,
+                            association_score=self.association_score)
 
     def describe(self) -> dict[str, Any]:
         return {"checkpoint": self.checkpoint, "checkpoint_sha256": self.checkpoint_sha256,
@@ -62,6 +65,7 @@ class SimSetup:
                 "device_factor": self.device_factor,
                 "score_threshold": self.score_threshold.describe(),
                 "detector_vel_sigma": self.vel_sigma,
+                "association_score": self.association_score,
                 "latency_device": getattr(self.latency, "device", None)}
 
 
@@ -69,15 +73,19 @@ def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | Non
                    timing: str = "emulated", device_factor: float | None = None,
                    finest_ms: float | None = 250.0,
                    score_threshold: float | str | ScoreThreshold = DEFAULT_SCORE,
-                   force_latency: bool = False, vel_sigma: float | str | None = None) -> SimSetup:
+                   force_latency: bool = False, vel_sigma: float | str | None = None,
+                   association_score: float | None = None) -> SimSetup:
     """The model and latency profile; the device factor is given, or set so that the finest
     resolution's end-to-end p99 takes ``finest_ms`` (emulated timing only). ``vel_sigma`` is
     the detector's velocity noise for the tracker: m/s, ``"measured"`` (the model's mAVE on
     val keyframes, :func:`~mural.closedloop.methods.velocity_sigma`) or None (the tracker
-    config's). ``score_threshold``: one score or per class (:class:`ScoreThreshold`)."""
+    config's). ``score_threshold``: one score or per class (:class:`ScoreThreshold`);
+    ``association_score``: :attr:`~mural.closedloop.methods.RuntimeMethod.association_score`."""
     score_threshold = ScoreThreshold.parse(score_threshold)
+    check_association_score(association_score)
     if checkpoint is None:
-        return SimSetup(timing=timing, score_threshold=score_threshold)
+        return SimSetup(timing=timing, score_threshold=score_threshold,
+                        association_score=association_score)
     import torch
 
     from mural.anytime.latency import load_latency
@@ -96,7 +104,7 @@ def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | Non
     elif isinstance(vel_sigma, str):
         raise ValueError(f"vel_sigma: m/s, 'measured' or None, got {vel_sigma!r}")
     return SimSetup(model, latency, timing, factor, score_threshold, str(checkpoint), vel_sigma,
-                    sha256_file(Path(checkpoint)))
+                    sha256_file(Path(checkpoint)), association_score)
 
 
 def reference_cloud(scenario: str = "dense_urban", seed: int = 0) -> Any:
@@ -148,7 +156,7 @@ class StaleRunError(ValueError):
 #: The setup fields a detector run's result depends on. An oracle depends on none of them:
 #: its boxes are the truth, at its own latency, into the loop's tracker.
 _DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoint_sha256",
-                   "device_factor", "latency_device")
+                   "device_factor", "latency_device", "association_score")
 
 
 #: Loop settings added after runs were recorded, with the value that reproduces those runs: a

@@ -5,6 +5,12 @@ time the result arrived), so a late result updates the filter at the instant it 
 the track is then predicted forward to now. State (x, y, vx, vy); a detection measures (x, y)
 and, when the detector estimates velocity, (vx, vy) too. A track is confirmed after
 ``min_hits`` updates and dropped when not updated for ``max_age`` seconds.
+
+Association runs in two stages, as in ByteTrack (Zhang et al., ECCV 2022): the confident
+detections first, against every track; then an observation's tentative ones (scores under the
+detection threshold) against the tracks still unmatched. A tentative detection updates its
+track's position and velocity and counts as a hit, but keeps the track's class, size and yaw
+(its class is the least certain part of it) and never starts a track.
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ class Observation:
     scores: np.ndarray
     time: float
     vel_sigma: float | None = None
+    tentative: np.ndarray = field(default_factory=lambda: np.zeros((0, 9)))  # (J, 9)
 
 
 @dataclass
@@ -122,17 +129,20 @@ class Tracker:
             return box[[0, 1, 7, 8]], np.eye(4), np.diag([c.pos_sigma**2] * 2 + [vel_sigma**2] * 2)
         return box[:2], np.eye(4)[:2], np.diag([c.pos_sigma**2] * 2)
 
-    def _update(self, track: Track, box: np.ndarray, name: str, t: float, vel_sigma: float) -> None:
+    def _update_state(self, track: Track, box: np.ndarray, t: float, vel_sigma: float) -> None:
         z, h, r = self._measure(box, vel_sigma)
         s = h @ track.p @ h.T + r
         k = track.p @ h.T @ np.linalg.inv(s)
         track.x = track.x + k @ (z - h @ track.x)
         track.p = (np.eye(4) - k @ h) @ track.p
+        track.hits += 1
+        track.last_update = t
+
+    def _update(self, track: Track, box: np.ndarray, name: str, t: float, vel_sigma: float) -> None:
+        self._update_state(track, box, t, vel_sigma)
         track.size = 0.7 * track.size + 0.3 * box[3:6]
         track.yaw, track.name = float(box[6]), name
         track.recent_yaws = [*track.recent_yaws, track.yaw][-self.config.yaw_history:]
-        track.hits += 1
-        track.last_update = t
 
     def _new(self, box: np.ndarray, name: str, t: float, vel_sigma: float) -> None:
         c = self.config
@@ -151,19 +161,29 @@ class Tracker:
         for tr in self.tracks:
             self._predict(tr, t)
         boxes = np.asarray(obs.boxes, np.float64).reshape(-1, 9)
-        matched_det: set[int] = set()
-        if self.tracks and len(boxes):
-            pos = np.array([tr.predicted(t)[:2] for tr in self.tracks])
-            cost = np.hypot(*(pos[:, None, :] - boxes[None, :, :2]).transpose(2, 0, 1))
-            rows, cols = linear_sum_assignment(np.where(cost <= self.config.gate, cost, 1e6))
-            for r, c in zip(rows, cols, strict=True):
-                if cost[r, c] <= self.config.gate:
-                    self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma)
-                    matched_det.add(int(c))
+        matched = self._associate(list(range(len(self.tracks))), boxes, t)
+        for r, c in matched:
+            self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma)
+        left = sorted(set(range(len(self.tracks))) - {r for r, _ in matched})
+        tentative = np.asarray(obs.tentative, np.float64).reshape(-1, 9)
+        for r, c in self._associate(left, tentative, t):
+            self._update_state(self.tracks[r], tentative[c], t, vel_sigma)
+        used = {c for _, c in matched}
         for j in range(len(boxes)):
-            if j not in matched_det:
+            if j not in used:
                 self._new(boxes[j], obs.names[j], t, vel_sigma)
         self.tracks = [tr for tr in self.tracks if t - tr.last_update <= self.config.max_age]
+
+    def _associate(self, rows: list[int], boxes: np.ndarray, t: float) -> list[tuple[int, int]]:
+        """(track index, box index) pairs within the gate, Hungarian on centre distance;
+        ``rows``: the track indices that may be matched."""
+        if not rows or not len(boxes):
+            return []
+        pos = np.array([self.tracks[r].predicted(t)[:2] for r in rows])
+        cost = np.hypot(*(pos[:, None, :] - boxes[None, :, :2]).transpose(2, 0, 1))
+        ri, ci = linear_sum_assignment(np.where(cost <= self.config.gate, cost, 1e6))
+        return [(rows[i], int(j)) for i, j in zip(ri, ci, strict=True)
+                if cost[i, j] <= self.config.gate]
 
     def confirmed(self, t: float) -> list[TrackView]:
         """Confirmed, live tracks predicted to ``t``."""
