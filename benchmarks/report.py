@@ -513,6 +513,47 @@ def aps_ab_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+ASSOCIATION_CANDIDATES = (
+    ("base", "shipped six sizes, committed profile", "none"),
+    ("assoc", "shipped six sizes, committed profile", "0.1"),
+    ("eight_assoc", "eight sizes (`--grids 192,184`), `profile_b_eight_slots.json`", "0.1"),
+)
+
+
+def association_section(d: dict) -> list[str]:
+    """MURAL on selection seeds with and without the tracker's second association."""
+    folder = RESULTS / "association_selection"
+    lines = ["## Closed loop: the tracker's second association, chosen on selection seeds "
+             "(`benchmarks/closed_loop.py`)", "",
+             "_MURAL only, emulated latency, score threshold 0.3. Boxes scoring under it but at "
+             "least the association score update tracks left unmatched (ByteTrack's second "
+             "stage) and never start one. Hazards on seeds 2010-2029 (2000-2009 had been spent "
+             "choosing the planner: the shipped setup collides in none of their 30 runs), "
+             "dense urban on 2000-2009; neither the evaluation's seeds nor the training "
+             "drives'. Each row is `closed_loop.py --methods mural --association-score S` "
+             "with the model and profile named._", "",
+             "| candidate | model and profile | association score | dense completed | dense "
+             "median (s) | dense FP (%) | hazards | jaywalker | merge | truck | most-used size |",
+             "|---" * 11 + "|"]
+    for tag, model, score in ASSOCIATION_CANDIDATES:
+        haz_path, dense_path = folder / f"{tag}_haz.json", folder / f"{tag}_dense.json"
+        if not haz_path.exists() or not dense_path.exists():
+            continue
+        h = json.loads(haz_path.read_text())["methods"]["mural"]["hazard"]
+        dense = json.loads(dense_path.read_text())["methods"]["mural"]["dense"]
+        per = h["per_scenario"]
+        cells = [f"{per[k]['collisions']}/{per[k]['runs']}" for k in ("jaywalker", "merge", "truck")]
+        size, share = max(h["resolution_share"].items(), key=lambda kv: kv[1])
+        fp = dense.get("fp_rate")
+        lines.append(f"| {tag} | {model} | {score} | {dense['completed']}/{dense['runs']} | "
+                     f"{_f(dense['median_time_s'], '.2f')} | "
+                     f"{_f(None if fp is None else 100 * fp, '.1f')} | "
+                     f"{h['collisions']}/{h['runs']} | {' | '.join(cells)} | {size} m ({share:.0%}) |")
+    return [*lines, "", "The library default stays off (`DEFAULT_ASSOCIATION_SCORE = None`): "
+            "the weak boxes kept clutter tracks alive in dense urban, and the ego stood behind "
+            "them for longer (or for good, with eight sizes).", ""]
+
+
 def score_threshold_section(d: dict) -> list[str]:
     """The closed loop's score threshold, chosen on seeds the evaluation does not use."""
     seeds = d["seeds"]
@@ -666,6 +707,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      partial(closed_loop_more_section, folder="closed_loop_seeds10_29")),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
+    ("association_selection/base_haz", "benchmarks/closed_loop.py (see the section)",
+     association_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
     ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "
      "benchmarks/results/score_threshold_hold_ahead.json", score_threshold_section),

@@ -192,6 +192,24 @@ def test_confident_boxes_take_their_tracks_before_tentative_ones() -> None:
     assert second.hits == 1 and second.x[0] == pytest.approx(3.5)
 
 
+def test_a_tentative_box_needs_the_tighter_gate_and_leaves_the_velocity_to_positions() -> None:
+    """A weak box 1.5 m from a parked car's track (inside the confident gate, outside the
+    tentative one) leaves it alone; one 0.5 m off moves it, but its own velocity of 5 m/s
+    towards the lane is not read."""
+    cfg = TrackerConfig(min_hits=1, gate=3.0, tentative_gate=1.0)
+    car = np.array([[10.0, -6.0, 0.0, 4.5, 1.9, 1.7, 0.0, 0.0, 0.0]])
+    for offset, moved in ((1.5, False), (0.5, True)):
+        tr = Tracker(cfg)
+        tr.update(Observation(car, ["car"], np.ones(1), 0.0))
+        weak = car.copy()
+        weak[0, 1] += offset
+        weak[0, 8] = 5.0
+        tr.update(Observation(np.zeros((0, 9)), [], np.zeros(0), 0.1, tentative=weak))
+        (track,) = tr.tracks
+        assert track.hits == (2 if moved else 1) and bool(track.x[1] > -6.0 + 1e-6) == moved
+        assert track.x[3] < 2.0  # positions alone: 0.5 m in 0.1 s against a 5 m/s box
+
+
 def test_runtime_method_passes_boxes_between_the_association_score_and_the_threshold() -> None:
     from types import SimpleNamespace
 

@@ -20,10 +20,11 @@ Closed-loop driving in the built-in simulator (MURAL, "Closed-loop evaluation").
 as it is at each instant and are merged into 10-sweep keyframes as in training; a detection
 job runs on the newest keyframe whenever the detector is idle, with the deadline
 d = BASE - SLOPE * v ms (v in m/s; the paper's 250 - 12.5 v), and its result reaches the
-tracker (constant-velocity Kalman filter, Hungarian association) only after its latency; the
-planner stops for predicted conflicts in the ego corridor (it creeps past a still vehicle
-beside the lane whose box reaches in), slows near pedestrians at its edge and accelerates
-otherwise. Collisions come from the true geometry.
+tracker (constant-velocity Kalman filter; Hungarian association in ByteTrack's two stages:
+confident boxes first, then weaker ones down to --association-score for the tracks left) only
+after its latency; the planner stops for predicted conflicts in the ego corridor (it creeps
+past a still vehicle beside the lane whose box reaches in), slows near pedestrians at its edge
+and accelerates otherwise. Collisions come from the true geometry.
 
 Timing: emulated (default; deterministic per seed) takes each job's latency from the latency
 profile (`mural calibrate`) scaled to a slower device, by --device-factor or so that the finest

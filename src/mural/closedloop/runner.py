@@ -162,6 +162,8 @@ _DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoin
 #: Loop settings added after runs were recorded, with the value that reproduces those runs: a
 #: record without one is read as having that value (its behaviour then was that value's).
 ADDED_LOOP_FIELDS: dict[tuple[str, str], Any] = {("tracker", "yaw_history"): 3,
+                                                 # any value: no run before it had weak boxes
+                                                 ("tracker", "tentative_gate"): 1.0,
                                                  ("planner", "still_narrowest_yaw"): False,
                                                  ("planner", "stop_hold"): 0.0,
                                                  ("planner", "creep_speed"): 0.0,

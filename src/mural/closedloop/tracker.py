@@ -8,9 +8,12 @@ and, when the detector estimates velocity, (vx, vy) too. A track is confirmed af
 
 Association runs in two stages, as in ByteTrack (Zhang et al., ECCV 2022): the confident
 detections first, against every track; then an observation's tentative ones (scores under the
-detection threshold) against the tracks still unmatched. A tentative detection updates its
-track's position and velocity and counts as a hit, but keeps the track's class, size and yaw
-(its class is the least certain part of it) and never starts a track.
+detection threshold) against the tracks still unmatched, within the tighter
+``tentative_gate``. A tentative detection updates its track's position (not from its own
+velocity, nor its class, size or yaw) and counts as a hit; it never starts a track. Given the
+confident stage's 3 m gate and its velocities, the weak boxes of the clutter around parked
+cars and pedestrians kept their tracks alive and sent parked cars towards the lane at 2 m/s:
+the ego stalled in the first two dense-urban runs of the selection seeds.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from scipy.optimize import linear_sum_assignment
 @dataclass(frozen=True)
 class TrackerConfig:
     gate: float = 3.0  # metres: farthest a detection may be from a track's prediction
+    tentative_gate: float = 1.0  # metres: the same for a tentative (weak) detection
     min_hits: int = 2
     max_age: float = 0.8  # seconds without an update
     accel_sigma: float = 3.0  # m/s^2: process noise (white acceleration)
@@ -34,9 +38,10 @@ class TrackerConfig:
     yaw_history: int = 3  # latest detections' yaws kept per track (the planner's still rule)
 
     def __post_init__(self) -> None:
-        if self.min_hits < 1 or not self.gate > 0 or not self.max_age > 0 or self.yaw_history < 1:
-            raise ValueError("TrackerConfig: min_hits >= 1, gate > 0, max_age > 0 and "
-                             f"yaw_history >= 1; got {self}")
+        if (self.min_hits < 1 or not self.gate > 0 or not self.tentative_gate > 0
+                or not self.max_age > 0 or self.yaw_history < 1):
+            raise ValueError("TrackerConfig: min_hits >= 1, gate > 0, tentative_gate > 0, "
+                             f"max_age > 0 and yaw_history >= 1; got {self}")
 
 
 @dataclass
@@ -123,14 +128,16 @@ class Tracker:
         track.p = f @ track.p @ f.T + q
         track.t = t
 
-    def _measure(self, box: np.ndarray, vel_sigma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _measure(self, box: np.ndarray, vel_sigma: float,
+                 velocity: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.config
-        if c.use_velocity and np.isfinite(box[7:9]).all():
+        if velocity and c.use_velocity and np.isfinite(box[7:9]).all():
             return box[[0, 1, 7, 8]], np.eye(4), np.diag([c.pos_sigma**2] * 2 + [vel_sigma**2] * 2)
         return box[:2], np.eye(4)[:2], np.diag([c.pos_sigma**2] * 2)
 
-    def _update_state(self, track: Track, box: np.ndarray, t: float, vel_sigma: float) -> None:
-        z, h, r = self._measure(box, vel_sigma)
+    def _update_state(self, track: Track, box: np.ndarray, t: float, vel_sigma: float,
+                      velocity: bool = True) -> None:
+        z, h, r = self._measure(box, vel_sigma, velocity)
         s = h @ track.p @ h.T + r
         k = track.p @ h.T @ np.linalg.inv(s)
         track.x = track.x + k @ (z - h @ track.x)
@@ -161,29 +168,29 @@ class Tracker:
         for tr in self.tracks:
             self._predict(tr, t)
         boxes = np.asarray(obs.boxes, np.float64).reshape(-1, 9)
-        matched = self._associate(list(range(len(self.tracks))), boxes, t)
+        matched = self._associate(list(range(len(self.tracks))), boxes, t, self.config.gate)
         for r, c in matched:
             self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma)
         left = sorted(set(range(len(self.tracks))) - {r for r, _ in matched})
         tentative = np.asarray(obs.tentative, np.float64).reshape(-1, 9)
-        for r, c in self._associate(left, tentative, t):
-            self._update_state(self.tracks[r], tentative[c], t, vel_sigma)
+        for r, c in self._associate(left, tentative, t, self.config.tentative_gate):
+            self._update_state(self.tracks[r], tentative[c], t, vel_sigma, velocity=False)
         used = {c for _, c in matched}
         for j in range(len(boxes)):
             if j not in used:
                 self._new(boxes[j], obs.names[j], t, vel_sigma)
         self.tracks = [tr for tr in self.tracks if t - tr.last_update <= self.config.max_age]
 
-    def _associate(self, rows: list[int], boxes: np.ndarray, t: float) -> list[tuple[int, int]]:
+    def _associate(self, rows: list[int], boxes: np.ndarray, t: float,
+                   gate: float) -> list[tuple[int, int]]:
         """(track index, box index) pairs within the gate, Hungarian on centre distance;
         ``rows``: the track indices that may be matched."""
         if not rows or not len(boxes):
             return []
         pos = np.array([self.tracks[r].predicted(t)[:2] for r in rows])
         cost = np.hypot(*(pos[:, None, :] - boxes[None, :, :2]).transpose(2, 0, 1))
-        ri, ci = linear_sum_assignment(np.where(cost <= self.config.gate, cost, 1e6))
-        return [(rows[i], int(j)) for i, j in zip(ri, ci, strict=True)
-                if cost[i, j] <= self.config.gate]
+        ri, ci = linear_sum_assignment(np.where(cost <= gate, cost, 1e6))
+        return [(rows[i], int(j)) for i, j in zip(ri, ci, strict=True) if cost[i, j] <= gate]
 
     def confirmed(self, t: float) -> list[TrackView]:
         """Confirmed, live tracks predicted to ``t``."""
