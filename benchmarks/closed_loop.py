@@ -25,6 +25,7 @@ time is in each run's JSON (``metrics.wall_s``, ``metrics.detector_wall_s``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -39,6 +40,7 @@ from mural.closedloop.cli import (  # noqa: E402
     parse_score_threshold,
     parse_vel_sigma,
 )
+from mural.closedloop.loop import DEFAULT_LOOP  # noqa: E402
 from mural.closedloop.methods import DEFAULT_ASSOCIATION_SCORE, DEFAULT_SCORE  # noqa: E402
 from mural.closedloop.report import method_order, write_report  # noqa: E402
 from mural.closedloop.runner import StaleRunError, load_sim_setup, run_many  # noqa: E402
@@ -97,6 +99,9 @@ def main() -> None:
                     default=DEFAULT_ASSOCIATION_SCORE,
                     help="boxes under the threshold but at least this may keep a track alive, "
                     "never start one (RuntimeMethod.association_score); 'none': dropped")
+    ap.add_argument("--tentative-confirms-only", action="store_true",
+                    help="the weak boxes update only tracks not yet confirmed "
+                    "(TrackerConfig.tentative_confirms_only)")
     ap.add_argument("--methods", default=None, help="comma-separated (default: mural, each "
                     "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
@@ -124,19 +129,22 @@ def main() -> None:
     methods = args.methods.split(",") if args.methods else default_methods(setup.model)
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()
+    loop = dataclasses.replace(DEFAULT_LOOP, tracker=dataclasses.replace(
+        DEFAULT_LOOP.tracker, tentative_confirms_only=args.tentative_confirms_only))
     dense_seeds = args.seeds if args.dense_seeds is None else args.dense_seeds
     try:
         records = [r for name in scenarios for r in run_many(
             setup, [name], methods,
             range(args.first_seed,
                   args.first_seed + (dense_seeds if name == "dense_urban" else args.seeds)),
-            args.work)]
+            args.work, loop)]
     except StaleRunError as err:
         sys.exit(f"closed_loop: error: {err}")
     pictured = [r for r in records if r["trace"]["snapshots"]]
     strip = next((r for r in pictured if r["metrics"]["method"] == "mural"
                   and r["metrics"]["kind"] == "hazard"), pictured[0] if pictured else None)
     extra = {"benchmark": "closed_loop", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+             "tentative_confirms_only": args.tentative_confirms_only,
              "machine": machine_info(),
              "setup": setup.describe() | {"latency_file": args.latency,
                                           "latency_forced": args.force_latency},

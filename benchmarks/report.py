@@ -517,6 +517,8 @@ ASSOCIATION_CANDIDATES = (
     ("base", "shipped six sizes, committed profile", "none"),
     ("assoc", "shipped six sizes, committed profile", "0.1"),
     ("eight_assoc", "eight sizes (`--grids 192,184`), `profile_b_eight_slots.json`", "0.1"),
+    ("confirm", "shipped six sizes, committed profile",
+     "0.1, confirming only (`--tentative-confirms-only`)"),
 )
 
 
@@ -552,6 +554,34 @@ def association_section(d: dict) -> list[str]:
     return [*lines, "", "The library default stays off (`DEFAULT_ASSOCIATION_SCORE = None`): "
             "the weak boxes kept clutter tracks alive in dense urban, and the ego stood behind "
             "them for longer (or for good, with eight sizes).", ""]
+
+
+def _ratio(row: dict, key: str) -> str:
+    """``key`` of ``row`` out of its runs; ``not run`` without runs."""
+    return f"{row[key]}/{row['runs']}" if row.get("runs") else "not run"
+
+
+def association_eval_section(d: dict) -> list[str]:
+    """The evaluation's seeds with the second association on, beside the table without it."""
+    folder = RESULTS / "association_selection"
+    without = _load("closed_loop") or {"methods": {}}
+    dense_path = folder / "eval_dense.json"
+    dense = json.loads(dense_path.read_text())["methods"] if dense_path.exists() else {}
+    lines = ["## Closed loop: the evaluation's seeds with the second association "
+             "(`benchmarks/closed_loop.py --association-score 0.1`)", "",
+             f"_Measured {d['created']}; seeds 0-9, the evaluation's setup otherwise. It ran "
+             "while the selection above did, so its first dense-urban runs were seen before "
+             "the choice. `without`: the main closed-loop table. Dense urban was run for "
+             "MURAL and the finest fixed size only; the oracles have no weak boxes._", "",
+             "| method | hazards with | hazards without | dense completed with | dense median "
+             "with (s) | dense completed without | dense median without (s) |", "|---" * 7 + "|"]
+    for m, x in d["methods"].items():
+        h, old = x["hazard"], without["methods"].get(m, {})
+        oh, od, nd = old.get("hazard", {}), old.get("dense", {}), dense.get(m, {}).get("dense", {})
+        lines.append(f"| {m} | {h['collisions']}/{h['runs']} | {_ratio(oh, 'collisions')} | "
+                     f"{_ratio(nd, 'completed')} | {_f(nd.get('median_time_s'), '.2f')} | "
+                     f"{_ratio(od, 'completed')} | {_f(od.get('median_time_s'), '.2f')} |")
+    return [*lines, ""]
 
 
 def score_threshold_section(d: dict) -> list[str]:
@@ -709,6 +739,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
     ("association_selection/base_haz", "benchmarks/closed_loop.py (see the section)",
      association_section),
+    ("association_selection/eval_haz", "benchmarks/closed_loop.py --association-score 0.1 "
+     "--scenarios truck,merge,jaywalker --methods mural,fixed:0.25,fixed:0.32,fixed:0.5",
+     association_eval_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
     ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "
      "benchmarks/results/score_threshold_hold_ahead.json", score_threshold_section),

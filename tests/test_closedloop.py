@@ -174,6 +174,18 @@ def test_tentative_boxes_confirm_a_track_but_never_start_one_or_change_its_class
     assert lone.confirmed(0.15) == []
 
 
+def test_with_confirms_only_weak_boxes_update_unconfirmed_tracks_alone() -> None:
+    ped = np.array([[20.0, -5.0, 0.0, 0.7, 0.7, 1.7, 0.0, 0.0, 0.0]])
+    hits = {}
+    for only in (False, True):
+        tr = Tracker(TrackerConfig(min_hits=2, tentative_confirms_only=only))
+        tr.update(Observation(ped, ["pedestrian"], np.ones(1), 0.0))
+        for k in range(1, 4):  # one weak box confirms; later weak ones count only without the rule
+            tr.update(Observation(np.zeros((0, 9)), [], np.zeros(0), 0.15 * k, tentative=ped))
+        hits[only] = tr.tracks[0].hits
+    assert hits == {False: 4, True: 2}
+
+
 def test_confident_boxes_take_their_tracks_before_tentative_ones() -> None:
     """Tracks at x = 0 and 3.5, a confident box at 1.0 and a weak one at 0.2: one assignment
     over both would give the weak box the first track and the confident one the second; in

@@ -85,3 +85,36 @@ def test_aps_section_gives_each_runs_collisions_and_most_used_size(tmp_path, mon
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     rows = [line for line in report.aps_ab_section({}) if line.startswith("| eight")]
     assert rows == ["| eight | eval | 2/10 | 0/10 | 0/10 | 2/30 | 151.0 | 0.333 m (80%) |"]
+
+
+def _hazard(collisions: int) -> dict:
+    return {"runs": 30, "collisions": collisions, "mean_latency_ms": 150.0,
+            "resolution_share": {"0.400": 0.6, "0.250": 0.4},
+            "per_scenario": {k: {"collisions": c, "runs": 10}
+                             for k, c in (("jaywalker", collisions), ("merge", 0), ("truck", 0))}}
+
+
+def test_association_section_skips_candidates_without_both_runs(tmp_path, monkeypatch) -> None:
+    folder = tmp_path / "association_selection"
+    folder.mkdir()
+    dense = {"runs": 10, "completed": 9, "median_time_s": 41.25, "fp_rate": 0.15}
+    (folder / "assoc_haz.json").write_text(json.dumps({"methods": {"mural": {"hazard": _hazard(2)}}}))
+    (folder / "assoc_dense.json").write_text(json.dumps({"methods": {"mural": {"dense": dense}}}))
+    (folder / "base_haz.json").write_text(json.dumps({"methods": {"mural": {"hazard": _hazard(3)}}}))
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    rows = [line for line in report.association_section({}) if line.startswith("| ")][1:]
+    assert rows == ["| assoc | shipped six sizes, committed profile | 0.1 | 9/10 | 41.25 | 15.0 | "
+                    "2/30 | 2/10 | 0/10 | 0/10 | 0.400 m (60%) |"]
+
+
+def test_association_eval_section_sets_each_method_beside_the_main_table(tmp_path,
+                                                                         monkeypatch) -> None:
+    main = {"methods": {"mural": {"hazard": _hazard(1),
+                                  "dense": {"runs": 10, "completed": 10, "median_time_s": 42.0}}}}
+    (tmp_path / "closed_loop.json").write_text(json.dumps(main))
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    d = {"created": "now", "methods": {"mural": {"hazard": _hazard(2)},
+                                       "fixed:0.5": {"hazard": _hazard(0)}}}
+    rows = [line for line in report.association_eval_section(d) if line.startswith("| ")][1:]
+    assert rows == ["| mural | 2/30 | 1/30 | not run | n/a | 10/10 | 42.00 |",
+                    "| fixed:0.5 | 0/30 | not run | not run | n/a | not run | n/a |"]

@@ -164,6 +164,7 @@ _DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoin
 ADDED_LOOP_FIELDS: dict[tuple[str, str], Any] = {("tracker", "yaw_history"): 3,
                                                  # any value: no run before it had weak boxes
                                                  ("tracker", "tentative_gate"): 1.0,
+                                                 ("tracker", "tentative_confirms_only"): False,
                                                  ("planner", "still_narrowest_yaw"): False,
                                                  ("planner", "stop_hold"): 0.0,
                                                  ("planner", "creep_speed"): 0.0,

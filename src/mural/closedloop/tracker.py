@@ -13,7 +13,10 @@ detection threshold) against the tracks still unmatched, within the tighter
 velocity, nor its class, size or yaw) and counts as a hit; it never starts a track. Given the
 confident stage's 3 m gate and its velocities, the weak boxes of the clutter around parked
 cars and pedestrians kept their tracks alive and sent parked cars towards the lane at 2 m/s:
-the ego stalled in the first two dense-urban runs of the selection seeds.
+the ego stalled in the first two dense-urban runs of the selection seeds. With
+``tentative_confirms_only`` weak detections update only tracks not yet confirmed: they let the
+one confident box of a half-hidden hazard start a confirmed track, but do not keep alive what
+the confident boxes have stopped seeing.
 """
 
 from __future__ import annotations
@@ -28,6 +31,8 @@ from scipy.optimize import linear_sum_assignment
 class TrackerConfig:
     gate: float = 3.0  # metres: farthest a detection may be from a track's prediction
     tentative_gate: float = 1.0  # metres: the same for a tentative (weak) detection
+    # weak detections only confirm: they update tracks with fewer than min_hits hits
+    tentative_confirms_only: bool = False
     min_hits: int = 2
     max_age: float = 0.8  # seconds without an update
     accel_sigma: float = 3.0  # m/s^2: process noise (white acceleration)
@@ -172,6 +177,8 @@ class Tracker:
         for r, c in matched:
             self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma)
         left = sorted(set(range(len(self.tracks))) - {r for r, _ in matched})
+        if self.config.tentative_confirms_only:
+            left = [r for r in left if self.tracks[r].hits < self.config.min_hits]
         tentative = np.asarray(obs.tentative, np.float64).reshape(-1, 9)
         for r, c in self._associate(left, tentative, t, self.config.tentative_gate):
             self._update_state(self.tracks[r], tentative[c], t, vel_sigma, velocity=False)
