@@ -487,6 +487,15 @@ def closed_loop_more_section(d: dict, folder: str) -> list[str]:
     return [*lines, ""]
 
 
+def _hazard_cells(hazard: dict) -> tuple[list[str], str]:
+    """A hazard summary's collisions per scenario (jaywalker, merge, truck) and its most-used
+    size with its share of the frames."""
+    per = hazard["per_scenario"]
+    cells = [f"{per[k]['collisions']}/{per[k]['runs']}" for k in ("jaywalker", "merge", "truck")]
+    size, share = max(hazard["resolution_share"].items(), key=lambda kv: kv[1])
+    return cells, f"{size} m ({share:.0%})"
+
+
 def aps_ab_section(d: dict) -> list[str]:
     """MURAL's hazards under one profile, with and without two more synthesized sizes."""
     folder = RESULTS / "closed_loop_aps_ab"
@@ -504,12 +513,10 @@ def aps_ab_section(d: dict) -> list[str]:
         if not path.exists():
             continue
         h = json.loads(path.read_text())["methods"]["mural"]["hazard"]
-        per = h["per_scenario"]
-        cells = [f"{per[k]['collisions']}/{per[k]['runs']}" for k in ("jaywalker", "merge", "truck")]
-        size, share = max(h["resolution_share"].items(), key=lambda kv: kv[1])
+        cells, most_used = _hazard_cells(h)
         model, seeds = name.split("_")
         lines.append(f"| {model} | {seeds} | {' | '.join(cells)} | {h['collisions']}/{h['runs']} "
-                     f"| {h['mean_latency_ms']:.1f} | {size} m ({share:.0%}) |")
+                     f"| {h['mean_latency_ms']:.1f} | {most_used} |")
     return [*lines, ""]
 
 
@@ -543,14 +550,12 @@ def association_section(d: dict) -> list[str]:
             continue
         h = json.loads(haz_path.read_text())["methods"]["mural"]["hazard"]
         dense = json.loads(dense_path.read_text())["methods"]["mural"]["dense"]
-        per = h["per_scenario"]
-        cells = [f"{per[k]['collisions']}/{per[k]['runs']}" for k in ("jaywalker", "merge", "truck")]
-        size, share = max(h["resolution_share"].items(), key=lambda kv: kv[1])
+        cells, most_used = _hazard_cells(h)
         fp = dense.get("fp_rate")
         lines.append(f"| {tag} | {model} | {score} | {dense['completed']}/{dense['runs']} | "
                      f"{_f(dense['median_time_s'], '.2f')} | "
                      f"{_f(None if fp is None else 100 * fp, '.1f')} | "
-                     f"{h['collisions']}/{h['runs']} | {' | '.join(cells)} | {size} m ({share:.0%}) |")
+                     f"{h['collisions']}/{h['runs']} | {' | '.join(cells)} | {most_used} |")
     return [*lines, "", "The library default stays off (`DEFAULT_ASSOCIATION_SCORE = None`): "
             "the weak boxes kept clutter tracks alive in dense urban, and the ego stood behind "
             "them for longer (or for good, with eight sizes).", ""]
