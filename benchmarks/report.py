@@ -586,6 +586,13 @@ def association_eval_section(d: dict) -> list[str]:
         lines.append(f"| {m} | {h['collisions']}/{h['runs']} | {_ratio(oh, 'collisions')} | "
                      f"{_ratio(nd, 'completed')} | {_f(nd.get('median_time_s'), '.2f')} | "
                      f"{_ratio(od, 'completed')} | {_f(od.get('median_time_s'), '.2f')} |")
+    more, before = _load("association_selection/eval_more_haz"), _load("closed_loop_seeds10_29/closed_loop")
+    if more and before:
+        h, b = more["methods"]["mural"]["hazard"], before["methods"]["mural"]["hazard"]
+        cells, _ = _hazard_cells(h)
+        lines += ["", f"MURAL on seeds {more['first_seed']}-{more['first_seed'] + more['seeds'] - 1} "
+                  f"with 0.1: {h['collisions']}/{h['runs']} (jaywalker, merge, truck: "
+                  f"{', '.join(cells)}); without: {b['collisions']}/{b['runs']}."]
     return [*lines, ""]
 
 

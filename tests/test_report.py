@@ -118,3 +118,17 @@ def test_association_eval_section_sets_each_method_beside_the_main_table(tmp_pat
     rows = [line for line in report.association_eval_section(d) if line.startswith("| ")][1:]
     assert rows == ["| mural | 2/30 | 1/30 | not run | n/a | 10/10 | 42.00 |",
                     "| fixed:0.5 | 0/30 | not run | not run | n/a | not run | n/a |"]
+
+
+def test_association_eval_section_adds_the_more_seeds_line_when_both_runs_exist(
+        tmp_path, monkeypatch) -> None:
+    (tmp_path / "association_selection").mkdir()
+    (tmp_path / "closed_loop_seeds10_29").mkdir()
+    more = {"first_seed": 10, "seeds": 20, "methods": {"mural": {"hazard": _hazard(1)}}}
+    (tmp_path / "association_selection" / "eval_more_haz.json").write_text(json.dumps(more))
+    before = {"methods": {"mural": {"hazard": _hazard(3)}}}
+    (tmp_path / "closed_loop_seeds10_29" / "closed_loop.json").write_text(json.dumps(before))
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    lines = report.association_eval_section({"created": "now", "methods": {}})
+    assert ("MURAL on seeds 10-29 with 0.1: 1/30 (jaywalker, merge, truck: 1/10, 0/10, 0/10); "
+            "without: 3/30.") in lines
