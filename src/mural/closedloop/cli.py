@@ -7,12 +7,11 @@ The lead wires it into :mod:`mural.cli` with one line in ``build_parser``:
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 from mural.closedloop.methods import DEFAULT_ASSOCIATION_SCORE, DEFAULT_SCORE
 from mural.closedloop.scenarios import HAZARD_SCENARIOS, SCENARIOS
-from mural.closedloop.score import ScoreThreshold, ScoreThresholdError
+from mural.closedloop.score import ScoreThreshold, ScoreThresholdError, parse_score
 
 DESCRIPTION = """\
 Closed-loop driving in the built-in simulator (MURAL, "Closed-loop evaluation"). The ego
@@ -104,12 +103,9 @@ def parse_association_score(text: str) -> float | None:
     if text.strip().lower() == "none":
         return None
     try:
-        score = float(text)
-    except ValueError:
-        score = math.nan
-    if not 0.0 <= score <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a score in [0, 1] or none, got {text!r}")
-    return score
+        return parse_score(text, "association score (or none)")
+    except ScoreThresholdError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def parse_score_threshold(text: str) -> ScoreThreshold:

@@ -21,7 +21,8 @@ class ScoreThresholdError(ValueError):
     """A threshold text or value that cannot be used."""
 
 
-def _score(text: str, what: str) -> float:
+def parse_score(text: str, what: str) -> float:
+    """``text`` as a score in [0, 1]; :class:`ScoreThresholdError` naming ``what`` otherwise."""
     try:
         value = float(text)
     except ValueError:
@@ -37,9 +38,9 @@ class ScoreThreshold:
     per_class: tuple[tuple[str, float], ...] = ()  # sorted by class name
 
     def __post_init__(self) -> None:
-        _score(str(self.default), "score threshold")
+        parse_score(str(self.default), "score threshold")
         for name, value in self.per_class:
-            _score(str(value), f"score threshold of {name!r}")
+            parse_score(str(value), f"score threshold of {name!r}")
         object.__setattr__(self, "per_class", tuple(sorted(self.per_class)))
 
     @classmethod
@@ -48,7 +49,7 @@ class ScoreThreshold:
         if isinstance(text, ScoreThreshold):
             return text
         if isinstance(text, int | float):
-            return cls(_score(str(text), "score threshold"))
+            return cls(parse_score(str(text), "score threshold"))
         default, *rest = [p.strip() for p in str(text).split(",")]
         per_class: dict[str, float] = {}
         for part in rest:
@@ -58,8 +59,8 @@ class ScoreThreshold:
                     f"score threshold {text!r}: {part!r} is not CLASS=SCORE (e.g. car=0.4)")
             if name in per_class:
                 raise ScoreThresholdError(f"score threshold {text!r}: {name!r} given twice")
-            per_class[name] = _score(value, f"score threshold of {name!r}")
-        return cls(_score(default, "score threshold"), tuple(per_class.items()))
+            per_class[name] = parse_score(value, f"score threshold of {name!r}")
+        return cls(parse_score(default, "score threshold"), tuple(per_class.items()))
 
     def check_classes(self, class_names: Sequence[str]) -> None:
         """Raise naming any per-class entry the detector has no class for."""
