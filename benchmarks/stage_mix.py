@@ -18,6 +18,16 @@ post as a share of each total. Run it on a profile calibrated on a GPU (`mural c
         --latency benchmarks/results/closed_loop_latency_profile.json
 
 writes ``benchmarks/results/stage_mix.json`` (``--out``).
+
+Until such a calibration exists, ``--stage-factors`` writes a what-if device down: the
+profile with each named stage's times multiplied (``pfe=0.25,post=0.25``: voxelization, PFN
+and NMS at a quarter of their share here, the rest unchanged), saved to ``--profile-out`` for
+``benchmarks/closed_loop.py --latency`` and printed the same way. It is an assumption, not a
+measurement: the closed loop rescales it so that the finest size still takes 250 ms.
+
+    .venv/bin/python benchmarks/stage_mix.py --stage-factors pfe=0.25,post=0.25 \
+        --profile-out benchmarks/results/stage_mix_whatif/profile_pfe_post_0.25.json \
+        --out benchmarks/results/stage_mix_whatif/stage_mix_pfe_post_0.25.json
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ from typing import Any
 
 from mural.atomic import atomic_write_json
 from mural.eval.deadline import machine_info
+from mural.types import STAGES, StageTimes
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from provenance import git_commit, repo_path  # noqa: E402
@@ -83,6 +94,32 @@ def table(rows: list[StageRow]) -> str:
     return "\n".join(lines)
 
 
+def parse_stage_factors(spec: str) -> StageTimes:
+    """``pfe=0.25,post=0.25`` as per-stage ratios (an unnamed stage: 1)."""
+    factors = dict.fromkeys(STAGES, 1.0)
+    for part in (x for x in spec.split(",") if x):
+        name, _, value = part.partition("=")
+        if name not in factors:
+            raise argparse.ArgumentTypeError(f"unknown stage {name!r}: use {', '.join(STAGES)}")
+        try:
+            factors[name] = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{part!r}: expected STAGE=RATIO") from None
+        if not factors[name] > 0:
+            raise argparse.ArgumentTypeError(f"{part!r}: a stage's ratio must be positive")
+    return StageTimes(**factors)
+
+
+def write_what_if(latency_path: Path, factors: StageTimes, out: Path) -> Path:
+    """The profile at ``latency_path`` with its stages scaled by ``factors``, saved to ``out``."""
+    from mural.anytime.latency import load_latency, save_latency
+    from mural.anytime.runtime import scale_stages
+
+    latency = load_latency(latency_path)
+    named = ", ".join(f"{s} x{getattr(factors, s):g}" for s in STAGES if getattr(factors, s) != 1)
+    return save_latency(out, scale_stages(latency, factors, f"{latency.device}; what-if: {named}"))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -96,8 +133,15 @@ def main(argv: list[str] | None = None) -> int:
                    help="the closed loop's emulated device: the finest size takes this long on "
                    "the reference keyframe (default 250; 0: the profile's own times)")
     p.add_argument("--scenarios", default=",".join(SCENARIOS))
+    p.add_argument("--stage-factors", type=parse_stage_factors, default=None,
+                   help="a what-if device: STAGE=RATIO,... multiplies those stages' times "
+                   "(stages: pfe, sparse, dense, post); needs --profile-out")
+    p.add_argument("--profile-out", type=Path, default=None,
+                   help="where --stage-factors writes the what-if profile")
     p.add_argument("--out", type=Path, default=RESULTS / "stage_mix.json")
     args = p.parse_args(argv)
+    if (args.stage_factors is None) != (args.profile_out is None):
+        p.error("--stage-factors and --profile-out go together")
 
     from mural.anytime.latency import LatencyFileError
     from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
@@ -105,6 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     from mural.models.checkpoint import CheckpointError
 
     try:  # the closed loop's own setup: the same factor from the same keyframe
+        source = args.latency
+        if args.stage_factors is not None:
+            args.latency = write_what_if(source, args.stage_factors, args.profile_out)
         setup = load_sim_setup(args.checkpoint, args.latency, "emulated",
                                finest_ms=args.finest_latency_ms or None,
                                force_latency=args.force_latency)
@@ -123,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     atomic_write_json(args.out, {
         "benchmark": "stage_mix", "commit": git_commit(), "machine": machine_info(),
         "checkpoint": repo_path(args.checkpoint), "latency": repo_path(args.latency),
+        "what_if_of": None if args.stage_factors is None else repo_path(source),
+        "stage_factors": None if args.stage_factors is None else asdict(args.stage_factors),
         "latency_device": latency.device, "device_factor": factor,
         "finest_latency_ms": args.finest_latency_ms,
         "paper_coarsest_over_finest": PAPER_COARSEST_OVER_FINEST,

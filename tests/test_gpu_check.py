@@ -75,6 +75,28 @@ def test_the_stage_mix_is_the_schedulers_prediction_per_stage(tmp_path: Path) ->
     assert "| random |" in stage_mix.table(rows)
 
 
+def test_a_what_if_device_is_written_down_with_its_stage_factors(tmp_path: Path) -> None:
+    import argparse
+
+    from mural.anytime.latency import load_latency, save_latency
+
+    _, latency = build_tiny(tmp_path)
+    factors = stage_mix.parse_stage_factors("pfe=0.25,post=0.5")
+    assert (factors.pfe, factors.sparse, factors.dense, factors.post) == (0.25, 1.0, 1.0, 0.5)
+    for bad, why in (("gpu=2", "unknown stage 'gpu'"), ("pfe=x", "expected STAGE=RATIO"),
+                     ("post=0", "must be positive")):
+        with pytest.raises(argparse.ArgumentTypeError, match=why):
+            stage_mix.parse_stage_factors(bad)
+    source = save_latency(tmp_path / "in.json", latency)
+    out = stage_mix.write_what_if(source, factors, tmp_path / "what_if.json")
+    what_if = load_latency(out)
+    assert what_if.device.endswith("what-if: pfe x0.25, post x0.5")
+    e, w = latency.entries[0], what_if.entries[0]
+    assert w.stage_p99.pfe == pytest.approx(0.25 * e.stage_p99.pfe)
+    assert w.stage_p99.dense == pytest.approx(e.stage_p99.dense)
+    assert w.pfe.coeffs == pytest.approx([0.25 * c for c in e.pfe.coeffs])
+
+
 def test_the_wheels_to_fetch_follow_pyprojects_pins() -> None:
     import tomllib
 

@@ -17,6 +17,7 @@ from mural.anytime.runtime import (
     RuntimeOptions,
     RuntimeOptionsError,
     scale_latency,
+    scale_stages,
 )
 from mural.anytime.scheduler import DeadlineError
 from mural.baselines.fixed import fixed_detector
@@ -248,6 +249,25 @@ def test_device_factor_scales_emulated_times(tiny: tuple[Detector, LatencyModel]
     assert slow.times.total == pytest.approx(2.5 * base.times.total, rel=1e-6)
     scaled = scale_latency(lat, 2.0)
     assert scaled.entries[0].e2e_p99 == pytest.approx(2.0 * lat.entries[0].e2e_p99)
+
+
+def test_stage_factors_scale_their_stages_alone(tiny: tuple[Detector, LatencyModel]) -> None:
+    model, lat = tiny
+    cloud = random_cloud(2500, 4)
+    halved = scale_stages(lat, StageTimes(pfe=0.5, sparse=1.0, dense=1.0, post=0.25), "what-if")
+    base = fixed_detector(model, 0.4, lat, timing="emulated", seed=3).detect(cloud, 1.0, now=0)
+    what_if = fixed_detector(model, 0.4, halved, timing="emulated", seed=3).detect(
+        cloud, 1.0, now=0)
+    assert what_if.times.pfe == pytest.approx(0.5 * base.times.pfe, rel=1e-6)
+    assert what_if.times.post == pytest.approx(0.25 * base.times.post, rel=1e-6)
+    assert what_if.times.dense == pytest.approx(base.times.dense, rel=1e-6)
+    assert what_if.times.sparse == pytest.approx(base.times.sparse, rel=1e-6)
+    e, w = lat.entries[0], halved.entries[0]
+    share = w.stage_p99.total / e.stage_p99.total
+    assert share < 1 and w.e2e_p99 == pytest.approx(share * e.e2e_p99)
+    assert halved.device == "what-if"
+    with pytest.raises(ValueError, match="stage factor dense must be positive"):
+        scale_stages(lat, StageTimes(1.0, 1.0, 0.0, 1.0), "bad")
 
 
 def test_dense_opt_crops_and_region_drop_drops(tiny: tuple[Detector, LatencyModel]) -> None:

@@ -47,7 +47,7 @@ from mural.anytime.dense_opt import (
 from mural.anytime.emulate import EmulatorError, MaxPoolEmulator
 from mural.anytime.forecast import Forecaster
 from mural.anytime.heap import keep_freed_memory
-from mural.anytime.latency import LatencyModel, Quadratic
+from mural.anytime.latency import LatencyModel, Quadratic, ResolutionLatency
 from mural.anytime.predictors import (
     AdjustedPredictor,
     DriftCorrected,
@@ -66,7 +66,7 @@ from mural.anytime.scheduler import (
     sort_finest_first,
 )
 from mural.anytime.timing import apply_resolution, cloud_tensor, model_device, synchronizer
-from mural.types import Detections, PointCloud, PointCloudError, Resolution, StageTimes
+from mural.types import STAGES, Detections, PointCloud, PointCloudError, Resolution, StageTimes
 
 Clock = Callable[[], float]
 
@@ -231,33 +231,55 @@ def scale_latency(latency: LatencyModel, factor: float) -> LatencyModel:
     """The latency model of a device ``factor`` times slower (every time scaled)."""
     if factor == 1.0:
         return latency
+    return scale_stages(latency, StageTimes(factor, factor, factor, factor),
+                        f"{latency.device} x{factor:g} (emulated)")
 
-    def q(fit: Quadratic | None) -> Quadratic | None:
+
+def scale_stages(latency: LatencyModel, factors: StageTimes, device: str) -> LatencyModel:
+    """The latency model of a device on which each stage takes ``factors`` (a StageTimes of
+    ratios, not seconds) times as long as on the calibrating one, named ``device``. A device
+    with another stage mix than the calibrating one (a GPU's voxelization and NMS are a far
+    smaller share than a CPU's) is not one factor away: this is how a what-if device is
+    written down until a calibration on it exists. End-to-end times scale by the stage p99s'
+    total, the only split of them there is."""
+    for name in STAGES:
+        if not getattr(factors, name) > 0:
+            raise ValueError(f"stage factor {name} must be positive, got {getattr(factors, name)}")
+    ratios = {getattr(factors, name) for name in STAGES}
+    # one factor for every stage scales end-to-end times by exactly that factor
+    uniform = ratios.pop() if len(ratios) == 1 else None
+
+    def q(fit: Quadratic | None, f: float) -> Quadratic | None:
         if fit is None:
             return None
-        c = tuple(factor * v for v in fit.coeffs)
-        return dataclasses.replace(fit, coeffs=c, residual_rms=factor * fit.residual_rms,
-                                   residual_max=factor * fit.residual_max)
+        return dataclasses.replace(fit, coeffs=tuple(f * v for v in fit.coeffs),
+                                   residual_rms=f * fit.residual_rms,
+                                   residual_max=f * fit.residual_max)
 
     def st(t: StageTimes) -> StageTimes:
-        return StageTimes(factor * t.pfe, factor * t.sparse, factor * t.dense, factor * t.post)
+        return StageTimes(factors.pfe * t.pfe, factors.sparse * t.sparse,
+                          factors.dense * t.dense, factors.post * t.post)
 
-    entries = [
-        dataclasses.replace(
-            e, pfe=q(e.pfe), layers=tuple(dataclasses.replace(lf, fit=q(lf.fit)) for lf in e.layers),
-            stage_p99=st(e.stage_p99), e2e_p99=factor * e.e2e_p99, e2e_min=factor * e.e2e_min,
-            dense_p99_by_width={w: factor * t for w, t in e.dense_p99_by_width.items()},
-            sparse_other=q(e.sparse_other),
-            dco_dense_p99=None if e.dco_dense_p99 is None else factor * e.dco_dense_p99,
-            dco_post_p99=None if e.dco_post_p99 is None else factor * e.dco_post_p99,
-        )
-        for e in latency.entries
-    ]
+    def entry(e: ResolutionLatency) -> ResolutionLatency:
+        p99 = st(e.stage_p99)
+        if uniform is None and not e.stage_p99.total > 0:
+            raise ValueError(f"{e.resolution.name}: no stage times to split its end-to-end "
+                             "time by; scale every stage alike")
+        e2e = uniform if uniform is not None else p99.total / e.stage_p99.total
+        fs, fd, fp = factors.sparse, factors.dense, factors.post
+        return dataclasses.replace(
+            e, pfe=q(e.pfe, factors.pfe), stage_p99=p99,
+            layers=tuple(dataclasses.replace(lf, fit=q(lf.fit, fs)) for lf in e.layers),
+            sparse_other=q(e.sparse_other, fs), e2e_p99=e2e * e.e2e_p99, e2e_min=e2e * e.e2e_min,
+            dense_p99_by_width={w: fd * t for w, t in e.dense_p99_by_width.items()},
+            dco_dense_p99=None if e.dco_dense_p99 is None else fd * e.dco_dense_p99,
+            dco_post_p99=None if e.dco_post_p99 is None else fp * e.dco_post_p99)
+
     lookup = latency.lookup
     if lookup is not None:
         lookup = dataclasses.replace(lookup, rows=[[st(t) for t in row] for row in lookup.rows])
-    return dataclasses.replace(latency, entries=entries, lookup=lookup,
-                               device=f"{latency.device} x{factor:g} (emulated)")
+    return dataclasses.replace(latency, entries=[entry(e) for e in latency.entries],
+                               lookup=lookup, device=device)
 
 
 def restrict_latency(latency: LatencyModel, resolutions: Sequence[Resolution]) -> LatencyModel:
