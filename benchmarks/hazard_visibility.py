@@ -4,7 +4,7 @@ A closed-loop collision has two possible causes: the detector was too slow (late
 MURAL's scheduler addresses) or it did not detect the hazard in time at any speed (detection
 quality). This script separates them. It drives each hazard scenario with a 50 ms oracle (so
 the ego moves as a good detector would make it move) and also runs the checkpoint at each
-trained resolution, with no latency at all, on every keyframe where the newest sweep hits the
+trained resolution (``--sizes all``: the synthesized ones too), with no latency at all, on every keyframe where the newest sweep hits the
 hazard and the hazard is ahead of the ego. Per such keyframe it records the points on the
 hazard and, per resolution, the best detection within ``--radius`` m of the hazard's centre
 (class, score, centre error).
@@ -51,6 +51,7 @@ class Probe(Oracle):
     model: Any = None
     hazard_slot: int = 0  # the hazard's index among the loop's targets
     radius: float = 4.0
+    synthesized: bool = False  # probe the synthesized resolutions too
     rows: list[dict[str, Any]] = field(default_factory=list)
 
     def run(self, job: DetectionJob) -> JobOutcome:
@@ -64,9 +65,9 @@ class Probe(Oracle):
         return super().run(job)
 
     def _best(self, job: DetectionJob, g: np.ndarray) -> dict[str, Any]:
-        trained = [r for r in self.model.resolutions if not r.synthesized]
+        sizes = [r for r in self.model.resolutions if self.synthesized or not r.synthesized]
         out: dict[str, Any] = {}
-        for name, found in best_near(self.model, job, g, self.radius, trained).items():
+        for name, found in best_near(self.model, job, g, self.radius, sizes).items():
             if found is None:
                 out[name] = None
                 continue
@@ -93,9 +94,10 @@ def best_near(model: Any, job: DetectionJob, g: np.ndarray, radius: float,
     return out
 
 
-def probe_run(model: Any, scenario: str, seed: int, radius: float) -> list[dict[str, Any]]:
+def probe_run(model: Any, scenario: str, seed: int, radius: float,
+              synthesized: bool = False) -> list[dict[str, Any]]:
     sc = build_scenario(scenario, seed)
-    probe = Probe(0.05, model=model, radius=radius)
+    probe = Probe(0.05, model=model, radius=radius, synthesized=synthesized)
     loop = ClosedLoop(sc, probe)
     probe.hazard_slot = int(np.flatnonzero(loop.targets == sc.hazards[0])[0])
     loop.run()
@@ -134,6 +136,9 @@ def main() -> None:
     ap.add_argument("--checkpoint", required=True, help="model .safetensors")
     ap.add_argument("--scenarios", default=",".join(HAZARD_SCENARIOS))
     ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--sizes", choices=("trained", "all"), default="trained",
+                    help="the resolutions probed: trained only, or the synthesized ones too")
     ap.add_argument("--radius", type=float, default=4.0, help="m around the hazard searched")
     ap.add_argument("--score-threshold", type=float, default=DEFAULT_SCORE)
     ap.add_argument("--out", default=str(RESULTS / "hazard_visibility.json"))
@@ -145,17 +150,19 @@ def main() -> None:
     else:
         torch.set_num_threads(1)
         model = build_from_checkpoint(args.checkpoint).eval()
-        runs = [{"scenario": s, "seed": k, "frames": probe_run(model, s, k, args.radius)}
-                for s, k in tqdm([(s, k) for s in args.scenarios.split(",")
-                                  for k in range(args.seeds)], desc="hazard runs")]
-    trained = sorted({res for run in runs for row in run["frames"] for res in row["best"]})
+        seeds = range(args.first_seed, args.first_seed + args.seeds)
+        runs = [{"scenario": s, "seed": k,
+                 "frames": probe_run(model, s, k, args.radius, args.sizes == "all")}
+                for s, k in tqdm([(s, k) for s in args.scenarios.split(",") for k in seeds],
+                                 desc="hazard runs")]
+    sizes = sorted({res for run in runs for row in run["frames"] for res in row["best"]})
     for run in runs:
-        run["reaction"] = {r: reaction(run["frames"], r, args.score_threshold) for r in trained}
+        run["reaction"] = {r: reaction(run["frames"], r, args.score_threshold) for r in sizes}
     for run in runs:
         cells = [f"{r} {x['delay_s'] if x['delay_s'] is not None else 'never'}"
                  for r, x in run["reaction"].items()]
         print(f"{run['scenario']} seed {run['seed']}: emerges at "
-              f"{run['reaction'][trained[0]]['emerged_at']} s; detection delay (s): "
+              f"{run['reaction'][sizes[0]]['emerged_at']} s; detection delay (s): "
               + ", ".join(cells))
     atomic_write_json(args.out, {"checkpoint": args.checkpoint,
                                  "checkpoint_sha256": sha256_file(Path(args.checkpoint)),

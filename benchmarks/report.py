@@ -9,6 +9,8 @@ says which script writes it. Run after any benchmark:
 from __future__ import annotations
 
 import json
+import math
+import statistics
 import sys
 from collections.abc import Callable
 from functools import partial
@@ -639,6 +641,21 @@ def hazard_visibility_section(d: dict) -> list[str]:
         delays = [_f(r[s]["delay_s"], ".1f").replace("n/a", "never") for s in sizes]
         lines.append(f"| {run['scenario']} | {run['seed']} | {_f(r[sizes[0]]['emerged_at'], '.1f')} "
                      f"| {' | '.join(delays)} |")
+    scenarios = sorted({run["scenario"] for run in d["runs"]})
+    if len(d["runs"]) > 2 * len(scenarios):  # enough seeds for a summary row per scenario
+        lines += ["", "Per scenario, the median delay over the seeds (a `never` counts as the "
+                  "longest) and how many seeds never detected it:", "",
+                  "| scenario | " + " | ".join(f"{s} m" for s in sizes) + " |",
+                  "|---" * (len(sizes) + 1) + "|"]
+        for name in scenarios:
+            runs = [run["reaction"] for run in d["runs"] if run["scenario"] == name]
+            cells = []
+            for size in sizes:
+                delays = [r[size]["delay_s"] for r in runs]
+                never = sum(x is None for x in delays)
+                med = statistics.median([math.inf if x is None else x for x in delays])
+                cells.append(("never" if math.isinf(med) else f"{med:.2f} s") + f" ({never} never)")
+            lines.append(f"| {name} | {' | '.join(cells)} |")
     return [*lines, ""]
 
 
@@ -692,6 +709,47 @@ def stage_mix_section(d: dict) -> list[str]:
             "its finest (average latencies). One factor keeps the calibrating device's stage "
             "mix, so a profile calibrated on a GPU (`benchmarks/gpu_check.py`) would show "
             "whether a GPU's mix spreads the sizes as far.", "", *_recalibrations(d)]
+
+
+def what_if_section(d: dict) -> list[str]:
+    """The closed loop on a what-if device (stage_mix.py --stage-factors), beside the table on
+    the calibrated profile."""
+    from stage_mix import StageRow, table
+
+    folder = RESULTS / "stage_mix_whatif"
+    mix = json.loads((folder / "stage_mix_pfe_post_0.25.json").read_text())
+    rows = [StageRow(**r) for r in mix["rows"] if r["scenario"] == "dense_urban"]
+    named = ", ".join(f"{k} x{v:g}" for k, v in mix["stage_factors"].items() if v != 1)
+    calibrated = _load("closed_loop") or {"methods": {}}
+    lines = ["## Closed loop on a what-if device: PFE and post at a quarter "
+             "(`benchmarks/stage_mix.py --stage-factors`, `benchmarks/closed_loop.py`)", "",
+             f"_Measured {d['created']}; an assumption, not a measurement: the committed "
+             f"profile `{mix['what_if_of']}` with {named} (`{mix['latency']}`), as a GPU might "
+             "shrink voxelization, PFN and NMS against the convolutions; the closed loop scales "
+             "it so that the finest size still takes 250 ms. Seeds 0-9, the evaluation's setup "
+             "otherwise; `calibrated`: the main closed-loop table._", "",
+             "Its scheduler's prediction per stage on dense urban's start keyframe (ms), as "
+             "in the section above:", "", table(rows), "",
+             "| method | hazards | calibrated | jaywalker | merge | truck | hazard latency (ms) "
+             "| most-used size | dense completed | dense median (s) | calibrated (s) |",
+             "|---" * 11 + "|"]
+    for m, x in d["methods"].items():
+        h, dense = x["hazard"], x["dense"]
+        old = calibrated["methods"].get(m, {})
+        cells, most_used = _hazard_cells(h)
+        lines.append(f"| {m} | {h['collisions']}/{h['runs']} | "
+                     f"{_ratio(old.get('hazard', {}), 'collisions')} | {' | '.join(cells)} | "
+                     f"{h['mean_latency_ms']:.1f} | {most_used} | {_ratio(dense, 'completed')} | "
+                     f"{_f(dense.get('median_time_s'), '.2f')} | "
+                     f"{_f(old.get('dense', {}).get('median_time_s'), '.2f')} |")
+    more = _load("stage_mix_whatif/more_haz")
+    if more:
+        h = more["methods"]["mural"]["hazard"]
+        cells, most_used = _hazard_cells(h)
+        lines += ["", f"MURAL on seeds {more['first_seed']}-{more['first_seed'] + more['seeds'] - 1}"
+                  f" on the what-if device: {h['collisions']}/{h['runs']} (jaywalker, merge, "
+                  f"truck: {', '.join(cells)}; most-used size {most_used})."]
+    return [*lines, ""]
 
 
 def _recalibrations(committed: dict) -> list[str]:
@@ -749,6 +807,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      partial(closed_loop_more_section, folder="closed_loop_seeds10_29")),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
+    ("stage_mix_whatif/eval", "benchmarks/closed_loop.py --latency "
+     "benchmarks/results/stage_mix_whatif/profile_pfe_post_0.25.json --methods "
+     "mural,fixed:0.25,fixed:0.32,fixed:0.5", what_if_section),
     ("association_selection/base_haz", "benchmarks/closed_loop.py (see the section)",
      association_section),
     ("association_selection/eval_haz", "benchmarks/closed_loop.py --association-score 0.1 "

@@ -132,3 +132,47 @@ def test_association_eval_section_adds_the_more_seeds_line_when_both_runs_exist(
     lines = report.association_eval_section({"created": "now", "methods": {}})
     assert ("MURAL on seeds 10-29 with 0.1: 1/30 (jaywalker, merge, truck: 1/10, 0/10, 0/10); "
             "without: 3/30.") in lines
+
+
+def test_what_if_section_sets_each_method_beside_the_calibrated_table(tmp_path,
+                                                                      monkeypatch) -> None:
+    folder = tmp_path / "stage_mix_whatif"
+    folder.mkdir()
+    row = {"scenario": "dense_urban", "resolution": "0.250", "synthesized": False, "points": 9,
+           "pfe_ms": 1.0, "sparse_ms": 2.0, "dense_ms": 3.0, "post_ms": 4.0, "total_ms": 10.0,
+           "over_finest": 1.0, "pfe_post_share": 0.5}
+    (folder / "stage_mix_pfe_post_0.25.json").write_text(json.dumps({
+        "rows": [row, {**row, "scenario": "merge"}], "latency": "what_if.json",
+        "what_if_of": "calibrated.json",
+        "stage_factors": {"pfe": 0.25, "sparse": 1.0, "dense": 1.0, "post": 0.25}}))
+    main = {"methods": {"mural": {"hazard": _hazard(1),
+                                  "dense": {"runs": 10, "completed": 10, "median_time_s": 42.0}}}}
+    (tmp_path / "closed_loop.json").write_text(json.dumps(main))
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    d = {"created": "now", "methods": {
+        "mural": {"hazard": _hazard(4),
+                  "dense": {"runs": 10, "completed": 9, "median_time_s": 45.5}},
+        "fixed:0.5": {"hazard": _hazard(0), "dense": {}}}}
+    lines = report.what_if_section(d)
+    text = "\n".join(lines)
+    assert "with pfe x0.25, post x0.25" in text
+    assert not any(line.startswith("| merge |") for line in lines)  # dense urban's mix only
+    rows = [line for line in lines if line.startswith(("| mural", "| fixed"))]
+    assert rows == ["| mural | 4/30 | 1/30 | 4/10 | 0/10 | 0/10 | 150.0 | 0.400 m (60%) | 9/10 "
+                    "| 45.50 | 42.00 |",
+                    "| fixed:0.5 | 0/30 | not run | 0/10 | 0/10 | 0/10 | 150.0 | 0.400 m (60%) "
+                    "| not run | n/a | n/a |"]
+
+
+def test_visibility_section_summarizes_each_scenario_once_there_are_enough_seeds() -> None:
+    def run(scenario: str, delays: dict) -> dict:
+        return {"scenario": scenario, "seed": 0,
+                "reaction": {s: {"delay_s": x, "emerged_at": 1.0} for s, x in delays.items()}}
+
+    d = {"checkpoint": "c", "score_threshold": 0.3, "match_dist_m": 2.0,
+         "runs": [run("truck", {"0.250": x, "0.400": y})
+                  for x, y in ((0.5, 0.1), (None, 0.2), (0.9, None))]}
+    lines = report.hazard_visibility_section(d)
+    assert "| truck | 0.90 s (1 never) | 0.20 s (1 never) |" in lines
+    assert not any("Per scenario" in line for line in report.hazard_visibility_section(
+        {**d, "runs": d["runs"][:2]}))

@@ -250,8 +250,8 @@ class ClosedLoop:
         if p is None or t < p.done - 1e-9:
             return
         out = p.outcome
-        world = boxes_to_world(out.boxes, p.keyframe.pose) if len(out.boxes) else np.zeros((0, 9))
-        self.tracker.update(Observation(world, list(out.names), out.scores, p.keyframe.time,
+        self.tracker.update(Observation(boxes_to_world(out.boxes, p.keyframe.pose),
+                                        list(out.names), out.scores, p.keyframe.time,
                                         out.vel_sigma,
                                         boxes_to_world(out.tentative, p.keyframe.pose)))
         self.trace.frames.append(p.record)
