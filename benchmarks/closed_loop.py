@@ -102,6 +102,10 @@ def main() -> None:
     ap.add_argument("--tentative-confirms-only", action="store_true",
                     help="the weak boxes update only tracks not yet confirmed "
                     "(TrackerConfig.tentative_confirms_only)")
+    ap.add_argument("--young-hits", type=int, default=DEFAULT_LOOP.planner.young_hits,
+                    help="vehicle tracks with fewer updates are not held still by their speed "
+                    f"noise (PlannerConfig.young_hits; default {DEFAULT_LOOP.planner.young_hits}"
+                    ", 0: off)")
     ap.add_argument("--methods", default=None, help="comma-separated (default: mural, each "
                     "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
@@ -129,8 +133,11 @@ def main() -> None:
     methods = args.methods.split(",") if args.methods else default_methods(setup.model)
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()
-    loop = dataclasses.replace(DEFAULT_LOOP, tracker=dataclasses.replace(
-        DEFAULT_LOOP.tracker, tentative_confirms_only=args.tentative_confirms_only))
+    loop = dataclasses.replace(
+        DEFAULT_LOOP,
+        tracker=dataclasses.replace(DEFAULT_LOOP.tracker,
+                                    tentative_confirms_only=args.tentative_confirms_only),
+        planner=dataclasses.replace(DEFAULT_LOOP.planner, young_hits=args.young_hits))
     dense_seeds = args.seeds if args.dense_seeds is None else args.dense_seeds
     try:
         records = [r for name in scenarios for r in run_many(
@@ -145,6 +152,7 @@ def main() -> None:
                   and r["metrics"]["kind"] == "hazard"), pictured[0] if pictured else None)
     extra = {"benchmark": "closed_loop", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
              "tentative_confirms_only": args.tentative_confirms_only,
+             "young_hits": args.young_hits,
              "machine": machine_info(),
              "setup": setup.describe() | {"latency_file": args.latency,
                                           "latency_forced": args.force_latency},

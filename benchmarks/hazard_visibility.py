@@ -166,7 +166,7 @@ def main() -> None:
               + ", ".join(cells))
     atomic_write_json(args.out, {"checkpoint": args.checkpoint,
                                  "checkpoint_sha256": sha256_file(Path(args.checkpoint)),
-                                 "score_threshold": args.score_threshold,
+                                 "score_threshold": args.score_threshold, "sizes": args.sizes,
                                  "match_dist_m": MATCH_DIST, "visible_points": VISIBLE_POINTS,
                                  "machine": machine_info(), "runs": runs})
     print(f"wrote {args.out}")

@@ -630,7 +630,9 @@ def score_threshold_section(d: dict) -> list[str]:
 def hazard_visibility_section(d: dict) -> list[str]:
     """Detection delay from each hazard's emergence, per resolution, latency set aside."""
     sizes = sorted({s for run in d["runs"] for s in run["reaction"]})
-    lines = [f"## Hazard visibility: `{d['checkpoint']}` (`benchmarks/hazard_visibility.py`)", "",
+    which = ", synthesized sizes too" if d.get("sizes") == "all" else ""
+    lines = [f"## Hazard visibility: `{d['checkpoint']}`{which} (`benchmarks/hazard_visibility.py`)",
+             "",
              f"Seconds from a hazard's emergence to its first detection (score at least "
              f"{d['score_threshold']}, centre within {d['match_dist_m']} m), the model run with "
              "no latency on every keyframe of a 50 ms oracle drive; `never`: not detected.", "",
@@ -742,6 +744,12 @@ def what_if_section(d: dict) -> list[str]:
                      f"{h['mean_latency_ms']:.1f} | {most_used} | {_ratio(dense, 'completed')} | "
                      f"{_f(dense.get('median_time_s'), '.2f')} | "
                      f"{_f(old.get('dense', {}).get('median_time_s'), '.2f')} |")
+    c = d["checks"]
+    lines += ["", f"The targets on this device: MURAL free of hazard collisions: "
+              f"{c['mural_no_hazard_collision']}; its dense-urban median "
+              f"{c['mural_over_finest_median_time']:.2f}x the finest fixed size's (within 15%: "
+              f"{c['mural_within_15pct_of_finest']}); fixed sizes at least as good as MURAL at "
+              f"both: {', '.join(c['fixed_at_least_as_good_as_mural']) or 'none'}."]
     more = _load("stage_mix_whatif/more_haz")
     if more:
         h = more["methods"]["mural"]["hazard"]
@@ -831,6 +839,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("hazard_visibility_drive", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_drive.safetensors --out benchmarks/results/hazard_visibility_drive.json",
      hazard_visibility_section),
+    ("hazard_visibility_sizes", "benchmarks/hazard_visibility.py --checkpoint "
+     "reference/mural_pp_drive.safetensors --scenarios truck,jaywalker --seeds 10 --sizes all "
+     "--out benchmarks/results/hazard_visibility_sizes.json", hazard_visibility_section),
     ("cut_in", "benchmarks/cut_in.py --checkpoint reference/mural_pp_drive.safetensors",
      cut_in_section),
 ]

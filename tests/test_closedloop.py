@@ -447,6 +447,11 @@ def test_planner_extrapolates_a_young_vehicle_track_whatever_its_noise() -> None
     assert plan(ego, route, [_car(14.0, EGO_Y - 4.0, hits=4, **truck)], 8.0, cfg).reason == "cruise"
     off = PlannerConfig(still_sigmas=1.5, young_hits=0)
     assert plan(ego, route, [_car(14.0, EGO_Y - 4.0, hits=2, **truck)], 8.0, off).reason == "cruise"
+    # walking pace holds a young track still all the same: a parked car seen anew
+    creeping = _car(14.0, EGO_Y - 3.0, hits=2, **dict(truck, vy=0.45))
+    assert plan(ego, route, [creeping], 8.0, cfg).reason == "cruise"
+    moving = PlannerConfig(static_speed=0.4, still_sigmas=0.0)  # extrapolated, it reaches in
+    assert plan(ego, route, [creeping], 8.0, moving).reason == "stop"
 
 
 def test_planner_brakes_harder_the_closer_the_conflict() -> None:

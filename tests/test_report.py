@@ -149,14 +149,19 @@ def test_what_if_section_sets_each_method_beside_the_calibrated_table(tmp_path,
                                   "dense": {"runs": 10, "completed": 10, "median_time_s": 42.0}}}}
     (tmp_path / "closed_loop.json").write_text(json.dumps(main))
     monkeypatch.setattr(report, "RESULTS", tmp_path)
-    d = {"created": "now", "methods": {
-        "mural": {"hazard": _hazard(4),
-                  "dense": {"runs": 10, "completed": 9, "median_time_s": 45.5}},
-        "fixed:0.5": {"hazard": _hazard(0), "dense": {}}}}
+    checks = {"mural_no_hazard_collision": False, "mural_over_finest_median_time": 1.2345,
+              "mural_within_15pct_of_finest": False,
+              "fixed_at_least_as_good_as_mural": ["fixed:0.5"]}
+    methods = {"mural": {"hazard": _hazard(4),
+                         "dense": {"runs": 10, "completed": 9, "median_time_s": 45.5}},
+               "fixed:0.5": {"hazard": _hazard(0), "dense": {}}}
+    d = {"created": "now", "checks": checks, "methods": methods}
     lines = report.what_if_section(d)
     text = "\n".join(lines)
     assert "with pfe x0.25, post x0.25" in text
     assert not any(line.startswith("| merge |") for line in lines)  # dense urban's mix only
+    assert "median 1.23x the finest fixed size's (within 15%: False); fixed sizes at least as " \
+        "good as MURAL at both: fixed:0.5." in text
     rows = [line for line in lines if line.startswith(("| mural", "| fixed"))]
     assert rows == ["| mural | 4/30 | 1/30 | 4/10 | 0/10 | 0/10 | 150.0 | 0.400 m (60%) | 9/10 "
                     "| 45.50 | 42.00 |",

@@ -7,10 +7,13 @@ mostly its detections' jitter, and extrapolating it walks parked cars and poles 
 corridor, as a real stack's static-object filter prevents); nor is a vehicle whose speed is
 within ``still_sigmas`` standard deviations of the tracker's own speed noise (a parked van's
 box centre jumps with its yaw errors, and the small models' velocities are noisy: mAVE 2.6
-m/s; pedestrians are exempt, as their walk is within that noise). Neither rule holds a
-vehicle whose track is younger than ``young_hits`` updates: one just out from behind an
-occluder is read with a lagging velocity (the merged sweeps show it appearing more than
-moving), and holding it still hid a truck pulling out until it was in the lane. A predicted
+m/s; pedestrians are exempt, as their walk is within that noise). The noise rule does not
+hold a vehicle whose track is younger than ``young_hits`` updates (the walking-pace rule
+still does): one just out from behind an occluder is read with a lagging velocity (the merged
+sweeps show it appearing more than moving), and holding it still hid a truck pulling out
+until it was in the lane; a car cutting in whose first track a stray box had dragged behind
+it was tracked anew two frames from the ego's lane, and held still at 1.5 m/s (its young
+filter's noise) it released the stop it had caused. A predicted
 box that overlaps the corridor (the ego's width plus ``corridor_margin`` on each side, along
 the route) ahead of the ego is a conflict: the ego must stop ``stop_gap`` metres before the
 nearest one. A still track beside the corridor (its centre outside it) whose near end is
@@ -125,9 +128,10 @@ def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Exte
     # vehicles only: a pedestrian's walk is slow enough to hide in its own noise, and missing
     # a jaywalker's first steps costs more than slowing for a standing one
     sigma = np.array([0.0 if t.name in VULNERABLE else t.speed_sigma for t in tracks])
-    still = np.hypot(vel[:, 0], vel[:, 1]) < np.maximum(cfg.static_speed, cfg.still_sigmas * sigma)
+    speed = np.hypot(vel[:, 0], vel[:, 1])
     young = np.array([t.name not in VULNERABLE and t.hits < cfg.young_hits for t in tracks])
-    still &= ~young
+    # the noise rule needs a filter that has settled; walking pace holds anything still
+    still = (speed < cfg.static_speed) | ((speed < cfg.still_sigmas * sigma) & ~young)
     measured = vel.copy()
     vel[still] = 0.0
     pts = xy0[:, None, :] + vel[:, None, :] * taus[None, :, None]
