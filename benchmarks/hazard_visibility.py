@@ -4,8 +4,8 @@ A closed-loop collision has two possible causes: the detector was too slow (late
 MURAL's scheduler addresses) or it did not detect the hazard in time at any speed (detection
 quality). This script separates them. It drives each hazard scenario with a 50 ms oracle (so
 the ego moves as a good detector would make it move) and also runs the checkpoint at each
-trained resolution (``--sizes all``: the synthesized ones too), with no latency at all, on every keyframe where the newest sweep hits the
-hazard and the hazard is ahead of the ego. Per such keyframe it records the points on the
+trained resolution (``--sizes all``: the synthesized ones too), with no latency at all, on
+every keyframe where the newest sweep hits the hazard and the hazard is ahead of the ego. Per such keyframe it records the points on the
 hazard and, per resolution, the best detection within ``--radius`` m of the hazard's centre
 (class, score, centre error).
 

@@ -11,9 +11,12 @@ m/s; pedestrians are exempt, as their walk is within that noise). The noise rule
 hold a vehicle whose track is younger than ``young_hits`` updates (the walking-pace rule
 still does): one just out from behind an occluder is read with a lagging velocity (the merged
 sweeps show it appearing more than moving), and holding it still hid a truck pulling out
-until it was in the lane; a car cutting in whose first track a stray box had dragged behind
-it was tracked anew two frames from the ego's lane, and held still at 1.5 m/s (its young
-filter's noise) it released the stop it had caused. A predicted
+until it was in the lane; and a car cutting in, whose first track a stray box had dragged
+behind it, was tracked anew two frames from the ego's lane and, held still at 1.5 m/s (its
+young filter's noise), released the stop it had caused (merge seed 1 on the what-if device
+of benchmarks/stage_mix.py). Off by default: with 4, the shipped setup on the selection seeds
+collided in the same 6 of 60 hazard runs and dense urban's median rose from 38.50 to 39.95 s
+(benchmarks/results/young_hits_selection/). A predicted
 box that overlaps the corridor (the ego's width plus ``corridor_margin`` on each side, along
 the route) ahead of the ego is a conflict: the ego must stop ``stop_gap`` metres before the
 nearest one. A still track beside the corridor (its centre outside it) whose near end is
