@@ -710,7 +710,8 @@ def stage_mix_section(d: dict) -> list[str]:
             f"loop ran its coarsest fixed PillarNet at {d['paper_coarsest_over_finest']:.2f} of "
             "its finest (average latencies). One factor keeps the calibrating device's stage "
             "mix, so a profile calibrated on a GPU (`benchmarks/gpu_check.py`) would show "
-            "whether a GPU's mix spreads the sizes as far.", "", *_recalibrations(d)]
+            "whether a GPU's mix spreads the sizes as far (the what-if device further down "
+            "assumes one that does).", "", *_recalibrations(d)]
 
 
 def what_if_section(d: dict) -> list[str]:
