@@ -102,6 +102,9 @@ def main() -> None:
     ap.add_argument("--tentative-confirms-only", action="store_true",
                     help="the weak boxes update only tracks not yet confirmed "
                     "(TrackerConfig.tentative_confirms_only)")
+    ap.add_argument("--no-detector-velocity", action="store_true",
+                    help="the tracker's filter measures positions only, not the detector's "
+                    "velocities (TrackerConfig.use_velocity off)")
     ap.add_argument("--young-hits", type=int, default=DEFAULT_LOOP.planner.young_hits,
                     help="vehicle tracks with fewer updates are not held still by their speed "
                     f"noise (PlannerConfig.young_hits; default {DEFAULT_LOOP.planner.young_hits}"
@@ -136,7 +139,8 @@ def main() -> None:
     loop = dataclasses.replace(
         DEFAULT_LOOP,
         tracker=dataclasses.replace(DEFAULT_LOOP.tracker,
-                                    tentative_confirms_only=args.tentative_confirms_only),
+                                    tentative_confirms_only=args.tentative_confirms_only,
+                                    use_velocity=not args.no_detector_velocity),
         planner=dataclasses.replace(DEFAULT_LOOP.planner, young_hits=args.young_hits))
     dense_seeds = args.seeds if args.dense_seeds is None else args.dense_seeds
     try:
@@ -153,6 +157,7 @@ def main() -> None:
     extra = {"benchmark": "closed_loop", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
              "tentative_confirms_only": args.tentative_confirms_only,
              "young_hits": args.young_hits,
+             "detector_velocity": not args.no_detector_velocity,
              "machine": machine_info(),
              "setup": setup.describe() | {"latency_file": args.latency,
                                           "latency_forced": args.force_latency},

@@ -563,6 +563,37 @@ def association_section(d: dict) -> list[str]:
             "them for longer (or for good, with eight sizes).", ""]
 
 
+SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
+    ("association_selection/base_haz", "association_selection/base_dense", "the shipped setup"),
+    ("young_hits_selection/haz", "young_hits_selection/dense",
+     "`--young-hits 4`: young vehicle tracks not held still by their speed noise"),
+    ("detector_velocity_selection/haz", "detector_velocity_selection/dense",
+     "`--no-detector-velocity`: the filter measures positions only"),
+)
+
+
+def setting_probes_section(d: dict) -> list[str]:
+    """Tracker and planner settings tried on the selection seeds, beside the shipped setup."""
+    lines = ["## Closed loop: tracker and planner settings tried on the selection seeds "
+             "(`benchmarks/closed_loop.py`)", "",
+             "_MURAL only, the shipped model and committed profile, emulated latency; hazards "
+             "on seeds 2010-2029, dense urban on 2000-2009, as in the association's selection. "
+             "Neither setting is on by default._", "",
+             "| setting | hazards | jaywalker | merge | truck | dense completed | dense median "
+             "(s) | dense FP (%) |", "|---" * 8 + "|"]
+    for haz_name, dense_name, what in SETTING_PROBES:
+        haz, dense = _load(haz_name), _load(dense_name)
+        if not haz or not dense:
+            continue
+        h, dn = haz["methods"]["mural"]["hazard"], dense["methods"]["mural"]["dense"]
+        cells, _ = _hazard_cells(h)
+        fp = dn.get("fp_rate")
+        lines.append(f"| {what} | {h['collisions']}/{h['runs']} | {' | '.join(cells)} | "
+                     f"{dn['completed']}/{dn['runs']} | {_f(dn['median_time_s'], '.2f')} | "
+                     f"{_f(None if fp is None else 100 * fp, '.1f')} |")
+    return [*lines, ""]
+
+
 def _ratio(row: dict, key: str) -> str:
     """``key`` of ``row`` out of its runs; ``not run`` without runs."""
     return f"{row[key]}/{row['runs']}" if row.get("runs") else "not run"
@@ -824,6 +855,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("association_selection/eval_haz", "benchmarks/closed_loop.py --association-score 0.1 "
      "--scenarios truck,merge,jaywalker --methods mural,fixed:0.25,fixed:0.32,fixed:0.5",
      association_eval_section),
+    ("young_hits_selection/haz", "benchmarks/closed_loop.py --young-hits 4 (see the section)",
+     setting_probes_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
     ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "
      "benchmarks/results/score_threshold_hold_ahead.json", score_threshold_section),

@@ -181,3 +181,19 @@ def test_visibility_section_summarizes_each_scenario_once_there_are_enough_seeds
     assert "| truck | 0.90 s (1 never) | 0.20 s (1 never) |" in lines
     assert not any("Per scenario" in line for line in report.hazard_visibility_section(
         {**d, "runs": d["runs"][:2]}))
+
+
+def test_setting_probes_section_lists_the_settings_whose_runs_both_exist(tmp_path,
+                                                                         monkeypatch) -> None:
+    dense = {"runs": 10, "completed": 10, "median_time_s": 39.5, "fp_rate": 0.14}
+    for folder in ("association_selection", "young_hits_selection"):
+        (tmp_path / folder).mkdir()
+    (tmp_path / "association_selection" / "base_haz.json").write_text(
+        json.dumps({"methods": {"mural": {"hazard": _hazard(3)}}}))
+    (tmp_path / "association_selection" / "base_dense.json").write_text(
+        json.dumps({"methods": {"mural": {"dense": dense}}}))
+    (tmp_path / "young_hits_selection" / "haz.json").write_text(
+        json.dumps({"methods": {"mural": {"hazard": _hazard(1)}}}))  # its dense run is missing
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    rows = [line for line in report.setting_probes_section({}) if line.startswith("| ")][1:]
+    assert rows == ["| the shipped setup | 3/30 | 3/10 | 0/10 | 0/10 | 10/10 | 39.50 | 14.0 |"]

@@ -15,7 +15,7 @@ until it was in the lane; and a car cutting in, whose first track a stray box ha
 behind it, was tracked anew two frames from the ego's lane and, held still at 1.5 m/s (its
 young filter's noise), released the stop it had caused (merge seed 1 on the what-if device
 of benchmarks/stage_mix.py). Off by default: with 4, the shipped setup on the selection seeds
-collided in the same 6 of 60 hazard runs and dense urban's median rose from 38.50 to 39.95 s
+collided in the same 6 of 60 hazard runs and dense urban's median rose from 38.50 to 39.94 s
 (benchmarks/results/young_hits_selection/). A predicted
 box that overlaps the corridor (the ego's width plus ``corridor_margin`` on each side, along
 the route) ahead of the ego is a conflict: the ego must stop ``stop_gap`` metres before the
