@@ -43,7 +43,12 @@ from mural.closedloop.cli import (  # noqa: E402
 from mural.closedloop.loop import DEFAULT_LOOP  # noqa: E402
 from mural.closedloop.methods import DEFAULT_ASSOCIATION_SCORE, DEFAULT_SCORE  # noqa: E402
 from mural.closedloop.report import method_order, write_report  # noqa: E402
-from mural.closedloop.runner import StaleRunError, load_sim_setup, run_many  # noqa: E402
+from mural.closedloop.runner import (  # noqa: E402
+    StaleRunError,
+    load_sim_setup,
+    loop_dict,
+    run_many,
+)
 from mural.closedloop.scenarios import SCENARIOS  # noqa: E402
 from mural.eval.deadline import machine_info  # noqa: E402
 from mural.models.checkpoint import CheckpointError  # noqa: E402
@@ -155,9 +160,7 @@ def main() -> None:
     strip = next((r for r in pictured if r["metrics"]["method"] == "mural"
                   and r["metrics"]["kind"] == "hazard"), pictured[0] if pictured else None)
     extra = {"benchmark": "closed_loop", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-             "tentative_confirms_only": args.tentative_confirms_only,
-             "young_hits": args.young_hits,
-             "detector_velocity": not args.no_detector_velocity,
+             "loop": loop_dict(loop),  # the tracker and planner settings the runs used
              "machine": machine_info(),
              "setup": setup.describe() | {"latency_file": args.latency,
                                           "latency_forced": args.force_latency},

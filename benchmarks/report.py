@@ -498,6 +498,13 @@ def _hazard_cells(hazard: dict) -> tuple[list[str], str]:
     return cells, f"{size} m ({share:.0%})"
 
 
+def _dense_cells(dense: dict) -> str:
+    """A dense-urban summary's completed runs, median time (s) and FP rate (%) as table cells."""
+    fp = dense.get("fp_rate")
+    return (f"{dense['completed']}/{dense['runs']} | {_f(dense['median_time_s'], '.2f')} | "
+            f"{_f(None if fp is None else 100 * fp, '.1f')}")
+
+
 def aps_ab_section(d: dict) -> list[str]:
     """MURAL's hazards under one profile, with and without two more synthesized sizes."""
     folder = RESULTS / "closed_loop_aps_ab"
@@ -553,10 +560,7 @@ def association_section(d: dict) -> list[str]:
         h = json.loads(haz_path.read_text())["methods"]["mural"]["hazard"]
         dense = json.loads(dense_path.read_text())["methods"]["mural"]["dense"]
         cells, most_used = _hazard_cells(h)
-        fp = dense.get("fp_rate")
-        lines.append(f"| {tag} | {model} | {score} | {dense['completed']}/{dense['runs']} | "
-                     f"{_f(dense['median_time_s'], '.2f')} | "
-                     f"{_f(None if fp is None else 100 * fp, '.1f')} | "
+        lines.append(f"| {tag} | {model} | {score} | {_dense_cells(dense)} | "
                      f"{h['collisions']}/{h['runs']} | {' | '.join(cells)} | {most_used} |")
     return [*lines, "", "The library default stays off (`DEFAULT_ASSOCIATION_SCORE = None`): "
             "the weak boxes kept clutter tracks alive in dense urban, and the ego stood behind "
@@ -587,10 +591,8 @@ def setting_probes_section(d: dict) -> list[str]:
             continue
         h, dn = haz["methods"]["mural"]["hazard"], dense["methods"]["mural"]["dense"]
         cells, _ = _hazard_cells(h)
-        fp = dn.get("fp_rate")
         lines.append(f"| {what} | {h['collisions']}/{h['runs']} | {' | '.join(cells)} | "
-                     f"{dn['completed']}/{dn['runs']} | {_f(dn['median_time_s'], '.2f')} | "
-                     f"{_f(None if fp is None else 100 * fp, '.1f')} |")
+                     f"{_dense_cells(dn)} |")
     return [*lines, ""]
 
 
@@ -650,9 +652,7 @@ def score_threshold_section(d: dict) -> list[str]:
         per = haz.get("per_scenario", {})
         cells = [f"{per[s]['collisions']}/{per[s]['runs']}" if s in per else "n/a"
                  for s in ("truck", "merge", "jaywalker")]
-        fp = dense.get("fp_rate")
-        lines.append(f"| {t} | {dense['completed']}/{dense['runs']} | "
-                     f"{_f(dense['median_time_s'], '.2f')} | {_f(None if fp is None else 100 * fp, '.1f')} "
+        lines.append(f"| {t} | {_dense_cells(dense)} "
                      f"| {haz['collisions']}/{haz['runs']} | {' | '.join(cells)} |")
     return [*lines, "", f"Chosen: {d['chosen']}; the library default (`DEFAULT_SCORE`): "
             f"{d['default_score']}.", ""]

@@ -149,10 +149,9 @@ def main(argv: list[str] | None = None) -> int:
     from mural.models.checkpoint import CheckpointError
 
     try:  # the closed loop's own setup: the same factor from the same keyframe
-        source = args.latency
-        if args.stage_factors is not None:
-            args.latency = write_what_if(source, args.stage_factors, args.profile_out)
-        setup = load_sim_setup(args.checkpoint, args.latency, "emulated",
+        profile = args.latency if args.stage_factors is None else write_what_if(
+            args.latency, args.stage_factors, args.profile_out)
+        setup = load_sim_setup(args.checkpoint, profile, "emulated",
                                finest_ms=args.finest_latency_ms or None,
                                force_latency=args.force_latency)
     except (OSError, CheckpointError, LatencyFileError) as err:
@@ -162,15 +161,15 @@ def main(argv: list[str] | None = None) -> int:
         timing="emulated", forecasting=False, emulate_device_factor=factor))
     rows = [row for name in args.scenarios.split(",")
             for row in stage_rows(detector, name, reference_cloud(name))]
-    print(f"profile {args.latency} ({latency.device}), device factor {factor:.3f}")
+    print(f"profile {profile} ({latency.device}), device factor {factor:.3f}")
     print(table(rows))
     coarsest = [r.over_finest for r in rows if r.resolution == rows[-1].resolution]
     print(f"coarsest / finest: {min(coarsest):.2f}-{max(coarsest):.2f} "
           f"(the paper's closed loop: {PAPER_COARSEST_OVER_FINEST:.2f})")
     atomic_write_json(args.out, {
         "benchmark": "stage_mix", "commit": git_commit(), "machine": machine_info(),
-        "checkpoint": repo_path(args.checkpoint), "latency": repo_path(args.latency),
-        "what_if_of": None if args.stage_factors is None else repo_path(source),
+        "checkpoint": repo_path(args.checkpoint), "latency": repo_path(profile),
+        "what_if_of": None if args.stage_factors is None else repo_path(args.latency),
         "stage_factors": None if args.stage_factors is None else asdict(args.stage_factors),
         "latency_device": latency.device, "device_factor": factor,
         "finest_latency_ms": args.finest_latency_ms,

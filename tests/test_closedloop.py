@@ -774,7 +774,7 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
         RECORD_VERSION,
         SimSetup,
         StaleRunError,
-        _loop_dict,
+        loop_dict,
         run_file,
         run_many,
         stale_reason,
@@ -784,7 +784,7 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
     setup = SimSetup(checkpoint="a.safetensors", checkpoint_sha256="aaa", vel_sigma=2.0)
     truck = scenario_sha256("truck", 0)
     rec = {"version": RECORD_VERSION, "setup": setup.describe(), "scenario_sha256": truck,
-           "loop": _loop_dict(dataclasses.replace(DEFAULT_LOOP, snapshot_every=8))}
+           "loop": loop_dict(dataclasses.replace(DEFAULT_LOOP, snapshot_every=8))}
     assert stale_reason(rec, setup, DEFAULT_LOOP, "mural", truck) is None  # pictures do not count
     other = dataclasses.replace(setup, checkpoint_sha256="bbb")
     assert "checkpoint_sha256 'aaa', not 'bbb'" in stale_reason(rec, other, DEFAULT_LOOP, "mural", truck)
@@ -818,7 +818,7 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
 def test_a_run_recorded_before_tentative_boxes_answers_none_and_not_a_score() -> None:
     import dataclasses
 
-    from mural.closedloop.runner import RECORD_VERSION, SimSetup, _loop_dict, stale_reason
+    from mural.closedloop.runner import RECORD_VERSION, SimSetup, loop_dict, stale_reason
     from mural.closedloop.scenarios import scenario_sha256
 
     digest = scenario_sha256("truck", 0)
@@ -826,7 +826,7 @@ def test_a_run_recorded_before_tentative_boxes_answers_none_and_not_a_score() ->
     old = setup.describe()
     del old["association_score"]  # records written before 2026-12-22 lack the field
     rec = {"version": RECORD_VERSION, "setup": old, "scenario_sha256": digest,
-           "loop": _loop_dict(DEFAULT_LOOP)}
+           "loop": loop_dict(DEFAULT_LOOP)}
     assert stale_reason(rec, setup, DEFAULT_LOOP, "mural", digest) is None
     scored = dataclasses.replace(setup, association_score=0.1)
     assert "association_score None, not 0.1" in stale_reason(rec, scored, DEFAULT_LOOP,

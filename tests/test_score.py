@@ -72,14 +72,14 @@ def test_a_run_recorded_at_one_score_answers_the_same_threshold_and_no_other() -
     import dataclasses
 
     from mural.closedloop.loop import DEFAULT_LOOP
-    from mural.closedloop.runner import RECORD_VERSION, SimSetup, _loop_dict, stale_reason
+    from mural.closedloop.runner import RECORD_VERSION, SimSetup, loop_dict, stale_reason
     from mural.closedloop.scenarios import scenario_sha256
 
     digest = scenario_sha256("truck", 0)
     setup = SimSetup(checkpoint="a.safetensors", checkpoint_sha256="aaa", score_threshold=0.4)
     # written before per-class thresholds: the plain number
     rec = {"version": RECORD_VERSION, "setup": setup.describe() | {"score_threshold": 0.4},
-           "scenario_sha256": digest, "loop": _loop_dict(DEFAULT_LOOP)}
+           "scenario_sha256": digest, "loop": loop_dict(DEFAULT_LOOP)}
     assert stale_reason(rec, setup, DEFAULT_LOOP, "mural", digest) is None
     per_class = dataclasses.replace(setup, score_threshold=ScoreThreshold.parse("0.4,car=0.5"))
     assert "score_threshold 0.4, not '0.4,car=0.5'" in stale_reason(rec, per_class, DEFAULT_LOOP,

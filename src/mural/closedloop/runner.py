@@ -141,11 +141,12 @@ def run_record(setup: SimSetup, scenario: str, method: ClosedLoopMethod, seed: i
 
     return {"version": RECORD_VERSION, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
             "scenario_sha256": scenario_sha256(scenario, seed),
-            "setup": setup.describe(), "loop": _loop_dict(config), "machine": machine_info(),
+            "setup": setup.describe(), "loop": loop_dict(config), "machine": machine_info(),
             "metrics": metrics.to_dict(), "trace": trace.to_dict()}
 
 
-def _loop_dict(config: LoopConfig) -> dict[str, Any]:
+def loop_dict(config: LoopConfig) -> dict[str, Any]:
+    """``config`` as the JSON a run records it in."""
     return json.loads(json.dumps(asdict(config), default=str))
 
 
@@ -190,7 +191,7 @@ def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig, metho
     for key in () if method.startswith("oracle") else _DETECTOR_SETUP:
         if have.get(key) != want.get(key):
             return f"{key} {have.get(key)!r}, not {want.get(key)!r}"
-    loops = [_with_added_fields(rec.get("loop", {})), _loop_dict(config)]
+    loops = [_with_added_fields(rec.get("loop", {})), loop_dict(config)]
     for loop in loops:
         loop.pop("snapshot_every", None)  # pictures only
     return None if loops[0] == loops[1] else "other loop settings (tracker, planner, vehicle)"
