@@ -110,10 +110,23 @@ def main() -> None:
     ap.add_argument("--no-detector-velocity", action="store_true",
                     help="the tracker's filter measures positions only, not the detector's "
                     "velocities (TrackerConfig.use_velocity off)")
+    ap.add_argument("--score-noise", action=argparse.BooleanOptionalAction,
+                    default=DEFAULT_LOOP.tracker.score_noise,
+                    help="a detection's position and velocity noise in the tracker's filter "
+                    "scales with 1 - its score, as StrongSORT's NSA Kalman filter does "
+                    f"(TrackerConfig.score_noise; default {DEFAULT_LOOP.tracker.score_noise})")
+    ap.add_argument("--score-noise-ref", type=float, default=DEFAULT_LOOP.tracker.score_noise_ref,
+                    help="with --score-noise, the score whose box gets the filter's noise as "
+                    "it is (TrackerConfig.score_noise_ref; default "
+                    f"{DEFAULT_LOOP.tracker.score_noise_ref}: StrongSORT's 1 - score)")
     ap.add_argument("--young-hits", type=int, default=DEFAULT_LOOP.planner.young_hits,
                     help="vehicle tracks with fewer updates are not held still by their speed "
                     f"noise (PlannerConfig.young_hits; default {DEFAULT_LOOP.planner.young_hits}"
                     ", 0: off)")
+    ap.add_argument("--sweeps", type=int, default=DEFAULT_LOOP.sweeps,
+                    help=f"sweeps merged per keyframe (default {DEFAULT_LOOP.sweeps}, as the "
+                    "models are trained; fewer smear a moving object less but carry fewer "
+                    "points, and a model trained on 10 reads its velocity from their spread)")
     ap.add_argument("--methods", default=None, help="comma-separated (default: mural, each "
                     "trained resolution as fixed:SIZE, oracle:50, oracle:400)")
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
@@ -142,10 +155,12 @@ def main() -> None:
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()
     loop = dataclasses.replace(
-        DEFAULT_LOOP,
+        DEFAULT_LOOP, sweeps=args.sweeps,
         tracker=dataclasses.replace(DEFAULT_LOOP.tracker,
                                     tentative_confirms_only=args.tentative_confirms_only,
-                                    use_velocity=not args.no_detector_velocity),
+                                    use_velocity=not args.no_detector_velocity,
+                                    score_noise=args.score_noise,
+                                    score_noise_ref=args.score_noise_ref),
         planner=dataclasses.replace(DEFAULT_LOOP.planner, young_hits=args.young_hits))
     dense_seeds = args.seeds if args.dense_seeds is None else args.dense_seeds
     try:

@@ -573,6 +573,12 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--young-hits 4`: young vehicle tracks not held still by their speed noise"),
     ("detector_velocity_selection/haz", "detector_velocity_selection/dense",
      "`--no-detector-velocity`: the filter measures positions only"),
+    ("score_noise_selection/nsa_haz", "score_noise_selection/nsa_dense",
+     "`--score-noise`: a box's measurement noise times 1 - its score (StrongSORT's NSA "
+     "Kalman filter)"),
+    ("score_noise_selection/nsa_eq_haz", "score_noise_selection/nsa_eq_dense",
+     "`--score-noise --score-noise-ref 0.65`: the same, rescaled so that a box scoring 0.65 "
+     "keeps the plain filter's noise (weaker ones get more, more confident ones less)"),
 )
 
 

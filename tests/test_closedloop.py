@@ -139,6 +139,29 @@ def test_tracker_weighs_detector_velocity_by_the_observations_noise() -> None:
     assert est[0.1] < 0.5 and est[3.6] > 3.0
 
 
+def test_score_noise_lets_a_weak_box_pull_a_track_less_than_a_confident_one() -> None:
+    """With ``score_noise`` a box's pull on its track grows with its score; without it the
+    score does not matter."""
+    def pulled(score: float, score_noise: bool, ref: float = 0.0, before: float = 0.8) -> float:
+        tr = Tracker(TrackerConfig(use_velocity=False, score_noise=score_noise,
+                                   score_noise_ref=ref))
+        still = np.array([[0.0, 0.0, 0.0, 4.5, 1.9, 1.7, 0.0, np.nan, np.nan]])
+        for k in range(5):
+            tr.update(Observation(still, ["car"], np.array([before]), 0.1 * k))
+        off = still.copy()
+        off[0, 1] = 1.0
+        tr.update(Observation(off, ["car"], np.array([score]), 0.5))
+        return float(tr.tracks[0].x[1])
+
+    assert pulled(0.3, True) < pulled(0.9, True) - 0.1
+    assert math.isclose(pulled(0.3, False), pulled(0.9, False))
+    # boxes scoring the reference score get the plain filter's noise
+    assert math.isclose(pulled(0.6, True, ref=0.6, before=0.6), pulled(0.6, False, before=0.6))
+    assert pulled(0.3, True, ref=0.6) < pulled(0.6, True, ref=0.6) < pulled(0.9, True, ref=0.6)
+    with pytest.raises(ValueError, match="score_noise_floor"):
+        TrackerConfig(score_noise_floor=0.0)
+
+
 def test_tracker_confirms_after_min_hits_and_drops_stale_tracks() -> None:
     tr = Tracker(TrackerConfig(min_hits=2, max_age=0.5))
     box = np.array([[0.0, 0.0, 0.0, 0.7, 0.7, 1.7, 0.0, 0.0, 0.0]])

@@ -40,13 +40,21 @@ class TrackerConfig:
     vel_sigma: float = 1.0  # m/s: a detector's velocity noise, where its Observation has none
     init_vel_sigma: float = 3.0  # m/s: prior on velocity without a measured one
     use_velocity: bool = True  # use the detector's velocity estimate
+    # scale a confident detection's measurement noise (variance) by (1 - score) / (1 - ref):
+    # StrongSORT's NSA Kalman filter (Du et al., 2023) is ref 0; a box scoring ``ref`` gets
+    # pos_sigma and vel_sigma as they are, weaker ones more, more confident ones less
+    score_noise: bool = False
+    score_noise_ref: float = 0.0
+    score_noise_floor: float = 0.1  # the smallest (1 - score) counted
     yaw_history: int = 3  # latest detections' yaws kept per track (the planner's still rule)
 
     def __post_init__(self) -> None:
         if (self.min_hits < 1 or not self.gate > 0 or not self.tentative_gate > 0
-                or not self.max_age > 0 or self.yaw_history < 1):
+                or not self.max_age > 0 or self.yaw_history < 1
+                or not 0 < self.score_noise_floor <= 1 or not 0 <= self.score_noise_ref < 1):
             raise ValueError("TrackerConfig: min_hits >= 1, gate > 0, tentative_gate > 0, "
-                             f"max_age > 0 and yaw_history >= 1; got {self}")
+                             f"max_age > 0, yaw_history >= 1, 0 < score_noise_floor <= 1 and "
+                             f"0 <= score_noise_ref < 1; got {self}")
 
 
 @dataclass
@@ -133,16 +141,20 @@ class Tracker:
         track.p = f @ track.p @ f.T + q
         track.t = t
 
-    def _measure(self, box: np.ndarray, vel_sigma: float,
-                 velocity: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _measure(self, box: np.ndarray, vel_sigma: float, velocity: bool = True,
+                 score: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.config
+        scale = 1.0
+        if c.score_noise and score is not None:
+            scale = max(1.0 - float(score), c.score_noise_floor) / (1.0 - c.score_noise_ref)
         if velocity and c.use_velocity and np.isfinite(box[7:9]).all():
-            return box[[0, 1, 7, 8]], np.eye(4), np.diag([c.pos_sigma**2] * 2 + [vel_sigma**2] * 2)
-        return box[:2], np.eye(4)[:2], np.diag([c.pos_sigma**2] * 2)
+            r = np.diag([c.pos_sigma**2] * 2 + [vel_sigma**2] * 2)
+            return box[[0, 1, 7, 8]], np.eye(4), scale * r
+        return box[:2], np.eye(4)[:2], scale * np.diag([c.pos_sigma**2] * 2)
 
     def _update_state(self, track: Track, box: np.ndarray, t: float, vel_sigma: float,
-                      velocity: bool = True) -> None:
-        z, h, r = self._measure(box, vel_sigma, velocity)
+                      velocity: bool = True, score: float | None = None) -> None:
+        z, h, r = self._measure(box, vel_sigma, velocity, score)
         s = h @ track.p @ h.T + r
         k = track.p @ h.T @ np.linalg.inv(s)
         track.x = track.x + k @ (z - h @ track.x)
@@ -150,8 +162,9 @@ class Tracker:
         track.hits += 1
         track.last_update = t
 
-    def _update(self, track: Track, box: np.ndarray, name: str, t: float, vel_sigma: float) -> None:
-        self._update_state(track, box, t, vel_sigma)
+    def _update(self, track: Track, box: np.ndarray, name: str, t: float, vel_sigma: float,
+                score: float) -> None:
+        self._update_state(track, box, t, vel_sigma, score=score)
         track.size = 0.7 * track.size + 0.3 * box[3:6]
         track.yaw, track.name = float(box[6]), name
         track.recent_yaws = [*track.recent_yaws, track.yaw][-self.config.yaw_history:]
@@ -175,7 +188,7 @@ class Tracker:
         boxes = np.asarray(obs.boxes, np.float64).reshape(-1, 9)
         matched = self._associate(list(range(len(self.tracks))), boxes, t, self.config.gate)
         for r, c in matched:
-            self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma)
+            self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma, obs.scores[c])
         left = sorted(set(range(len(self.tracks))) - {r for r, _ in matched})
         if self.config.tentative_confirms_only:
             left = [r for r in left if self.tracks[r].hits < self.config.min_hits]
