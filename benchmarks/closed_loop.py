@@ -119,6 +119,9 @@ def main() -> None:
                     help="with --score-noise, the score whose box gets the filter's noise as "
                     "it is (TrackerConfig.score_noise_ref; default "
                     f"{DEFAULT_LOOP.tracker.score_noise_ref}: StrongSORT's 1 - score)")
+    ap.add_argument("--score-noise-positions-only", action="store_true",
+                    help="with --score-noise, scale the position noise only: the velocity "
+                    "noise stays --vel-sigma (TrackerConfig.score_noise_velocity off)")
     ap.add_argument("--young-hits", type=int, default=DEFAULT_LOOP.planner.young_hits,
                     help="vehicle tracks with fewer updates are not held still by their speed "
                     f"noise (PlannerConfig.young_hits; default {DEFAULT_LOOP.planner.young_hits}"
@@ -160,7 +163,8 @@ def main() -> None:
                                     tentative_confirms_only=args.tentative_confirms_only,
                                     use_velocity=not args.no_detector_velocity,
                                     score_noise=args.score_noise,
-                                    score_noise_ref=args.score_noise_ref),
+                                    score_noise_ref=args.score_noise_ref,
+                                    score_noise_velocity=not args.score_noise_positions_only),
         planner=dataclasses.replace(DEFAULT_LOOP.planner, young_hits=args.young_hits))
     dense_seeds = args.seeds if args.dense_seeds is None else args.dense_seeds
     try:

@@ -588,7 +588,7 @@ def setting_probes_section(d: dict) -> list[str]:
              "(`benchmarks/closed_loop.py`)", "",
              "_MURAL only, the shipped model and committed profile, emulated latency; hazards "
              "on seeds 2010-2029, dense urban on 2000-2009, as in the association's selection. "
-             "Neither setting is on by default._", "",
+             "None of them is on by default._", "",
              "| setting | hazards | jaywalker | merge | truck | dense completed | dense median "
              "(s) | dense FP (%) |", "|---" * 8 + "|"]
     for haz_name, dense_name, what in SETTING_PROBES:
@@ -599,7 +599,27 @@ def setting_probes_section(d: dict) -> list[str]:
         cells, _ = _hazard_cells(h)
         lines.append(f"| {what} | {h['collisions']}/{h['runs']} | {' | '.join(cells)} | "
                      f"{_dense_cells(dn)} |")
-    return [*lines, ""]
+    return [*lines, "", *_score_noise_eval_lines()]
+
+
+def _score_noise_eval_lines() -> list[str]:
+    """Dense urban on the evaluation's seeds with ``--score-noise``, beside the main table."""
+    nsa, base = _load("score_noise_selection/nsa_eval_dense"), _load("closed_loop")
+    if not nsa or not base:
+        return []
+
+    def medians(d: dict) -> tuple[float, float]:
+        mural, finest = (d["methods"][m]["dense"]["median_time_s"] for m in ("mural", "fixed:0.25"))
+        return mural, finest
+
+    (m1, f1), (m0, f0) = medians(nsa), medians(base)
+    verdict = "misses" if m1 / f1 > 1.15 else "meets"
+    return [f"`--score-noise` (positions and velocities) on the evaluation's seeds 0-9, dense "
+            f"urban only "
+            f"(`closed_loop.py --score-noise --methods mural,fixed:0.25 --scenarios "
+            f"dense_urban`): median {m1:.2f} s for MURAL and {f1:.2f} s for fixed 0.25 m, "
+            f"{m1 / f1:.2f}x; without it (the main table) {m0:.2f} s and {f0:.2f} s, "
+            f"{m0 / f0:.2f}x: with it MURAL {verdict} the target of 15%.", ""]
 
 
 def _ratio(row: dict, key: str) -> str:

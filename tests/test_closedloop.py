@@ -158,6 +158,16 @@ def test_score_noise_lets_a_weak_box_pull_a_track_less_than_a_confident_one() ->
     # boxes scoring the reference score get the plain filter's noise
     assert math.isclose(pulled(0.6, True, ref=0.6, before=0.6), pulled(0.6, False, before=0.6))
     assert pulled(0.3, True, ref=0.6) < pulled(0.6, True, ref=0.6) < pulled(0.9, True, ref=0.6)
+    # positions only: a confident box's velocity keeps the detector's measured noise
+    def vel_pull(velocity: bool) -> float:
+        tr = Tracker(TrackerConfig(score_noise=True, score_noise_velocity=velocity))
+        box = np.array([[0.0, 0.0, 0.0, 4.5, 1.9, 1.7, 0.0, 0.0, 0.0]])
+        tr.update(Observation(box, ["car"], np.array([0.9]), 0.0, vel_sigma=2.0))
+        box[0, 7] = 4.0
+        tr.update(Observation(box, ["car"], np.array([0.9]), 0.1, vel_sigma=2.0))
+        return float(tr.tracks[0].x[2])
+
+    assert vel_pull(True) > vel_pull(False) + 0.5
     with pytest.raises(ValueError, match="score_noise_floor"):
         TrackerConfig(score_noise_floor=0.0)
 

@@ -17,6 +17,11 @@ the ego stalled in the first two dense-urban runs of the selection seeds. With
 ``tentative_confirms_only`` weak detections update only tracks not yet confirmed: they let the
 one confident box of a half-hidden hazard start a confirmed track, but do not keep alive what
 the confident boxes have stopped seeing.
+
+With ``score_noise`` a confident detection's measurement noise (position and velocity
+variance) is the configured one times ``(1 - score) / (1 - score_noise_ref)``, the NSA Kalman
+filter of StrongSORT (Du et al., IEEE TMM 2023) at ``score_noise_ref`` 0: a box the detector is
+sure of pulls its track harder than one it barely kept. Tentative boxes keep the plain noise.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ class TrackerConfig:
     # pos_sigma and vel_sigma as they are, weaker ones more, more confident ones less
     score_noise: bool = False
     score_noise_ref: float = 0.0
+    score_noise_velocity: bool = True  # the velocity noise too (False: positions only)
     score_noise_floor: float = 0.1  # the smallest (1 - score) counted
     yaw_history: int = 3  # latest detections' yaws kept per track (the planner's still rule)
 
@@ -144,13 +150,14 @@ class Tracker:
     def _measure(self, box: np.ndarray, vel_sigma: float, velocity: bool = True,
                  score: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.config
-        scale = 1.0
+        pos_scale = vel_scale = 1.0
         if c.score_noise and score is not None:
-            scale = max(1.0 - float(score), c.score_noise_floor) / (1.0 - c.score_noise_ref)
+            pos_scale = max(1.0 - float(score), c.score_noise_floor) / (1.0 - c.score_noise_ref)
+            vel_scale = pos_scale if c.score_noise_velocity else 1.0
         if velocity and c.use_velocity and np.isfinite(box[7:9]).all():
-            r = np.diag([c.pos_sigma**2] * 2 + [vel_sigma**2] * 2)
-            return box[[0, 1, 7, 8]], np.eye(4), scale * r
-        return box[:2], np.eye(4)[:2], scale * np.diag([c.pos_sigma**2] * 2)
+            r = np.diag([pos_scale * c.pos_sigma**2] * 2 + [vel_scale * vel_sigma**2] * 2)
+            return box[[0, 1, 7, 8]], np.eye(4), r
+        return box[:2], np.eye(4)[:2], np.diag([pos_scale * c.pos_sigma**2] * 2)
 
     def _update_state(self, track: Track, box: np.ndarray, t: float, vel_sigma: float,
                       velocity: bool = True, score: float | None = None) -> None:
