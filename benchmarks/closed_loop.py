@@ -40,7 +40,7 @@ from mural.closedloop.cli import (  # noqa: E402
     parse_score_threshold,
     parse_vel_sigma,
 )
-from mural.closedloop.loop import DEFAULT_LOOP  # noqa: E402
+from mural.closedloop.loop import DEFAULT_LOOP, LoopConfig  # noqa: E402
 from mural.closedloop.methods import DEFAULT_ASSOCIATION_SCORE, DEFAULT_SCORE  # noqa: E402
 from mural.closedloop.report import method_order, write_report  # noqa: E402
 from mural.closedloop.runner import (  # noqa: E402
@@ -84,6 +84,19 @@ def plot_latency(records: list[dict[str, Any]], path: Path) -> Path:
     ax.legend(fontsize=8)
     fig.tight_layout()
     return atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=100))
+
+
+def _loop_config(args: argparse.Namespace) -> LoopConfig:
+    """The loop the flags ask for (the library's defaults otherwise)."""
+    return dataclasses.replace(
+        DEFAULT_LOOP, sweeps=args.sweeps,
+        tracker=dataclasses.replace(DEFAULT_LOOP.tracker,
+                                    tentative_confirms_only=args.tentative_confirms_only,
+                                    use_velocity=not args.no_detector_velocity,
+                                    score_noise=args.score_noise,
+                                    score_noise_ref=args.score_noise_ref,
+                                    score_noise_velocity=not args.score_noise_positions_only),
+        planner=dataclasses.replace(DEFAULT_LOOP.planner, young_hits=args.young_hits))
 
 
 def main() -> None:
@@ -145,6 +158,11 @@ def main() -> None:
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args()
 
+    try:
+        loop = _loop_config(args)
+    except ValueError as err:
+        sys.exit(f"closed_loop: error: {err}")
+
     import torch
 
     torch.set_num_threads(1)
@@ -157,15 +175,6 @@ def main() -> None:
     methods = args.methods.split(",") if args.methods else default_methods(setup.model)
     scenarios = [s for s in args.scenarios.split(",") if s]
     t0 = time.perf_counter()
-    loop = dataclasses.replace(
-        DEFAULT_LOOP, sweeps=args.sweeps,
-        tracker=dataclasses.replace(DEFAULT_LOOP.tracker,
-                                    tentative_confirms_only=args.tentative_confirms_only,
-                                    use_velocity=not args.no_detector_velocity,
-                                    score_noise=args.score_noise,
-                                    score_noise_ref=args.score_noise_ref,
-                                    score_noise_velocity=not args.score_noise_positions_only),
-        planner=dataclasses.replace(DEFAULT_LOOP.planner, young_hits=args.young_hits))
     dense_seeds = args.seeds if args.dense_seeds is None else args.dense_seeds
     try:
         records = [r for name in scenarios for r in run_many(

@@ -579,6 +579,13 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
     ("score_noise_selection/nsa_eq_haz", "score_noise_selection/nsa_eq_dense",
      "`--score-noise --score-noise-ref 0.65`: the same, rescaled so that a box scoring 0.65 "
      "keeps the plain filter's noise (weaker ones get more, more confident ones less)"),
+    ("score_noise_selection/nsa_pos_haz", "score_noise_selection/nsa_pos_dense",
+     "`--score-noise --score-noise-positions-only`: positions only, velocities keep the "
+     "measured noise"),
+    ("pedestrian_threshold_selection/ped25_haz", "pedestrian_threshold_selection/ped25_dense",
+     "`--score-threshold 0.3,pedestrian=0.25`"),
+    ("pedestrian_threshold_selection/ped20_haz", "pedestrian_threshold_selection/ped20_dense",
+     "`--score-threshold 0.3,pedestrian=0.2`"),
 )
 
 

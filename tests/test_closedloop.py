@@ -518,6 +518,11 @@ def test_deadline_mapping() -> None:
         DeadlineMap(-1.0)
 
 
+def test_loop_config_needs_a_sweep() -> None:
+    with pytest.raises(ValueError, match="sweeps >= 1"):
+        dataclasses.replace(DEFAULT_LOOP, sweeps=0)
+
+
 # ---------------------------------------------------------------- scenarios, sensing
 
 

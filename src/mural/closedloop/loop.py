@@ -79,8 +79,9 @@ class LoopConfig:
     snapshot_every: int = 0  # keep points + truth of every N-th frame for pictures (0: none)
 
     def __post_init__(self) -> None:
-        if not (self.dt > 0 and self.plan_period >= self.dt):
-            raise ValueError(f"LoopConfig: need dt > 0 and plan_period >= dt, got {self}")
+        if not (self.dt > 0 and self.plan_period >= self.dt and self.sweeps >= 1):
+            raise ValueError("LoopConfig: need dt > 0, plan_period >= dt and sweeps >= 1, "
+                             f"got {self}")
 
 
 DEFAULT_LOOP = LoopConfig()
