@@ -591,22 +591,40 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
 
 def setting_probes_section(d: dict) -> list[str]:
     """Tracker and planner settings tried on the selection seeds, beside the shipped setup."""
-    lines = ["## Closed loop: tracker and planner settings tried on the selection seeds "
+    lines = ["## Closed loop: tracker, planner and threshold settings tried on the selection seeds "
              "(`benchmarks/closed_loop.py`)", "",
              "_MURAL only, the shipped model and committed profile, emulated latency; hazards "
              "on seeds 2010-2029, dense urban on 2000-2009, as in the association's selection. "
              "None of them is on by default._", "",
              "| setting | hazards | jaywalker | merge | truck | dense completed | dense median "
              "(s) | dense FP (%) |", "|---" * 8 + "|"]
+    rows = []  # (setting, hazard summary, dense summary)
     for haz_name, dense_name, what in SETTING_PROBES:
         haz, dense = _load(haz_name), _load(dense_name)
         if not haz or not dense:
             continue
         h, dn = haz["methods"]["mural"]["hazard"], dense["methods"]["mural"]["dense"]
+        rows.append((what, h, dn))
         cells, _ = _hazard_cells(h)
         lines.append(f"| {what} | {h['collisions']}/{h['runs']} | {' | '.join(cells)} | "
                      f"{_dense_cells(dn)} |")
-    return [*lines, "", *_score_noise_eval_lines()]
+    return [*lines, "", *_probe_verdict(rows), *_score_noise_eval_lines()]
+
+
+def _probe_verdict(rows: list[tuple[str, dict, dict]]) -> list[str]:
+    """Which settings pass the selection rule (the first row is the shipped setup): every
+    dense-urban run completed, its median within 10% of the shipped setup's, and fewer hazard
+    collisions than the shipped setup."""
+    if not rows:
+        return []
+    _, h0, d0 = rows[0]
+    passed = [what for what, h, dn in rows[1:]
+              if dn["completed"] == dn["runs"] and dn["median_time_s"] <= 1.1 * d0["median_time_s"]
+              and h["collisions"] < h0["collisions"]]
+    return ["The rule for a setting to go on to the evaluation's seeds: every dense-urban run "
+            "completed, the median within 10% of the shipped setup's, then fewer hazard "
+            f"collisions than its {h0['collisions']}/{h0['runs']}. Passed: "
+            f"{'; '.join(passed) if passed else 'none'}.", ""]
 
 
 def _score_noise_eval_lines() -> list[str]:
@@ -661,6 +679,35 @@ def association_eval_section(d: dict) -> list[str]:
         lines += ["", f"MURAL on seeds {more['first_seed']}-{more['first_seed'] + more['seeds'] - 1} "
                   f"with 0.1: {h['collisions']}/{h['runs']} (jaywalker, merge, truck: "
                   f"{', '.join(cells)}); without: {b['collisions']}/{b['runs']}."]
+    return [*lines, ""]
+
+
+def pedestrian_threshold_eval_section(d: dict) -> list[str]:
+    """The evaluation's seeds with the pedestrian threshold chosen on the selection seeds,
+    beside the main table (its hazard and dense JSONs hold whichever methods had finished)."""
+    haz = d["methods"]
+    dense = (_load("pedestrian_threshold_selection/eval_dense") or {"methods": {}})["methods"]
+    main = (_load("closed_loop") or {"methods": {}})["methods"]
+    lines = [f"## Closed loop: the evaluation's seeds with `--score-threshold {d['setup']['score_threshold']}`"
+             " (`benchmarks/closed_loop.py`)", "",
+             f"_Measured {d['created']}; seeds 0-9, the evaluation's setup otherwise, after the "
+             "choice on the selection seeds (the section of settings tried). `without`: the "
+             "main closed-loop table; `not run`: not finished when the report was written._", "",
+             "| method | hazards with | hazards without | jaywalker / merge / truck with | dense "
+             "completed with | dense median with (s) | dense median without (s) |",
+             "|---" * 7 + "|"]
+    for m in dict.fromkeys([*haz, *dense]):
+        h, dn = haz.get(m, {}).get("hazard", {}), dense.get(m, {}).get("dense", {})
+        old = main.get(m, {})
+        cells = " / ".join(_hazard_cells(h)[0]) if h.get("runs") else "not run"
+        lines.append(f"| {m} | {_ratio(h, 'collisions')} | "
+                     f"{_ratio(old.get('hazard', {}), 'collisions')} | {cells} | "
+                     f"{_ratio(dn, 'completed')} | {_f(dn.get('median_time_s'), '.2f')} | "
+                     f"{_f(old.get('dense', {}).get('median_time_s'), '.2f')} |")
+    mural, finest = (dense.get(m, {}).get("dense", {}).get("median_time_s") for m in ("mural", "fixed:0.25"))
+    if mural and finest:
+        lines += ["", f"MURAL's dense-urban median over the finest fixed size's with it: "
+                  f"{mural / finest:.2f}x (target: within 1.15x)."]
     return [*lines, ""]
 
 
@@ -890,6 +937,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      association_eval_section),
     ("young_hits_selection/haz", "benchmarks/closed_loop.py --young-hits 4 (see the section)",
      setting_probes_section),
+    ("pedestrian_threshold_selection/eval_haz", "benchmarks/closed_loop.py --score-threshold "
+     "0.3,pedestrian=0.25 (hazards and dense urban written apart, see the section)",
+     pedestrian_threshold_eval_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
     ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "
      "benchmarks/results/score_threshold_hold_ahead.json", score_threshold_section),
