@@ -633,11 +633,8 @@ def _score_noise_eval_lines() -> list[str]:
     if not nsa or not base:
         return []
 
-    def medians(d: dict) -> tuple[float, float]:
-        mural, finest = (d["methods"][m]["dense"]["median_time_s"] for m in ("mural", "fixed:0.25"))
-        return mural, finest
-
-    (m1, f1), (m0, f0) = medians(nsa), medians(base)
+    (m1, f1), (m0, f0) = [[d["methods"][m]["dense"]["median_time_s"] for m in ("mural", "fixed:0.25")]
+                          for d in (nsa, base)]
     verdict = "misses" if m1 / f1 > 1.15 else "meets"
     return [f"`--score-noise` (positions and velocities) on the evaluation's seeds 0-9, dense "
             f"urban only "
