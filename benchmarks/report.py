@@ -635,13 +635,14 @@ def _score_noise_eval_lines() -> list[str]:
 
     (m1, f1), (m0, f0) = [[d["methods"][m]["dense"]["median_time_s"] for m in ("mural", "fixed:0.25")]
                           for d in (nsa, base)]
-    verdict = "misses" if m1 / f1 > 1.15 else "meets"
+    verdict = "meets" if nsa["checks"]["mural_within_15pct_of_finest"] else "misses"
     return [f"`--score-noise` (positions and velocities) on the evaluation's seeds 0-9, dense "
             f"urban only "
             f"(`closed_loop.py --score-noise --methods mural,fixed:0.25 --scenarios "
             f"dense_urban`): median {m1:.2f} s for MURAL and {f1:.2f} s for fixed 0.25 m, "
-            f"{m1 / f1:.2f}x; without it (the main table) {m0:.2f} s and {f0:.2f} s, "
-            f"{m0 / f0:.2f}x: with it MURAL {verdict} the target of 15%.", ""]
+            f"{nsa['checks']['mural_over_finest_median_time']:.2f}x; without it (the main "
+            f"table) {m0:.2f} s and {f0:.2f} s, {base['checks']['mural_over_finest_median_time']:.2f}x:"
+            f" with it MURAL {verdict} the target of 15%.", ""]
 
 
 def _ratio(row: dict, key: str) -> str:
@@ -683,7 +684,8 @@ def pedestrian_threshold_eval_section(d: dict) -> list[str]:
     """The evaluation's seeds with the pedestrian threshold chosen on the selection seeds,
     beside the main table (its hazard and dense JSONs hold whichever methods had finished)."""
     haz = d["methods"]
-    dense = (_load("pedestrian_threshold_selection/eval_dense") or {"methods": {}})["methods"]
+    dense_run = _load("pedestrian_threshold_selection/eval_dense") or {"methods": {}, "checks": {}}
+    dense = dense_run["methods"]
     main = (_load("closed_loop") or {"methods": {}})["methods"]
     lines = [f"## Closed loop: the evaluation's seeds with `--score-threshold {d['setup']['score_threshold']}`"
              " (`benchmarks/closed_loop.py`)", "",
@@ -701,10 +703,10 @@ def pedestrian_threshold_eval_section(d: dict) -> list[str]:
                      f"{_ratio(old.get('hazard', {}), 'collisions')} | {cells} | "
                      f"{_ratio(dn, 'completed')} | {_f(dn.get('median_time_s'), '.2f')} | "
                      f"{_f(old.get('dense', {}).get('median_time_s'), '.2f')} |")
-    mural, finest = (dense.get(m, {}).get("dense", {}).get("median_time_s") for m in ("mural", "fixed:0.25"))
-    if mural and finest:
+    ratio = dense_run["checks"].get("mural_over_finest_median_time")
+    if ratio is not None:
         lines += ["", f"MURAL's dense-urban median over the finest fixed size's with it: "
-                  f"{mural / finest:.2f}x (target: within 1.15x)."]
+                  f"{ratio:.2f}x (target: within 1.15x)."]
     return [*lines, ""]
 
 
