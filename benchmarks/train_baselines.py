@@ -180,6 +180,15 @@ RUNS: dict[str, Run] = {
                             init_from="reference/mural_pp_drive.safetensors@044968f", lr=0.001,
                             extra_caches=("cache/drive_hazards4", "cache/drive_dense2"),
                             record=DRIVE4_RECORD),
+    # The closed loop's last collisions came from the detector's reading (a cut-in read late
+    # at the 0.4 m slot, pedestrians scored just under the threshold), not the tracker. So:
+    # the shipped mural_pp_drive, one gentle cycle on more hazard drives (seeds 1000-1023,
+    # kept every 0.3 s while near) and drive4's dense urban, about twice the steps of the
+    # earlier drive cycles while still fitting in one session here.
+    "mural_pp_drive5": Run(PP, ALL, epochs=1, init_from="reference/mural_pp_drive.safetensors",
+                           lr=0.001, extra_caches=("cache/drive_hazards5", "cache/drive_dense2"),
+                           record=("--out cache/drive_hazards5 --scenarios truck,jaywalker,merge "
+                                   "--seeds 24 --near-every 0.3", DRIVE4_RECORD[1])),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.

@@ -207,11 +207,7 @@ def _base_frames(run: RunConfig, out_dir: Path, info: DistInfo) -> Sequence[Fram
         from mural.data.sources import open_source
 
         return open_source(data.path, data.split, data.sweeps)  # type: ignore[return-value]
-    try:
-        from mural.data.sim import iter_frames, load_recipe  # type: ignore[attr-defined]
-    except ImportError:  # the package may not re-export them yet
-        from mural.data.sim.recipe import load_recipe
-        from mural.data.sim.scene import iter_frames
+    from mural.data.sim import iter_frames, load_recipe
     recipe = load_recipe(data.recipe)
     folder = Path(data.cache_dir) if data.cache_dir else out_dir / "frame_cache"
     key = {
