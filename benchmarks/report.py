@@ -586,6 +586,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--score-threshold 0.3,pedestrian=0.25`"),
     ("pedestrian_threshold_selection/ped20_haz", "pedestrian_threshold_selection/ped20_dense",
      "`--score-threshold 0.3,pedestrian=0.2`"),
+    ("drive5_selection/haz", "drive5_selection/dense",
+     "`--checkpoint runs/mural_pp_drive5/synth.safetensors --force-latency`: the model "
+     "retrained (`train_baselines.py --runs mural_pp_drive5`, then `mural synthesize --grids "
+     "224,160,104` as the shipped one), the shipped setup otherwise"),
 )
 
 
@@ -593,7 +597,8 @@ def setting_probes_section(d: dict) -> list[str]:
     """Tracker and planner settings tried on the selection seeds, beside the shipped setup."""
     lines = ["## Closed loop: tracker, planner and threshold settings tried on the selection seeds "
              "(`benchmarks/closed_loop.py`)", "",
-             "_MURAL only, the shipped model and committed profile, emulated latency; hazards "
+             "_MURAL only, the shipped model (unless a row names another) and committed "
+             "profile, emulated latency; hazards "
              "on seeds 2010-2029, dense urban on 2000-2009, as in the association's selection. "
              "None of them is on by default._", "",
              "| setting | hazards | jaywalker | merge | truck | dense completed | dense median "
@@ -707,6 +712,45 @@ def pedestrian_threshold_eval_section(d: dict) -> list[str]:
     if ratio is not None:
         lines += ["", f"MURAL's dense-urban median over the finest fixed size's with it: "
                   f"{ratio:.2f}x (target: within 1.15x)."]
+    return [*lines, ""]
+
+
+def retrained_eval_section(d: dict) -> list[str]:
+    """The retrained drive model on the evaluation's seeds, beside the shipped one (the main
+    table for seeds 0-9, the seeds 10-29 table for the rest)."""
+    dense = _load("drive5_selection/eval_dense") or {"methods": {}, "checks": {}}
+    more = _load("drive5_selection/more_haz")
+    shipped = _load("closed_loop") or {"methods": {}, "checks": {}}
+    shipped_more = _load("closed_loop_seeds10_29/closed_loop")
+    lines = ["## Closed loop: the retrained drive model on the evaluation's seeds "
+             "(`benchmarks/closed_loop.py --checkpoint runs/mural_pp_drive5/synth.safetensors "
+             "--force-latency`)", "",
+             f"_Measured {d['created']}; MURAL (and, in dense urban, fixed 0.25 m of the same "
+             "checkpoint), the shipped setup otherwise, after it passed the selection rule "
+             "(the section of settings tried). Not shipped: the rule set before these runs "
+             "was to ship it only with no hazard collision on seeds 0-9._", "",
+             "| model | hazards 0-9 | jaywalker / merge / truck | hazards 10-29 | dense "
+             "completed | dense median (s) | dense FP (%) | fixed 0.25 m dense median (s) | "
+             "ratio |", "|---" * 9 + "|"]
+    runs = (("mural_pp_drive5", d, more, dense), ("shipped", shipped, shipped_more, shipped))
+    for name, haz, haz_more, dn in runs:
+        h = haz["methods"]["mural"]["hazard"]
+        hm = haz_more["methods"]["mural"]["hazard"] if haz_more else {}
+        md = dn["methods"].get("mural", {}).get("dense", {})
+        fd = dn["methods"].get("fixed:0.25", {}).get("dense", {})
+        ratio = dn["checks"].get("mural_over_finest_median_time")
+        lines.append(f"| {name} | {_ratio(h, 'collisions')} | {' / '.join(_hazard_cells(h)[0])} | "
+                     f"{_ratio(hm, 'collisions')} | "
+                     f"{_dense_cells(md) if md else 'not run | - | -'} | "
+                     f"{_f(fd.get('median_time_s'), '.2f')} | {_f(ratio, '.2f')} |")
+    sets = ((_load("drive5_selection/haz"), d, more),
+            (_load("association_selection/base_haz"), shipped, shipped_more))
+    if all(x for row in sets for x in row):
+        (n5, r5), (n0, r0) = [(sum(x["methods"]["mural"]["hazard"]["collisions"] for x in row),
+                               sum(x["methods"]["mural"]["hazard"]["runs"] for x in row))
+                              for row in sets]
+        lines += ["", f"Over the selection seeds and both evaluation sets: {n5}/{r5} hazard "
+                  f"collisions with it, {n0}/{r0} with the shipped model."]
     return [*lines, ""]
 
 
@@ -939,6 +983,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("pedestrian_threshold_selection/eval_haz", "benchmarks/closed_loop.py --score-threshold "
      "0.3,pedestrian=0.25 (hazards and dense urban written apart, see the section)",
      pedestrian_threshold_eval_section),
+    ("drive5_selection/eval_haz", "benchmarks/closed_loop.py --checkpoint "
+     "runs/mural_pp_drive5/synth.safetensors --force-latency (see the section)",
+     retrained_eval_section),
     ("score_threshold", "benchmarks/score_threshold.py --stop-hold 0", score_threshold_section),
     ("score_threshold_hold_ahead", "benchmarks/score_threshold.py --thresholds 0.3 0.4 --out "
      "benchmarks/results/score_threshold_hold_ahead.json", score_threshold_section),
