@@ -99,6 +99,10 @@ ALL = [0.25, 0.32, 0.5]
 DRIVE4_RECORD = ("--out cache/drive_hazards4 --scenarios truck,jaywalker,merge --seeds 16 "
                  "--near-every 0.4",
                  "--out cache/drive_dense2 --scenarios dense_urban --seeds 8 --dense-every 0.5")
+# drive5's: the hazards at seeds 1000-1023 kept every 0.3 s while near, and drive4's dense urban
+DRIVE5_RECORD = ("--out cache/drive_hazards5 --scenarios truck,jaywalker,merge --seeds 24 "
+                 "--near-every 0.3", DRIVE4_RECORD[1])
+DRIVE5_CACHES = ("cache/drive_hazards5", "cache/drive_dense2")
 
 RUNS: dict[str, Run] = {
     # In priority order. Fixed-resolution PointPillars baselines, one model per pillar size.
@@ -185,10 +189,18 @@ RUNS: dict[str, Run] = {
     # the shipped mural_pp_drive, one gentle cycle on more hazard drives (seeds 1000-1023,
     # kept every 0.3 s while near) and drive4's dense urban, about twice the steps of the
     # earlier drive cycles while still fitting in one session here.
+    # Not shipped (2026-12-24, benchmarks/results/drive5_selection): over the selection seeds
+    # and seeds 0-29, 9/150 hazard collisions against the shipped model's 13/150 (jaywalker
+    # 0/50 against 5/50, merge 8/50 against 7/50), dense urban faster with half the false
+    # positives, but 2/30 on seeds 0-9 (merge 1 and 5) and 1.17x fixed 0.25 m there.
     "mural_pp_drive5": Run(PP, ALL, epochs=1, init_from="reference/mural_pp_drive.safetensors",
-                           lr=0.001, extra_caches=("cache/drive_hazards5", "cache/drive_dense2"),
-                           record=("--out cache/drive_hazards5 --scenarios truck,jaywalker,merge "
-                                   "--seeds 24 --near-every 0.3", DRIVE4_RECORD[1])),
+                           lr=0.001, extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
+    # drive5 with 0.4 m trained as well, the size MURAL runs on most hazard frames at 8 m/s
+    # (drive04's idea on drive5's recordings). Not yet run: four sizes a step, so about 4/3
+    # of drive5's 67 minutes here, plus its recordings (7 min for the hazards).
+    "mural_pp_drive54": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
+                            init_from="reference/mural_pp_drive.safetensors", lr=0.001,
+                            extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
