@@ -836,6 +836,21 @@ def cut_in_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+def cut_in_speed_section(d: dict) -> list[str]:
+    """The ego's speed when the merge car starts to cut in, per closed-loop method."""
+    lines = ["## Speed at the cut-in: `merge` (`benchmarks/cut_in_speed.py`)", "",
+             f"_Commit {d['commit']}; `{d['checkpoint']}`, the closed loop's setup (emulated "
+             "latency, the committed profile), seeds 0-9. The car cuts in once the ego is a set "
+             "gap behind it, so a method that has already slowed (for anything) meets it with "
+             "more room, whatever its reading of the cut itself._", "",
+             "| method | collisions | median speed at the cut (m/s) | at full speed |",
+             "|---|---|---|---|"]
+    for m, x in d["summary"].items():
+        lines.append(f"| {m} | {x['collisions']}/{x['runs']} | "
+                     f"{_f(x['median_speed_at_cut_mps'], '.1f')} | {x['at_full_speed']}/{x['runs']} |")
+    return [*lines, ""]
+
+
 def hazard_reaction_section(d: dict) -> list[str]:
     """Oracle collisions per hazard by latency and points needed: what each hazard tests."""
     table = (RESULTS / "hazard_reaction.md").read_text().strip()
@@ -996,6 +1011,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("score_threshold_narrowest", "benchmarks/score_threshold.py --still-yaw narrowest "
      "--stop-hold 0 --creep-speed 0 --out benchmarks/results/score_threshold_narrowest.json",
      score_threshold_section),
+    ("cut_in_speed", "benchmarks/cut_in_speed.py", cut_in_speed_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_synth.safetensors", hazard_visibility_section),
