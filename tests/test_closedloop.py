@@ -603,6 +603,25 @@ def test_runs_are_deterministic_for_a_seed() -> None:
     assert da == db and ta.ego == tb.ego
 
 
+def test_mural_trained_schedules_only_the_trained_resolutions(tmp_path) -> None:  # noqa: ANN001
+    from _tiny_runtime import build_tiny
+
+    model, latency = build_tiny(tmp_path)  # three trained sizes and a synthesized 0.333 m
+    synthesized = {r.name for r in model.resolutions if r.synthesized}
+    config = dataclasses.replace(DEFAULT_LOOP, deadline=DeadlineMap(60.0, 2.0))
+    shares = {}
+    for spec in ("mural", "mural:trained"):
+        method = build_method(spec, model, latency, device_factor=0.1, seed=1)
+        assert method.name == spec
+        m, _ = run_closed_loop(blocked_lane(time_limit=0.6, seed=2), method, config)
+        shares[spec] = set(m.resolution_share)
+    assert {r.name for r in build_method("mural", model, latency).detector.resolutions} & synthesized
+    assert not {r.name for r in build_method("mural:trained", model, latency).detector.resolutions} & synthesized
+    assert shares["mural:trained"] and not shares["mural:trained"] & synthesized
+    with pytest.raises(MethodError, match="mural:trained"):
+        build_method("mural:all", model, latency)
+
+
 def test_runtime_method_is_deterministic_in_emulated_mode(tmp_path) -> None:  # noqa: ANN001
     from _tiny_runtime import build_tiny
 

@@ -4,7 +4,9 @@ One call is one detection job on one keyframe; the job's latency (emulated from 
 profile, or measured) is how long the loop waits before the result reaches the tracker.
 Method names: ``mural`` (dynamic scheduler over every resolution of the checkpoint, trained
 and synthesized, with the dense-CNN crop; its forecaster is off because the tracker predicts),
-``fixed:SIZE`` (the checkpoint at one pillar size), ``oracle`` or ``oracle:MS`` (true boxes of
+``mural:trained`` (the same over the trained resolutions only: the synthesized ones left out,
+the closed loop's APS ablation), ``fixed:SIZE`` (the checkpoint at one pillar size), ``oracle``
+or ``oracle:MS`` (true boxes of
 the objects the newest sweep hit with at least ``min_points`` returns, after ``MS``
 milliseconds, default 50).
 """
@@ -201,6 +203,10 @@ def velocity_sigma(model: Any, scenes: int = 4, frames: int = 10) -> float:
     return vel if math.isfinite(vel) and vel > 0 else 1.0
 
 
+#: MURAL's method names: whether its scheduler's candidates include synthesized resolutions.
+MURAL_METHODS = {"mural": True, "mural:trained": False}
+
+
 def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: str = "emulated",
                  device_factor: float = 1.0, seed: int = 0,
                  score_threshold: float | str | ScoreThreshold = DEFAULT_SCORE,
@@ -216,15 +222,16 @@ def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: s
     check_association_score(association_score)
     score_threshold = ScoreThreshold.parse(score_threshold)
     score_threshold.check_classes(model.config.class_names)
-    if latency is None and (timing == "emulated" or spec == "mural"):
+    if latency is None and (timing == "emulated" or spec in MURAL_METHODS):
         raise MethodError(f"method {spec!r} with {timing} timing needs a latency file "
                           "(--latency, from `mural calibrate`)")
     from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
 
-    if spec == "mural":
+    if spec in MURAL_METHODS:
         opts = RuntimeOptions(forecasting=False, timing=timing, seed=seed,
-                              emulate_device_factor=device_factor)
-        return RuntimeMethod(AnytimeDetector(model, latency, opts, name="mural"), "mural",
+                              emulate_device_factor=device_factor,
+                              use_synthesized=MURAL_METHODS[spec])
+        return RuntimeMethod(AnytimeDetector(model, latency, opts, name=spec), spec,
                              score_threshold, vel_sigma, association_score)
     if spec.startswith("fixed:"):
         from mural.baselines.fixed import fixed_detector
@@ -238,5 +245,5 @@ def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: s
             names = ", ".join(r.name for r in model.resolutions)
             raise MethodError(f"method {spec!r}: {err} (the checkpoint runs {names})") from None
         return RuntimeMethod(det, spec, score_threshold, vel_sigma, association_score)
-    raise MethodError(f"unknown method {spec!r}; use mural, fixed:SIZE (e.g. fixed:0.25), "
-                      "oracle or oracle:MS")
+    raise MethodError(f"unknown method {spec!r}; use mural, mural:trained, fixed:SIZE (e.g. "
+                      "fixed:0.25), oracle or oracle:MS")

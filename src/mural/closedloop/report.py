@@ -38,7 +38,7 @@ def method_order(methods: Sequence[str]) -> list[str]:
     """MURAL first, then fixed resolutions finest first, then oracles fastest first, then the
     rest."""
     def key(m: str) -> tuple[int, float, str]:
-        if m == "mural":
+        if m.startswith("mural"):
             return 0, 0.0, m
         p = _pillar(m)
         if p is not None:
