@@ -586,11 +586,20 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--score-threshold 0.3,pedestrian=0.25`"),
     ("pedestrian_threshold_selection/ped20_haz", "pedestrian_threshold_selection/ped20_dense",
      "`--score-threshold 0.3,pedestrian=0.2`"),
+    ("mural_trained_selection/haz", "mural_trained_selection/dense",
+     "`--methods mural:trained`: the scheduler over the trained sizes only (synthesized "
+     "ones left out)"),
     ("drive5_selection/haz", "drive5_selection/dense",
      "`--checkpoint runs/mural_pp_drive5/synth.safetensors --force-latency`: the model "
      "retrained (`train_baselines.py --runs mural_pp_drive5`, then `mural synthesize --grids "
      "224,160,104` as the shipped one), the shipped setup otherwise"),
 )
+
+
+def _mural_of(run: dict) -> dict:
+    """The MURAL row of a MURAL-only run: ``mural``, else ``mural:trained``."""
+    methods = run["methods"]
+    return methods["mural"] if "mural" in methods else methods["mural:trained"]
 
 
 def setting_probes_section(d: dict) -> list[str]:
@@ -608,7 +617,7 @@ def setting_probes_section(d: dict) -> list[str]:
         haz, dense = _load(haz_name), _load(dense_name)
         if not haz or not dense:
             continue
-        h, dn = haz["methods"]["mural"]["hazard"], dense["methods"]["mural"]["dense"]
+        h, dn = _mural_of(haz)["hazard"], _mural_of(dense)["dense"]
         rows.append((what, h, dn))
         cells, _ = _hazard_cells(h)
         lines.append(f"| {what} | {h['collisions']}/{h['runs']} | {' | '.join(cells)} | "
