@@ -763,6 +763,37 @@ def retrained_eval_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+def mural_trained_eval_section(d: dict) -> list[str]:
+    """``mural:trained`` on the evaluation's seeds, beside the main table's MURAL and fixed
+    sizes (the same checkpoint and setup)."""
+    dense = _load("mural_trained_selection/eval_dense") or {"methods": {}}
+    more = _load("mural_trained_selection/more_haz")
+    main = (_load("closed_loop") or {"methods": {}})["methods"]
+    lines = ["## Closed loop: the evaluation's seeds with the synthesized sizes left out "
+             "(`benchmarks/closed_loop.py --methods mural:trained`)", "",
+             f"_Measured {d['created']}; seeds 0-9, the evaluation's setup, after the choice on "
+             "the selection seeds (the section of settings tried); the other rows are the main "
+             "closed-loop table's. Ratio: dense-urban median over fixed 0.25 m's (target: "
+             "within 1.15x)._", "",
+             "| method | hazards | jaywalker / merge / truck | dense completed | dense median (s) "
+             "| dense FP (%) | ratio |", "|---" * 7 + "|"]
+    rows = {"mural:trained": {"hazard": d["methods"]["mural:trained"]["hazard"],
+                              "dense": dense["methods"].get("mural:trained", {}).get("dense", {})},
+            **{m: main[m] for m in ("mural", "fixed:0.25", "fixed:0.32", "fixed:0.5") if m in main}}
+    finest = main.get("fixed:0.25", {}).get("dense", {}).get("median_time_s")
+    for m, x in rows.items():
+        h, dn = x["hazard"], x["dense"]
+        ratio = dn["median_time_s"] / finest if dn.get("median_time_s") and finest else None
+        lines.append(f"| {m} | {_ratio(h, 'collisions')} | {' / '.join(_hazard_cells(h)[0])} | "
+                     f"{_dense_cells(dn) if dn else 'not run | - | -'} | {_f(ratio, '.3f')} |")
+    if more:
+        h = more["methods"]["mural:trained"]["hazard"]
+        lines += ["", f"Seeds {more['first_seed']}-{more['first_seed'] + more['seeds'] - 1}: "
+                  f"{h['collisions']}/{h['runs']} (jaywalker / merge / truck "
+                  f"{' / '.join(_hazard_cells(h)[0])})."]
+    return [*lines, ""]
+
+
 def score_threshold_section(d: dict) -> list[str]:
     """The closed loop's score threshold, chosen on seeds the evaluation does not use."""
     seeds = d["seeds"]
@@ -1007,6 +1038,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("pedestrian_threshold_selection/eval_haz", "benchmarks/closed_loop.py --score-threshold "
      "0.3,pedestrian=0.25 (hazards and dense urban written apart, see the section)",
      pedestrian_threshold_eval_section),
+    ("mural_trained_selection/eval_haz", "benchmarks/closed_loop.py --methods mural:trained "
+     "(see the section)", mural_trained_eval_section),
     ("drive5_selection/eval_haz", "benchmarks/closed_loop.py --checkpoint "
      "runs/mural_pp_drive5/synth.safetensors --force-latency (see the section)",
      retrained_eval_section),
