@@ -786,11 +786,13 @@ def mural_trained_eval_section(d: dict) -> list[str]:
         ratio = dn["median_time_s"] / finest if dn.get("median_time_s") and finest else None
         lines.append(f"| {m} | {_ratio(h, 'collisions')} | {' / '.join(_hazard_cells(h)[0])} | "
                      f"{_dense_cells(dn) if dn else 'not run | - | -'} | {_f(ratio, '.3f')} |")
-    if more:
-        h = more["methods"]["mural:trained"]["hazard"]
+    before = _load("closed_loop_seeds10_29/closed_loop")
+    if more and before:
+        h, b = more["methods"]["mural:trained"]["hazard"], before["methods"]["mural"]["hazard"]
         lines += ["", f"Seeds {more['first_seed']}-{more['first_seed'] + more['seeds'] - 1}: "
                   f"{h['collisions']}/{h['runs']} (jaywalker / merge / truck "
-                  f"{' / '.join(_hazard_cells(h)[0])})."]
+                  f"{' / '.join(_hazard_cells(h)[0])}); `mural` {b['collisions']}/{b['runs']} "
+                  f"({' / '.join(_hazard_cells(b)[0])})."]
     return [*lines, ""]
 
 
@@ -880,7 +882,8 @@ def cut_in_speed_section(d: dict) -> list[str]:
     """The ego's speed when the merge car starts to cut in, per closed-loop method."""
     lines = ["## Speed at the cut-in: `merge` (`benchmarks/cut_in_speed.py`)", "",
              f"_Commit {d['commit']}; `{d['checkpoint']}`, the closed loop's setup (emulated "
-             "latency, the committed profile), seeds 0-9. The car cuts in once the ego is a set "
+             f"latency, the committed profile), seeds 0-{max(r['seed'] for r in d['runs'])}. "
+             "The car cuts in once the ego is a set "
              "gap behind it, so a method that has already slowed (for anything) meets it with "
              "more room, whatever its reading of the cut itself._", "",
              "| method | collisions | median speed at the cut (m/s) | at full speed |",
