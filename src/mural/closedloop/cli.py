@@ -65,7 +65,8 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
     p.add_argument("--scenario", type=_scenarios, required=True,
                    help=f"comma-separated: {', '.join(SCENARIOS)}, or hazards (all three)")
     p.add_argument("--method", type=_methods, default=["mural"],
-                   help="comma-separated: mural, fixed:SIZE, oracle[:MS] (default mural)")
+                   help="comma-separated: mural, mural:trained (no synthesized sizes), fixed:SIZE, "
+                   "oracle[:MS] (default mural)")
     p.add_argument("--runs", type=int, default=10, help="seeds per scenario (default 10)")
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
     p.add_argument("--checkpoint", default=None, help="model .safetensors (not for oracle)")
