@@ -752,15 +752,18 @@ def retrained_eval_section(d: dict) -> list[str]:
                      f"{_ratio(hm, 'collisions')} | "
                      f"{_dense_cells(md) if md else 'not run | - | -'} | "
                      f"{_f(fd.get('median_time_s'), '.2f')} | {_f(ratio, '.2f')} |")
-    sets = ((_load("drive5_selection/haz"), d, more),
-            (_load("association_selection/base_haz"), shipped, shipped_more))
-    if all(x for row in sets for x in row):
-        (n5, r5), (n0, r0) = [(sum(x["methods"]["mural"]["hazard"]["collisions"] for x in row),
-                               sum(x["methods"]["mural"]["hazard"]["runs"] for x in row))
-                              for row in sets]
-        lines += ["", f"Over the selection seeds and both evaluation sets: {n5}/{r5} hazard "
-                  f"collisions with it, {n0}/{r0} with the shipped model."]
+    mine = [_load("drive5_selection/haz"), d, more]
+    theirs = [_load("association_selection/base_haz"), shipped, shipped_more]
+    if all(mine) and all(theirs):
+        lines += ["", f"Over the selection seeds and both evaluation sets: {_hazard_total(mine)} "
+                  f"hazard collisions with it, {_hazard_total(theirs)} with the shipped model."]
     return [*lines, ""]
+
+
+def _hazard_total(runs: list[dict]) -> str:
+    """MURAL's hazard collisions over several runs, as ``collisions/runs``."""
+    hazards = [_mural_of(r)["hazard"] for r in runs]
+    return f"{sum(h['collisions'] for h in hazards)}/{sum(h['runs'] for h in hazards)}"
 
 
 def mural_trained_eval_section(d: dict) -> list[str]:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from mural.atomic import atomic_write, atomic_write_json, atomic_write_text
+from mural.closedloop.methods import MURAL_METHODS
 
 FINEST_TOLERANCE = 0.15  # the target: MURAL's median time within 15 % of the finest fixed one
 
@@ -38,7 +39,7 @@ def method_order(methods: Sequence[str]) -> list[str]:
     """MURAL first, then fixed resolutions finest first, then oracles fastest first, then the
     rest."""
     def key(m: str) -> tuple[int, float, str]:
-        if m.startswith("mural"):
+        if m in MURAL_METHODS:
             return 0, 0.0, m
         p = _pillar(m)
         if p is not None:
