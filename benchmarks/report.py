@@ -593,6 +593,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/mural_pp_drive5/synth.safetensors --force-latency`: the model "
      "retrained (`train_baselines.py --runs mural_pp_drive5`, then `mural synthesize --grids "
      "224,160,104` as the shipped one), the shipped setup otherwise"),
+    ("drive54_selection/haz", "drive54_selection/dense",
+     "`--checkpoint runs/mural_pp_drive54/synth.safetensors --force-latency`: drive5 with "
+     "0.4 m trained as well (`train_baselines.py --runs mural_pp_drive54`, then `mural "
+     "synthesize --grids 224,104`), the shipped setup otherwise"),
 )
 
 
@@ -724,16 +728,24 @@ def pedestrian_threshold_eval_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+RETRAINED = (  # (the train_baselines.py run, its results folder)
+    ("mural_pp_drive5", "drive5_selection"),
+    ("mural_pp_drive54", "drive54_selection"),
+)
+
+
 def retrained_eval_section(d: dict) -> list[str]:
-    """The retrained drive model on the evaluation's seeds, beside the shipped one (the main
-    table for seeds 0-9, the seeds 10-29 table for the rest)."""
-    dense = _load("drive5_selection/eval_dense") or {"methods": {}, "checks": {}}
-    more = _load("drive5_selection/more_haz")
+    """The retrained drive models that passed the selection rule, on the evaluation's seeds,
+    beside the shipped one (the main table for seeds 0-9, the seeds 10-29 table for the rest)."""
+    tried = [(name, folder) for name, folder in RETRAINED if _load(f"{folder}/eval_haz")]
     shipped = _load("closed_loop") or {"methods": {}, "checks": {}}
     shipped_more = _load("closed_loop_seeds10_29/closed_loop")
-    lines = ["## Closed loop: the retrained drive model on the evaluation's seeds "
-             "(`benchmarks/closed_loop.py --checkpoint runs/mural_pp_drive5/synth.safetensors "
-             "--force-latency`)", "",
+    command = ("`benchmarks/closed_loop.py --checkpoint runs/NAME/synth.safetensors "
+               "--force-latency`" if len(tried) > 1 else
+               f"`benchmarks/closed_loop.py --checkpoint runs/{tried[0][0]}/synth.safetensors "
+               "--force-latency`")
+    lines = [f"## Closed loop: the retrained drive model{'s' if len(tried) > 1 else ''} on the "
+             f"evaluation's seeds ({command})", "",
              f"_Measured {d['created']}; MURAL (and, in dense urban, fixed 0.25 m of the same "
              "checkpoint), the shipped setup otherwise, after it passed the selection rule "
              "(the section of settings tried). Not shipped: the rule set before these runs "
@@ -741,8 +753,10 @@ def retrained_eval_section(d: dict) -> list[str]:
              "| model | hazards 0-9 | jaywalker / merge / truck | hazards 10-29 | dense "
              "completed | dense median (s) | dense FP (%) | fixed 0.25 m dense median (s) | "
              "ratio |", "|---" * 9 + "|"]
-    runs = (("mural_pp_drive5", d, more, dense), ("shipped", shipped, shipped_more, shipped))
-    for name, haz, haz_more, dn in runs:
+    runs = [(name, _load(f"{folder}/eval_haz"), _load(f"{folder}/more_haz"),
+             _load(f"{folder}/eval_dense") or {"methods": {}, "checks": {}})
+            for name, folder in tried]
+    for name, haz, haz_more, dn in [*runs, ("shipped", shipped, shipped_more, shipped)]:
         h = haz["methods"]["mural"]["hazard"]
         hm = haz_more["methods"]["mural"]["hazard"] if haz_more else {}
         md = dn["methods"].get("mural", {}).get("dense", {})
@@ -752,11 +766,14 @@ def retrained_eval_section(d: dict) -> list[str]:
                      f"{_ratio(hm, 'collisions')} | "
                      f"{_dense_cells(md) if md else 'not run | - | -'} | "
                      f"{_f(fd.get('median_time_s'), '.2f')} | {_f(ratio, '.2f')} |")
-    mine = [_load("drive5_selection/haz"), d, more]
     theirs = [_load("association_selection/base_haz"), shipped, shipped_more]
-    if all(mine) and all(theirs):
-        lines += ["", f"Over the selection seeds and both evaluation sets: {_hazard_total(mine)} "
-                  f"hazard collisions with it, {_hazard_total(theirs)} with the shipped model."]
+    for name, folder in tried:
+        who = name if len(tried) > 1 else "it"
+        mine = [_load(f"{folder}/haz"), _load(f"{folder}/eval_haz"), _load(f"{folder}/more_haz")]
+        if all(mine) and all(theirs):
+            lines += ["", f"Over the selection seeds and both evaluation sets: "
+                      f"{_hazard_total(mine)} hazard collisions with {who}, "
+                      f"{_hazard_total(theirs)} with the shipped model."]
     return [*lines, ""]
 
 
