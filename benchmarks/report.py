@@ -737,43 +737,36 @@ RETRAINED = (  # (the train_baselines.py run, its results folder)
 def retrained_eval_section(d: dict) -> list[str]:
     """The retrained drive models that passed the selection rule, on the evaluation's seeds,
     beside the shipped one (the main table for seeds 0-9, the seeds 10-29 table for the rest)."""
-    tried = [(name, folder) for name, folder in RETRAINED if _load(f"{folder}/eval_haz")]
-    shipped = _load("closed_loop") or {"methods": {}, "checks": {}}
-    shipped_more = _load("closed_loop_seeds10_29/closed_loop")
-    command = ("`benchmarks/closed_loop.py --checkpoint runs/NAME/synth.safetensors "
-               "--force-latency`" if len(tried) > 1 else
-               f"`benchmarks/closed_loop.py --checkpoint runs/{tried[0][0]}/synth.safetensors "
-               "--force-latency`")
-    lines = [f"## Closed loop: the retrained drive model{'s' if len(tried) > 1 else ''} on the "
-             f"evaluation's seeds ({command})", "",
-             f"_Measured {d['created']}; MURAL (and, in dense urban, fixed 0.25 m of the same "
-             "checkpoint), the shipped setup otherwise, after it passed the selection rule "
-             "(the section of settings tried). Not shipped: the rule set before these runs "
-             "was to ship it only with no hazard collision on seeds 0-9._", "",
-             "| model | hazards 0-9 | jaywalker / merge / truck | hazards 10-29 | dense "
-             "completed | dense median (s) | dense FP (%) | fixed 0.25 m dense median (s) | "
-             "ratio |", "|---" * 9 + "|"]
-    runs = [(name, _load(f"{folder}/eval_haz"), _load(f"{folder}/more_haz"),
+    runs = [(name, *(_load(f"{folder}/{part}") for part in ("haz", "eval_haz", "more_haz")),
              _load(f"{folder}/eval_dense") or {"methods": {}, "checks": {}})
-            for name, folder in tried]
-    for name, haz, haz_more, dn in [*runs, ("shipped", shipped, shipped_more, shipped)]:
+            for name, folder in RETRAINED if _load(f"{folder}/eval_haz")]
+    shipped = _load("closed_loop") or {"methods": {}, "checks": {}}
+    selection = _load("association_selection/base_haz")
+    shipped_more = _load("closed_loop_seeds10_29/closed_loop")
+    when = ", ".join(f"{run[0]} {run[2]['created']}" for run in runs)
+    lines = ["## Closed loop: the retrained drive models on the evaluation's seeds "
+             "(`benchmarks/closed_loop.py --checkpoint runs/RUN/synth.safetensors "
+             "--force-latency`)", "",
+             f"_Measured {when}; MURAL (and, in dense urban, fixed 0.25 m of the same "
+             "checkpoint), the shipped setup otherwise, each after passing the selection rule "
+             "(the section of settings tried). Neither shipped: the rule set before these runs "
+             "was to ship one only with no hazard collision on seeds 0-9. Total: the hazard "
+             "collisions over the selection seeds and both evaluation sets._", "",
+             "| model | hazards 0-9 | jaywalker / merge / truck | hazards 10-29 | total | dense "
+             "completed | dense median (s) | dense FP (%) | fixed 0.25 m dense median (s) | "
+             "ratio |", "|---" * 10 + "|"]
+    for name, sel, haz, haz_more, dn in [*runs, ("shipped", selection, shipped, shipped_more,
+                                                 shipped)]:
         h = haz["methods"]["mural"]["hazard"]
         hm = haz_more["methods"]["mural"]["hazard"] if haz_more else {}
+        total = _hazard_total([sel, haz, haz_more]) if sel and haz_more else "n/a"
         md = dn["methods"].get("mural", {}).get("dense", {})
         fd = dn["methods"].get("fixed:0.25", {}).get("dense", {})
         ratio = dn["checks"].get("mural_over_finest_median_time")
         lines.append(f"| {name} | {_ratio(h, 'collisions')} | {' / '.join(_hazard_cells(h)[0])} | "
-                     f"{_ratio(hm, 'collisions')} | "
+                     f"{_ratio(hm, 'collisions')} | {total} | "
                      f"{_dense_cells(md) if md else 'not run | - | -'} | "
                      f"{_f(fd.get('median_time_s'), '.2f')} | {_f(ratio, '.2f')} |")
-    theirs = [_load("association_selection/base_haz"), shipped, shipped_more]
-    for name, folder in tried:
-        who = name if len(tried) > 1 else "it"
-        mine = [_load(f"{folder}/haz"), _load(f"{folder}/eval_haz"), _load(f"{folder}/more_haz")]
-        if all(mine) and all(theirs):
-            lines += ["", f"Over the selection seeds and both evaluation sets: "
-                      f"{_hazard_total(mine)} hazard collisions with {who}, "
-                      f"{_hazard_total(theirs)} with the shipped model."]
     return [*lines, ""]
 
 
@@ -880,7 +873,9 @@ def hazard_visibility_section(d: dict) -> list[str]:
 def cut_in_section(d: dict) -> list[str]:
     """How soon each resolution reads the merge car's cut-in, latency set aside."""
     synth = set(d["synthesized"])
-    lines = ["## Cut-in reading per resolution: `merge` (`benchmarks/cut_in.py`)", "",
+    # a retrained model's run is its own section, named for it
+    model = "" if d["checkpoint"].startswith("reference/") else f", `{d['checkpoint']}`"
+    lines = [f"## Cut-in reading per resolution: `merge` (`benchmarks/cut_in.py`{model})", "",
              f"`{d['checkpoint']}` run with no latency at every resolution on each keyframe of "
              f"the cut-in ({len(d['runs'])} seeds of a 50 ms oracle drive); the highest-scoring "
              f"detection at least {d['score_threshold']} within {d['radius_m']} m of the car. "
@@ -1088,6 +1083,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "--out benchmarks/results/hazard_visibility_sizes.json", hazard_visibility_section),
     ("cut_in", "benchmarks/cut_in.py --checkpoint reference/mural_pp_drive.safetensors",
      cut_in_section),
+    ("drive54_selection/cut_in", "benchmarks/cut_in.py --checkpoint "
+     "runs/mural_pp_drive54/synth.safetensors --out "
+     "benchmarks/results/drive54_selection/cut_in.json", cut_in_section),
 ]
 
 

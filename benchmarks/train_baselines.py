@@ -196,8 +196,11 @@ RUNS: dict[str, Run] = {
     "mural_pp_drive5": Run(PP, ALL, epochs=1, init_from="reference/mural_pp_drive.safetensors",
                            lr=0.001, extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
     # drive5 with 0.4 m trained as well, the size MURAL runs on most hazard frames at 8 m/s
-    # (drive04's idea on drive5's recordings). Not yet run: four sizes a step, so about 4/3
-    # of drive5's 67 minutes here, plus its recordings (7 min for the hazards).
+    # (drive04's idea on drive5's recordings); 75 min here, plus drive5's recordings.
+    # Not shipped (2026-12-24, benchmarks/results/drive54_selection, synthesized at grids
+    # 224,104): it passed the selection rule (hazards 4/60, all merge; dense urban 36.04 s),
+    # but on seeds 0-9 it collided with the merge car of seed 5 as the shipped model does:
+    # the trained 0.4 m slot still boxes the car in its lane for the cut's first two frames.
     "mural_pp_drive54": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
                             init_from="reference/mural_pp_drive.safetensors", lr=0.001,
                             extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
