@@ -743,7 +743,7 @@ def retrained_eval_section(d: dict) -> list[str]:
     shipped = _load("closed_loop") or {"methods": {}, "checks": {}}
     selection = _load("association_selection/base_haz")
     shipped_more = _load("closed_loop_seeds10_29/closed_loop")
-    when = ", ".join(f"{run[0]} {run[2]['created']}" for run in runs)
+    when = ", ".join(f"{name} {haz['created']}" for name, _, haz, _, _ in runs)
     lines = ["## Closed loop: the retrained drive models on the evaluation's seeds "
              "(`benchmarks/closed_loop.py --checkpoint runs/RUN/synth.safetensors "
              "--force-latency`)", "",
