@@ -737,9 +737,10 @@ RETRAINED = (  # (the train_baselines.py run, its results folder)
 def retrained_eval_section(d: dict) -> list[str]:
     """The retrained drive models that passed the selection rule, on the evaluation's seeds,
     beside the shipped one (the main table for seeds 0-9, the seeds 10-29 table for the rest)."""
-    runs = [(name, *(_load(f"{folder}/{part}") for part in ("haz", "eval_haz", "more_haz")),
-             _load(f"{folder}/eval_dense") or {"methods": {}, "checks": {}})
-            for name, folder in RETRAINED if _load(f"{folder}/eval_haz")]
+    parts = ("haz", "eval_haz", "more_haz", "eval_dense")
+    loaded = [(name, [_load(f"{folder}/{part}") for part in parts]) for name, folder in RETRAINED]
+    runs = [(name, sel, haz, more, dense or {"methods": {}, "checks": {}})
+            for name, (sel, haz, more, dense) in loaded if haz]
     shipped = _load("closed_loop") or {"methods": {}, "checks": {}}
     selection = _load("association_selection/base_haz")
     shipped_more = _load("closed_loop_seeds10_29/closed_loop")
@@ -757,8 +758,8 @@ def retrained_eval_section(d: dict) -> list[str]:
              "ratio |", "|---" * 10 + "|"]
     for name, sel, haz, haz_more, dn in [*runs, ("shipped", selection, shipped, shipped_more,
                                                  shipped)]:
-        h = haz["methods"]["mural"]["hazard"]
-        hm = haz_more["methods"]["mural"]["hazard"] if haz_more else {}
+        h = _mural_of(haz)["hazard"]
+        hm = _mural_of(haz_more)["hazard"] if haz_more else {}
         total = _hazard_total([sel, haz, haz_more]) if sel and haz_more else "n/a"
         md = dn["methods"].get("mural", {}).get("dense", {})
         fd = dn["methods"].get("fixed:0.25", {}).get("dense", {})
