@@ -405,6 +405,25 @@ def test_demo_cache_remeasures_a_profile_from_another_version(
     assert lat.mural_version != "0.0.1"
 
 
+def test_after_cloud_runs_once_per_cloud_after_all_its_resolutions(
+    calibrated: tuple[Detector, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    model, _ = calibrated
+    events: list[object] = []
+    real = calib._measure
+
+    def logging(model, cloud, res, index, widths, dco):  # type: ignore[no-untyped-def]
+        events.append((index, res.name))
+        return real(model, cloud, res, index, widths, dco)
+
+    monkeypatch.setattr(calib, "_measure", logging)
+    calibrate(model, None, frames(), num_samples=4, out_path=tmp_path / "lat.json",
+              progress=False, plots=False, warmup=0, dense_width_samples=0, passes=2,
+              after_cloud=lambda: events.append("after"))
+    one_pass = [e for i in range(4) for e in [*((i, f"{s:.3f}") for s in SIZES), "after"]]
+    assert events == one_pass * 2
+
+
 def test_passes_take_each_samples_fastest_dense_and_post(
     calibrated: tuple[Detector, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

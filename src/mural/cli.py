@@ -235,17 +235,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
 # ---------------------------------------------------------------- parser
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="mural",
-        description="MURAL: anytime multi-resolution LiDAR 3D object detection. "
-        "Simulate LiDAR data, read nuScenes and .bin files, and draw BEV pictures.",
-    )
-    p.add_argument(
-        "--traceback", action="store_true", help="show the full traceback of errors (for bug reports)"
-    )
-    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-
+def _add_data_parsers(sub: argparse._SubParsersAction) -> None:
     data = sub.add_parser("data", help="make and inspect data sets").add_subparsers(
         dest="data_command", required=True, metavar="SUBCOMMAND"
     )
@@ -277,6 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("--version", default=None, help="nuScenes version folder when there are several")
     info.set_defaults(func=cmd_data_info)
 
+
+def _add_train_parser(sub: argparse._SubParsersAction) -> None:
     train = sub.add_parser(
         "train",
         help="train a detector (one or several resolutions)",
@@ -302,6 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.set_defaults(func=cmd_train)
 
+
+def _add_eval_parser(sub: argparse._SubParsersAction) -> None:
     ev = sub.add_parser(
         "eval",
         help="mAP / NDS of a checkpoint through the nuScenes devkit",
@@ -322,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_eval)
 
+
+def _add_synthesize_parser(sub: argparse._SubParsersAction) -> None:
     syn = sub.add_parser(
         "synthesize",
         help="add resolutions never trained (batch-norm synthesis)",
@@ -337,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     syn.add_argument("--force", action="store_true", help="synthesize for voxel models too")
     syn.set_defaults(func=cmd_synthesize)
 
+
+def _add_calibrate_parser(sub: argparse._SubParsersAction) -> None:
     cal = sub.add_parser(
         "calibrate",
         help="measure and fit the latency model of a checkpoint",
@@ -362,6 +360,8 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--no-progress", action="store_true", help="no progress bar")
     cal.set_defaults(func=cmd_calibrate)
 
+
+def _add_run_parser(sub: argparse._SubParsersAction) -> None:
     run = sub.add_parser(
         "run",
         help="the anytime detector on a drive under one deadline, with a per-frame trace",
@@ -385,6 +385,8 @@ def build_parser() -> argparse.ArgumentParser:
         "0.2; 0 turns it off, as in the paper)")
     run.set_defaults(func=cmd_run)
 
+
+def _add_bench_parsers(sub: argparse._SubParsersAction) -> None:
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(
         dest="bench_command", required=True, metavar="SUBCOMMAND"
     )
@@ -417,6 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
     _time_margin_option(bd)
     bd.set_defaults(func=cmd_bench_deadlines)
 
+
+def _add_viz_parsers(sub: argparse._SubParsersAction) -> None:
     viz = sub.add_parser("viz", help="pictures").add_subparsers(
         dest="viz_command", required=True, metavar="SUBCOMMAND"
     )
@@ -442,10 +446,8 @@ def build_parser() -> argparse.ArgumentParser:
     frame.add_argument("--out", default="bev.png", help="PNG path (default bev.png)")
     frame.set_defaults(func=cmd_viz_frame)
 
-    from mural.closedloop.cli import add_sim_parser
 
-    add_sim_parser(sub)
-
+def _add_demo_parser(sub: argparse._SubParsersAction) -> None:
     demo = sub.add_parser(
         "demo",
         help="the main job on built-in simulated data",
@@ -470,6 +472,27 @@ def build_parser() -> argparse.ArgumentParser:
                       "cores made every frame about 10x slower here; the latency calibration "
                       "is cached per thread count)")
     demo.set_defaults(func=cmd_demo)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from mural.closedloop.cli import add_sim_parser
+
+    p = argparse.ArgumentParser(
+        prog="mural",
+        description="MURAL: anytime multi-resolution LiDAR 3D object detection. Simulate "
+        "LiDAR data or read nuScenes and .bin files; train one detector for many pillar sizes "
+        "and synthesize more; calibrate its latency; run it under deadlines, open loop or in "
+        "a closed-loop drive; and draw what it did.",
+    )
+    p.add_argument(
+        "--traceback", action="store_true", help="show the full traceback of errors (for bug reports)"
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    # the order here is the order of `mural --help`
+    for add in (_add_data_parsers, _add_train_parser, _add_eval_parser, _add_synthesize_parser,
+                _add_calibrate_parser, _add_run_parser, _add_bench_parsers, _add_viz_parsers,
+                add_sim_parser, _add_demo_parser):
+        add(sub)
     return p
 
 

@@ -16,9 +16,10 @@ appended one line per (sample, resolution) as they are measured, so a restart wi
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from statistics import median
@@ -311,18 +312,8 @@ def calibrate(
     from tqdm import tqdm
 
     keep_freed_memory()  # the runtime's malloc policy, so that its frames time as these
-    if passes < 1:
-        raise CalibrationError(f"passes={passes}: at least one calibration pass is needed")
-    if num_samples < MIN_FIT_SAMPLES:
-        raise CalibrationError(
-            f"num_samples={num_samples}: the quadratic fits need at least {MIN_FIT_SAMPLES} "
-            "samples per resolution"
-        )
-    if len(frames) == 0:
-        raise CalibrationError("no frames to calibrate on")
     res = list(resolutions) if resolutions is not None else model_resolutions(model)
-    if not res:
-        raise CalibrationError("no resolutions to calibrate")
+    _check_request(passes, num_samples, len(frames), len(res))
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     model.eval()
@@ -350,23 +341,16 @@ def calibrate(
     bar = tqdm(total=total, initial=total - len(todo), disable=not progress, desc="calibrate",
                unit="run")
     with bar, jsonl.open("a") as f:
-        cloud_index, cloud = (-1, -1), None
-        for k, i, r in todo:
-            if (k, i) != cloud_index:
-                if after_cloud is not None and cloud is not None:
-                    after_cloud()
-                cloud_index = (k, i)
-                cloud = sample_cloud(frames, i, num_samples, config.point_range, seed, variation)
-            assert cloud is not None
-            apply_resolution(model, r)
-            s = _measure(model, cloud, r, i, dense_widths if i < dense_width_samples else 0, dco)
-            s = replace(s, repeat=k)
-            f.write(json.dumps(s.to_json()) + "\n")
-            f.flush()
-            samples.append(s)
-            bar.update(1)
-    if after_cloud is not None and cloud is not None:
-        after_cloud()
+        for k, i, cloud, group in _by_cloud(todo, after_cloud, lambda i: sample_cloud(
+                frames, i, num_samples, config.point_range, seed, variation)):
+            for r in group:
+                apply_resolution(model, r)
+                widths = dense_widths if i < dense_width_samples else 0
+                s = replace(_measure(model, cloud, r, i, widths, dco), repeat=k)
+                f.write(json.dumps(s.to_json()) + "\n")
+                f.flush()  # a killed calibration resumes from the last whole line
+                samples.append(s)
+                bar.update(1)
     apply_resolution(model, res[0])
     wanted = merge_passes([s for s in samples if s.sample < num_samples and s.repeat < passes])
     latency = fit_merged(model, res, wanted, passes)
@@ -374,6 +358,31 @@ def calibrate(
     if plots:
         write_fit_plots(latency, wanted, fits_folder(out_path))
     return latency
+
+
+def _check_request(passes: int, num_samples: int, num_frames: int, num_resolutions: int) -> None:
+    if passes < 1:
+        raise CalibrationError(f"passes={passes}: at least one calibration pass is needed")
+    if num_samples < MIN_FIT_SAMPLES:
+        raise CalibrationError(
+            f"num_samples={num_samples}: the quadratic fits need at least {MIN_FIT_SAMPLES} "
+            "samples per resolution"
+        )
+    if num_frames == 0:
+        raise CalibrationError("no frames to calibrate on")
+    if num_resolutions == 0:
+        raise CalibrationError("no resolutions to calibrate")
+
+
+def _by_cloud(todo: Sequence[tuple[int, int, Resolution]], after_cloud: Callable[[], None] | None,
+              cloud_of: Callable[[int], PointCloud],
+              ) -> Iterator[tuple[int, int, PointCloud, list[Resolution]]]:
+    """``todo`` (pass, sample, resolution) grouped by sample cloud, each cloud made once;
+    ``after_cloud`` runs once every resolution of a cloud has been measured."""
+    for (k, i), group in itertools.groupby(todo, key=lambda t: (t[0], t[1])):
+        yield k, i, cloud_of(i), [r for _, _, r in group]
+        if after_cloud is not None:
+            after_cloud()
 
 
 def _finished(path: Path, model: nn.Module, res: Sequence[Resolution],

@@ -1,8 +1,5 @@
-"""``mural sim``: closed-loop driving runs and their report.
-
-The lead wires it into :mod:`mural.cli` with one line in ``build_parser``:
-``add_sim_parser(sub)`` (from ``mural.closedloop.cli``).
-"""
+"""``mural sim``: closed-loop driving runs and their report (:func:`add_sim_parser` is
+``mural.cli.build_parser``'s hook for it)."""
 
 from __future__ import annotations
 
