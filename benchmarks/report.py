@@ -481,12 +481,30 @@ def closed_loop_more_section(d: dict, folder: str) -> list[str]:
              "", *body]
     main = _load("closed_loop")
     if main and main.get("first_seed") == 0 and main.get("seeds") == d["first_seed"]:
-        both = [f"{m} {main['methods'][m]['hazard']['collisions'] + x['hazard']['collisions']}/"
-                f"{main['methods'][m]['hazard']['runs'] + x['hazard']['runs']}"
-                for m, x in d["methods"].items() if m in main["methods"]]
+        both = {m: (main["methods"][m]["hazard"]["collisions"] + x["hazard"]["collisions"],
+                    main["methods"][m]["hazard"]["runs"] + x["hazard"]["runs"])
+                for m, x in d["methods"].items() if m in main["methods"]}
         lines += ["", f"With the evaluation's seeds 0-{d['first_seed'] - 1} (the table above), "
-                  f"hazard collisions over seeds 0-{last}: {', '.join(both)}."]
+                  f"hazard collisions over seeds 0-{last}, with 95% Wilson intervals of the rate: "
+                  f"{', '.join(f'{m} {_rate_with_interval(*kn)}' for m, kn in both.items())}."]
+        if "mural" in both:
+            k, n = both["mural"]
+            clear = (1 - k / n) ** main["methods"]["mural"]["hazard"]["runs"]
+            lines += ["", f"At MURAL's rate over these {n} runs, {k}/{n}, a set of "
+                      f"{main['methods']['mural']['hazard']['runs']} runs with no collision (the "
+                      f"target, on seeds 0-{d['first_seed'] - 1}) comes about {clear:.0%} of the "
+                      "time: meeting it with confidence needs a rate several times lower, not "
+                      "one lucky set of seeds."]
     return [*lines, ""]
+
+
+def _rate_with_interval(k: int, n: int) -> str:
+    """``k/n (rate %, low-high %)``: the 95% Wilson score interval, which stays inside 0-100%
+    and is not degenerate at 0 collisions, as the normal approximation is."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
+    return f"{k}/{n} ({k / n:.0%}, {ci.low:.0%}-{ci.high:.0%})"
 
 
 def _hazard_cells(hazard: dict) -> tuple[list[str], str]:

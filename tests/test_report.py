@@ -71,7 +71,10 @@ def test_more_seeds_section_adds_its_collisions_to_the_evaluations(tmp_path, mon
     assert "seeds 10-11" in text and "| mural | 2/6 |" in text
     assert "Targets" not in text and "\n\n\n" not in text
     # only methods the evaluation ran too are summed
-    assert text.rstrip().endswith("over seeds 0-11: mural 3/36.")
+    # the 95% Wilson interval of 3/36 is 2.9%-21.8%, worked by hand
+    assert "over seeds 0-11, with 95% Wilson intervals of the rate: mural 3/36 (8%, 3%-22%).\n" in text
+    # 30 clear runs at 3/36: (33/36) ** 30 = 0.074
+    assert "a set of 30 runs with no collision" in text and "comes about 7% of the time" in text
 
 
 def test_aps_section_gives_each_runs_collisions_and_most_used_size(tmp_path, monkeypatch) -> None:
