@@ -657,8 +657,13 @@ def test_runtime_method_is_deterministic_in_emulated_mode(tmp_path) -> None:  # 
         build_method("mural", model, None)
     with pytest.raises(MethodError, match="fixed:SIZE"):
         build_method("fixed", model, latency)
-    with pytest.raises(MethodError, match="0.777"):
+    with pytest.raises(MethodError, match="0.777") as err:
         build_method("fixed:0.777", model, latency)
+    names = [r.name for r in model.resolutions]
+    assert all(str(err.value).count(n) == 1 for n in names)  # the sizes held, said once
+    with pytest.raises(MethodError, match="pillar size in metres") as err:
+        build_method("fixed:abc", model, latency)
+    assert all(n in str(err.value) for n in names)
 
 
 def test_jaywalker_needs_a_fast_reaction() -> None:

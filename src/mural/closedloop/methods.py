@@ -237,13 +237,17 @@ def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: s
         from mural.baselines.fixed import fixed_detector
         from mural.models.multires import ResolutionError
 
+        names = ", ".join(r.name for r in model.resolutions)
         try:
             size = float(spec.partition(":")[2])
+        except ValueError:
+            raise MethodError(f"method {spec!r}: SIZE is a pillar size in metres; the checkpoint "
+                              f"runs {names}") from None
+        try:
             det = fixed_detector(model, size, latency, timing=timing, seed=seed,
                                  emulate_device_factor=device_factor, name=spec)
-        except (ValueError, ResolutionError) as err:
-            names = ", ".join(r.name for r in model.resolutions)
-            raise MethodError(f"method {spec!r}: {err} (the checkpoint runs {names})") from None
+        except ResolutionError as err:  # it names the sizes the model holds
+            raise MethodError(f"method {spec!r}: {err}") from None
         return RuntimeMethod(det, spec, score_threshold, vel_sigma, association_score)
     raise MethodError(f"unknown method {spec!r}; use mural, mural:trained, fixed:SIZE (e.g. "
                       "fixed:0.25), oracle or oracle:MS")
