@@ -183,6 +183,21 @@ def test_benchmark_metrics_and_outputs(tiny: tuple[Detector, LatencyModel],
     assert "| SS |" in ablation_table(results) and "| valo |" in miss_rate_table(results)
 
 
+def test_frames_without_annotations_give_no_accuracy_not_zero(
+        tiny: tuple[Detector, LatencyModel], tmp_path: Path) -> None:
+    model, lat = tiny
+    frames = [dataclasses.replace(f, boxes=Boxes(np.zeros((0, 9), np.float32), []),
+                                  num_lidar_pts=np.zeros(0, np.int64))
+              for f in make_frames(scenes=1)]
+    results = bench_results(BenchSetup(model, lat, frames, max_dist=16.0), [0.25], ["mural"],
+                            "emulated", seed=1)
+    (point,) = results["methods"][0]["points"]
+    assert point["mean_ap"] is None and point["nds"] is None  # .bin files: nothing to score
+    assert point["num_frames"] == len(frames) and point["mean_latency_s"] > 0
+    assert results["reference"]["mean_ap"] is None
+    assert write_outputs(results, tmp_path)  # the tables and figures still come
+
+
 def test_interleaved_methods_get_what_each_would_alone(tiny: tuple[Detector, LatencyModel]) -> None:
     """Interleaving frame by frame (one load for all, in measured timing) changes nothing
     else: in emulated timing each method's points equal its run on its own, though all of

@@ -293,6 +293,14 @@ def test_named_recipes_load_and_share_a_distribution():
     assert train.sensor.beams == 32 and train.sensor.elevation_min_deg == -30.67
 
 
+def test_a_folder_named_like_a_recipe_does_not_hide_it(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "demo").mkdir()  # as `mural demo --out demo` leaves it
+    assert load_recipe("demo").name == "demo"
+    (tmp_path / "mine").write_text("name: mine\n")  # a file by a name is read, suffix or not
+    assert load_recipe("mine").name == "mine"
+
+
 def test_recipe_rejects_unknown_key(tmp_path):
     path = tmp_path / "bad.yaml"
     path.write_text("name: x\nroad:\n  lanes_per_direction: 2\n  colour: red\n")

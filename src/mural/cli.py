@@ -7,6 +7,7 @@ message (exit status 2), not as a traceback.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -168,9 +169,12 @@ def cmd_run(args: argparse.Namespace) -> None:
     result = run_trace(args.checkpoint, args.data, args.deadline_ms, args.trace, args.latency,
                        max_frames=args.max_frames, options=options)
     point = result.points[0]
+    accuracy = (f"mAP {point.mean_ap:.4f}, NDS {point.nds:.4f}" if math.isfinite(point.mean_ap)
+                else "no annotations, so no mAP")
+    latency = (f"mean end-to-end {1e3 * point.mean_latency_s:.1f} ms"
+               if math.isfinite(point.mean_latency_s) else "no frame ran (the trace says why)")
     print(f"{point.num_frames} frames, {point.num_missed} missed (rate {point.miss_rate:.3f}); "
-          f"mAP {point.mean_ap:.4f}, NDS {point.nds:.4f}; mean end-to-end "
-          f"{1e3 * point.mean_latency_s:.1f} ms")
+          f"{accuracy}; {latency}")
     print(f"trace: {args.trace}")
 
 

@@ -242,8 +242,7 @@ def _warm_up_resolutions(method: AnytimeDetector, frames: Sequence[Frame]) -> No
 def point_of(method: Method, frames: Sequence[Frame], deadline: float, run: ProtocolRun,
              max_dist: float | None) -> DeadlinePoint:  # fmt: skip
     """The metrics of one method's :class:`ProtocolRun` at one deadline."""
-    names = _class_names(method)
-    metrics = evaluate(list(frames), run.outputs, class_names=names, max_dist=max_dist)
+    mean_ap, nds = _accuracy(frames, run.outputs, _class_names(method), max_dist)
     n = len(frames)
     ran = [r for r in run.results if r.ran]
     lat = np.asarray([r.latency for r in ran], dtype=np.float64)
@@ -253,7 +252,7 @@ def point_of(method: Method, frames: Sequence[Frame], deadline: float, run: Prot
                     if u == "own" or method.forecasting)
     missed = sum(not r.deadline_met for r in run.results)
     return DeadlinePoint(
-        deadline_s=deadline, mean_ap=float(metrics.mean_ap), nds=float(metrics.nd_score),
+        deadline_s=deadline, mean_ap=mean_ap, nds=nds,
         miss_rate=missed / n, num_frames=n, num_missed=missed,
         selection={r: chosen.count(r) / n for r in sorted(set(chosen))},
         mean_latency_s=float(lat.mean()) if len(lat) else math.nan,
@@ -420,10 +419,19 @@ def reference_map(model: torch.nn.Module, frames: Sequence[Frame], max_dist: flo
     det = fixed_detector(model, None, None)
     outs = [det.detect(f.cloud, 1e9, now=f.timestamp, ego_pose=f.ego_pose).detections
             for f in frames]
-    m = evaluate(list(frames), outs, class_names=tuple(model.head.class_names),  # type: ignore[union-attr]
-                 max_dist=max_dist)
-    return {"method": det.name, "mean_ap": _none_if_nan(m.mean_ap),
-            "nds": _none_if_nan(m.nd_score)}
+    mean_ap, nds = _accuracy(frames, outs, tuple(model.head.class_names),  # type: ignore[union-attr]
+                             max_dist)
+    return {"method": det.name, "mean_ap": _none_if_nan(mean_ap), "nds": _none_if_nan(nds)}
+
+
+def _accuracy(frames: Sequence[Frame], outputs: Sequence[Any], class_names: Sequence[str],
+              max_dist: float | None) -> tuple[float, float]:
+    """mAP and NDS of ``outputs``; NaN for both (None in the JSON, n/a in tables) when no
+    frame is annotated, as with plain .bin files: the devkit would score every method 0."""
+    if not any(f.has_annotations for f in frames):
+        return math.nan, math.nan
+    m = evaluate(list(frames), outputs, class_names=tuple(class_names), max_dist=max_dist)
+    return float(m.mean_ap), float(m.nd_score)
 
 
 def _none_if_nan(x: float) -> float | None:

@@ -194,7 +194,8 @@ def recipe_from_dict(data: Any, source: str = "recipe") -> Recipe:
 def load_recipe(name_or_path: str) -> Recipe:
     """A named recipe (``train``, ``val``, ``demo``) or a YAML file path."""
     path = Path(name_or_path)
-    if path.suffix in (".yaml", ".yml") or path.exists():
+    # a file by that name wins; a folder does not (`mural demo --out demo` makes one)
+    if path.suffix in (".yaml", ".yml") or path.is_file():
         if not path.is_file():
             raise RecipeError(f"{name_or_path}: no such recipe file")
         text, source = path.read_text(), str(path)
