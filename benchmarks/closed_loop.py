@@ -99,7 +99,7 @@ def _loop_config(args: argparse.Namespace) -> LoopConfig:
         planner=dataclasses.replace(DEFAULT_LOOP.planner, young_hits=args.young_hits))
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="multi-resolution model .safetensors")
     ap.add_argument("--latency", required=True, help="its latency JSON (`mural calibrate`)")
@@ -156,7 +156,11 @@ def main() -> None:
     ap.add_argument("--work", default=str(RESULTS / "closed_loop_runs"),
                     help="folder of per-run JSONs (resumable)")
     ap.add_argument("--out", default=str(RESULTS))
-    args = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    args = _parser().parse_args()
 
     try:
         loop = _loop_config(args)

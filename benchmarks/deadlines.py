@@ -247,7 +247,7 @@ def _checked_deadlines(spec: str | list[float]) -> tuple[list[float], float]:
     return check_deadlines(deadlines, period), period
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--mural", type=Path, default=REPO / "reference" / "mural_pp_synth.safetensors",
@@ -289,6 +289,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="measured timing: the largest change of the host probe's block median "
                    "(calibration, before and after each deadline) that still counts as one "
                    f"host (default {DEFAULT_TOLERANCE}); beyond it the exit status is 3")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = _parser()
     args = p.parse_args(argv)
     if args.deadlines != "auto":
         try:  # before minutes of calibration, not after

@@ -104,7 +104,7 @@ def work_folder(threshold: ScoreThreshold) -> str:
     return "thr_" + re.sub(r"[^A-Za-z0-9.]+", "_", str(threshold).replace("=", ""))
 
 
-def main() -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True, help="multi-resolution model .safetensors")
@@ -142,6 +142,11 @@ def main() -> int:
     ap.add_argument("--work", default=str(RESULTS / "score_threshold_runs"),
                     help="run JSONs, one folder per threshold (resumable)")
     ap.add_argument("--out", default=str(RESULTS / "score_threshold.json"))
+    return ap
+
+
+def main() -> int:
+    ap = _parser()
     args = ap.parse_args()
     try:
         thresholds = parse_thresholds(args.thresholds)
