@@ -615,6 +615,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/mural_pp_drive54/synth.safetensors --force-latency`: drive5 with "
      "0.4 m trained as well (`train_baselines.py --runs mural_pp_drive54`, then `mural "
      "synthesize --grids 224,104`), the shipped setup otherwise"),
+    ("drive5_eight_selection/haz", "drive5_eight_selection/dense",
+     "`--checkpoint runs/mural_pp_drive5/synth8.safetensors --latency "
+     "stage_mix_recal/profile_b_eight_slots.json --force-latency`: drive5 with the shipped "
+     "eight sizes' slots (`mural synthesize --grids 224,160,104,192,184`) on their profile"),
 )
 
 
@@ -746,9 +750,11 @@ def pedestrian_threshold_eval_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
-RETRAINED = (  # (the train_baselines.py run, its results folder)
+RETRAINED = (  # (the model as the table names it, its results folder)
     ("mural_pp_drive5", "drive5_selection"),
     ("mural_pp_drive54", "drive54_selection"),
+    ("mural_pp_drive5, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
+     "drive5_eight_selection"),
 )
 
 
@@ -767,8 +773,9 @@ def retrained_eval_section(d: dict) -> list[str]:
              "(`benchmarks/closed_loop.py --checkpoint runs/RUN/synth.safetensors "
              "--force-latency`)", "",
              f"_Measured {when}; MURAL (and, in dense urban, fixed 0.25 m of the same "
-             "checkpoint), the shipped setup otherwise, each after passing the selection rule "
-             "(the section of settings tried). Neither shipped: the rule set before these runs "
+             "checkpoint and profile), the shipped setup otherwise (the committed profile "
+             "unless the row names another), each after passing the selection rule "
+             "(the section of settings tried). None shipped: the rule set before these runs "
              "was to ship one only with no hazard collision on seeds 0-9. Total: the hazard "
              "collisions over the selection seeds and both evaluation sets._", "",
              "| model | hazards 0-9 | jaywalker / merge / truck | hazards 10-29 | total | dense "
