@@ -26,7 +26,6 @@ from mural.train.trainer import run_training
 REPO = Path(__file__).resolve().parents[1]
 
 
-
 class InitError(RuntimeError):
     """A run's starting weights that cannot be had (the message says why)."""
 
@@ -204,6 +203,13 @@ RUNS: dict[str, Run] = {
     "mural_pp_drive54": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
                             init_from="reference/mural_pp_drive.safetensors", lr=0.001,
                             extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
+    # drive5, a second cycle on the same recordings at half the peak LR: drive5's one cycle
+    # made the closed loop's detector better over 150 hazard runs (9 against 13; with the
+    # eight sizes' slots 6), and the small models here are far from trained out (0.3 to
+    # 1.3 h of CPU each). Started 2026-12-24 16:40; the rule for it is drive5-eight's
+    # (`mural synthesize --grids 224,160,104,192,184`, profile_b_eight_slots.json).
+    "mural_pp_drive6": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
+                           extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
