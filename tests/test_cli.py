@@ -74,6 +74,19 @@ def test_bad_pillar_size_names_the_problem(capsys) -> None:
     assert "0.3" in err and "whole cells" in err
 
 
+def test_eval_without_ground_truth_says_so_instead_of_scoring_zero(tmp_path, capsys) -> None:
+    from pathlib import Path
+
+    import numpy as np
+
+    points = np.random.default_rng(0).uniform(-20, 20, (500, 4)).astype(np.float32)
+    points.tofile(tmp_path / "scan.bin")
+    checkpoint = Path(__file__).resolve().parents[1] / "reference" / "mural_pp_synth.safetensors"
+    assert main(["eval", str(checkpoint), "--data", str(tmp_path / "scan.bin")]) == 2
+    err = capsys.readouterr().err
+    assert "no frame has ground-truth boxes" in err and "mural run" in err
+
+
 def test_demo_refuses_a_thread_count_below_one(capsys) -> None:
     import torch
 

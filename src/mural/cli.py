@@ -131,6 +131,10 @@ def cmd_eval(args: argparse.Namespace) -> None:
     model = build_from_checkpoint(args.checkpoint)
     sizes = args.pillar_sizes or [r.pillar_size for r in model.resolutions]
     frames = _eval_frames(args)
+    if not any(f.has_annotations for f in frames):
+        raise UsageError(f"{args.data}: no frame has ground-truth boxes, so there is nothing to "
+                         "score; evaluate on annotated data (a nuScenes-layout folder, e.g. from "
+                         "`mural data synth`), or detect on these frames with `mural run`")
     results = {}
     for size in sizes:
         run = evaluate_model(model, frames, size, progress=not args.no_progress)
