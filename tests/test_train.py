@@ -18,6 +18,7 @@ import torch
 import yaml
 from _shared import TINY_MODEL, one_thread  # noqa: F401
 
+import mural.train.trainer as trainer_module
 from mural.config import ConfigError
 from mural.data.dataset import cache_frames, random_frames
 from mural.models.checkpoint import (
@@ -204,10 +205,18 @@ def test_killed_run_resumes_to_identical_weights(tmp_path) -> None:
     assert [r["loss"] for r in log_a] == [r["loss"] for r in log_b]
 
 
-def test_resume_needs_a_checkpoint_and_fresh_runs_need_an_empty_folder(tmp_path) -> None:
+def _no_data(*args: object) -> None:
+    raise AssertionError("the data was made before the run folder was checked")
+
+
+def test_resume_needs_a_checkpoint_and_fresh_runs_need_an_empty_folder(tmp_path, monkeypatch) -> None:
     frames = random_frames(2)
     with pytest.raises(CheckpointError, match="nothing to resume"):
         train(_run(epochs=1), tmp_path, resume=True, frames_train=frames, progress=False)
+    # said before the data is made (simulating a config's scenes takes minutes)
+    monkeypatch.setattr(trainer_module, "frames_from_config", _no_data)
+    with pytest.raises(CheckpointError, match="nothing to resume"):
+        train(_run(epochs=1), tmp_path, resume=True, progress=False)
     train(_run(epochs=1), tmp_path, frames_train=frames, progress=False)
     with pytest.raises(CheckpointError, match="already holds a training run"):
         train(_run(epochs=1), tmp_path, frames_train=frames, progress=False)

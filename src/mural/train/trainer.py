@@ -337,18 +337,25 @@ class _Setup:
     step: int
 
 
+def _checked_latest(folder: RunFolder, resume: bool) -> Path | None:
+    """The checkpoint to resume from (None: a fresh run), or why ``resume`` does not fit the
+    folder."""
+    latest = folder.latest()
+    if resume and latest is None:
+        raise CheckpointError(f"{folder.root}: nothing to resume (no {folder.checkpoints / LATEST})")
+    if not resume and latest is not None:
+        raise CheckpointError(
+            f"{folder.root} already holds a training run ({latest.name}); resume it or use "
+            "another output folder"
+        )
+    return latest
+
+
 def _build(run: RunConfig, frames: Sequence[Frame], out_dir: Path, resume: bool,
            info: DistInfo, shared_bn: bool = False) -> _Setup:  # fmt: skip
     t = run.train
     folder = RunFolder(out_dir)
-    latest = folder.latest()
-    if resume and latest is None:
-        raise CheckpointError(f"{out_dir}: nothing to resume (no {folder.checkpoints / LATEST})")
-    if not resume and latest is not None:
-        raise CheckpointError(
-            f"{out_dir} already holds a training run ({latest.name}); resume it or use another "
-            "output folder"
-        )
+    latest = _checked_latest(folder, resume)
     torch.manual_seed(t.seed)
     np.random.seed(t.seed)
     random.seed(t.seed)
@@ -606,6 +613,7 @@ def train(
     info = setup_distributed()
     run = run_config.effective()
     try:
+        _checked_latest(RunFolder(out), resume)  # before minutes of simulating the data
         frames = frames_train if frames_train is not None else frames_from_config(run, out, info)
         s = _build(run, frames, out, resume, info, shared_bn)
         if info.is_main:
