@@ -206,8 +206,11 @@ RUNS: dict[str, Run] = {
     # drive5, a second cycle on the same recordings at half the peak LR: drive5's one cycle
     # made the closed loop's detector better over 150 hazard runs (9 against 13; with the
     # eight sizes' slots 6), and the small models here are far from trained out (0.3 to
-    # 1.3 h of CPU each). Started 2026-12-24 16:40; the rule for it is drive5-eight's
-    # (`mural synthesize --grids 224,160,104,192,184`, profile_b_eight_slots.json).
+    # 1.3 h of CPU each). 52 min here. Judged with drive5-eight's sizes and profile (`mural
+    # synthesize --grids 224,160,104,192,184`, profile_b_eight_slots.json) by the rule set
+    # before its runs. Not shipped (2026-12-24, benchmarks/results/drive6_eight_selection):
+    # selection hazards 3/60, dense urban 36.36 s, but 3/30 on seeds 0-9 (jaywalker 1 and 2,
+    # merge 1); 7/150 in all against drive5-eight's 6 and the shipped model's 13.
     "mural_pp_drive6": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                            extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
