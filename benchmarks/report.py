@@ -488,10 +488,10 @@ def closed_loop_more_section(d: dict, folder: str) -> list[str]:
                   f"hazard collisions over seeds 0-{last}, with 95% Wilson intervals of the rate: "
                   f"{', '.join(f'{m} {_rate_with_interval(*kn)}' for m, kn in both.items())}."]
         if "mural" in both:
-            k, n = both["mural"]
-            clear = (1 - k / n) ** main["methods"]["mural"]["hazard"]["runs"]
+            (k, n), target_runs = both["mural"], main["methods"]["mural"]["hazard"]["runs"]
+            clear = (1 - k / n) ** target_runs
             lines += ["", f"At MURAL's rate over these {n} runs, {k}/{n}, a set of "
-                      f"{main['methods']['mural']['hazard']['runs']} runs with no collision (the "
+                      f"{target_runs} runs with no collision (the "
                       f"target, on seeds 0-{d['first_seed'] - 1}) comes about {clear:.0%} of the "
                       "time: meeting it with confidence needs a rate several times lower, not "
                       "one lucky set of seeds."]

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
 import pytest
 
 from mural.cli import build_parser, main
@@ -75,10 +78,6 @@ def test_bad_pillar_size_names_the_problem(capsys) -> None:
 
 
 def test_eval_without_ground_truth_says_so_instead_of_scoring_zero(tmp_path, capsys) -> None:
-    from pathlib import Path
-
-    import numpy as np
-
     points = np.random.default_rng(0).uniform(-20, 20, (500, 4)).astype(np.float32)
     points.tofile(tmp_path / "scan.bin")
     checkpoint = Path(__file__).resolve().parents[1] / "reference" / "mural_pp_synth.safetensors"

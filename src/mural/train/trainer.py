@@ -351,11 +351,10 @@ def _checked_latest(folder: RunFolder, resume: bool) -> Path | None:
     return latest
 
 
-def _build(run: RunConfig, frames: Sequence[Frame], out_dir: Path, resume: bool,
+def _build(run: RunConfig, frames: Sequence[Frame], folder: RunFolder, latest: Path | None,
            info: DistInfo, shared_bn: bool = False) -> _Setup:  # fmt: skip
+    """The run's model, optimizer, schedule and data, resumed from ``latest`` if given."""
     t = run.train
-    folder = RunFolder(out_dir)
-    latest = _checked_latest(folder, resume)
     torch.manual_seed(t.seed)
     np.random.seed(t.seed)
     random.seed(t.seed)
@@ -613,9 +612,10 @@ def train(
     info = setup_distributed()
     run = run_config.effective()
     try:
-        _checked_latest(RunFolder(out), resume)  # before minutes of simulating the data
+        folder = RunFolder(out)
+        latest = _checked_latest(folder, resume)  # before minutes of simulating the data
         frames = frames_train if frames_train is not None else frames_from_config(run, out, info)
-        s = _build(run, frames, out, resume, info, shared_bn)
+        s = _build(run, frames, folder, latest, info, shared_bn)
         if info.is_main:
             atomic_write_json(s.folder.config, run.model_dump(mode="json"))
         trainer = _Trainer(s, on_resolution, shared_bn)
