@@ -775,7 +775,7 @@ def retrained_eval_section(d: dict) -> list[str]:
     shipped_more = _load("closed_loop_seeds10_29/closed_loop")
     when = ", ".join(f"{name} {haz['created']}" for name, _, haz, _, _ in runs)
     lines = ["## Closed loop: the retrained drive models on the evaluation's seeds "
-             "(`benchmarks/closed_loop.py --checkpoint runs/RUN/synth.safetensors "
+             "(`benchmarks/closed_loop.py --checkpoint runs/RUN/synth*.safetensors "
              "--force-latency`)", "",
              f"_Measured {when}; MURAL (and, in dense urban, fixed 0.25 m of the same "
              "checkpoint and profile), the shipped setup otherwise (the committed profile "
