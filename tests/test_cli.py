@@ -71,6 +71,19 @@ def test_bad_path_is_a_clear_error_not_a_traceback(tmp_path, capsys) -> None:
     assert "mural: error:" in err and "nowhere" in err and "Traceback" not in err
 
 
+def test_columns_option_reads_an_ambiguous_bin_and_the_default_warns(tmp_path, capsys) -> None:
+    from mural.data.kitti import write_bin
+
+    scan = write_bin(tmp_path / "scan.bin", np.ones((8, 5), np.float32))  # 160 bytes: 4 or 5
+    assert main(["data", "info", str(scan)]) == 0
+    captured = capsys.readouterr()
+    assert "points per frame (mean)        10.0" in captured.out  # read as 10 rows of 4
+    assert captured.err.startswith("mural: warning: ") and "--columns 5" in captured.err
+    assert main(["data", "info", str(scan), "--columns", "5"]) == 0
+    captured = capsys.readouterr()
+    assert "points per frame (mean)         8.0" in captured.out and captured.err == ""
+
+
 def test_bad_pillar_size_names_the_problem(capsys) -> None:
     assert main(["viz", "frame", "--pillar-sizes", "0.3", "--recipe", "demo"]) == 2
     err = capsys.readouterr().err

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 from _shared import REAL_SCAN, SHARED, random_points  # noqa: F401
 
 from mural.data.kitti import (
+    AmbiguousColumnsWarning,
     BinFileError,
     BinFolderSource,
     infer_columns,
@@ -35,11 +38,15 @@ def test_write_converts_to_float32_and_rejects_bad_shapes(tmp_path):
 
 
 def test_inference_rule(tmp_path):
-    # 16-byte rows only -> 4 columns; 20-byte rows only -> 5; both -> 4 (KITTI default).
-    assert infer_columns(write_bin(tmp_path / "a.bin", random_points(3, 4))) == 4  # 48 bytes
-    assert infer_columns(write_bin(tmp_path / "b.bin", random_points(3, 5))) == 5  # 60 bytes
-    assert infer_columns(write_bin(tmp_path / "c.bin", random_points(4, 5))) == 4  # 80 bytes
-    assert infer_columns(write_bin(tmp_path / "d.pcd.bin", random_points(4, 5))) == 5
+    # 16-byte rows only -> 4 columns; 20-byte rows only -> 5; both -> 4 (KITTI default), warned.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # only the ambiguous size may warn
+        assert infer_columns(write_bin(tmp_path / "a.bin", random_points(3, 4))) == 4  # 48 bytes
+        assert infer_columns(write_bin(tmp_path / "b.bin", random_points(3, 5))) == 5  # 60 bytes
+        assert infer_columns(write_bin(tmp_path / "d.pcd.bin", random_points(4, 5))) == 5
+    with pytest.warns(AmbiguousColumnsWarning, match=r"c\.bin: its size \(80 bytes\) fits both "
+                      r"4 and 5 .*read as 4.*--columns 5"):
+        assert infer_columns(write_bin(tmp_path / "c.bin", random_points(4, 5))) == 4
 
 
 def test_truncated_file_names_file_and_size(tmp_path):
@@ -67,7 +74,7 @@ def test_nan_rows_are_dropped_with_a_counted_warning(tmp_path):
     pts[[2, 7], 1] = np.nan
     path = write_bin(tmp_path / "n.bin", pts)
     with pytest.warns(UserWarning, match=r"n\.bin: dropped 2 of 10 points"):
-        frame = load_bin_frame(path)
+        frame = load_bin_frame(path, 4)
     assert frame.cloud.num_points == 8 and np.isfinite(frame.cloud.points).all()
 
 
@@ -83,11 +90,24 @@ def test_folder_infers_one_column_count_for_all_files(tmp_path):
     write_bin(tmp_path / "000000.bin", random_points(3, 5, 1))
     write_bin(tmp_path / "000001.bin", random_points(4, 5, 2))
     (tmp_path / "notes.txt").write_text("ignored")
-    src = BinFolderSource(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the 60-byte file settles it: nothing to warn about
+        src = BinFolderSource(tmp_path)
     frames = list(src)
     assert len(src) == 2 and [f.cloud.num_points for f in frames] == [3, 4]
     assert [f.index_in_scene for f in frames] == [0, 1]
     assert frames[1].timestamp == pytest.approx(0.1) and frames[0].scene == tmp_path.name
+
+
+def test_folder_that_fits_both_layouts_warns_once_and_columns_settles_it(tmp_path):
+    pts = random_points(4, 5, 3)  # 80 bytes: 4 or 5 columns
+    write_bin(tmp_path / "a.bin", pts)
+    with pytest.warns(AmbiguousColumnsWarning, match="every .bin file fits both") as caught:
+        src = BinFolderSource(tmp_path)
+    assert len(caught) == 1 and src[0].cloud.num_points == 5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(BinFolderSource(tmp_path, 5)[0].cloud.points, pts)
 
 
 def test_folder_with_conflicting_layouts_is_an_error(tmp_path):

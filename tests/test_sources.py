@@ -57,6 +57,18 @@ def test_bin_folder_and_file(tmp_path):
         open_source(tmp_path, split="val")
 
 
+def test_columns_reach_bin_sources_and_are_refused_for_nuscenes(tmp_path, export):
+    pts = random_points(4, 5, 7)  # 80 bytes: read as 4 columns unless told
+    write_bin(tmp_path / "scan.bin", pts)
+    for path in (tmp_path / "scan.bin", tmp_path):
+        (frame,) = open_source(path, columns=5)
+        np.testing.assert_array_equal(frame.cloud.points, pts)
+    with pytest.raises(SourceError, match="columns must be 4 or 5.*got 3"):
+        open_source(tmp_path, columns=3)
+    with pytest.raises(SourceError, match="nuScenes folder's point files always have 5 columns"):
+        open_source(export, columns=5)
+
+
 def test_unknown_sources_are_clear_errors(tmp_path):
     (tmp_path / "readme.txt").write_text("x")
     with pytest.raises(SourceError, match="not a known data source"):

@@ -10,8 +10,10 @@ import argparse
 import math
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TextIO
 
 from mural.config import ConfigError
 from mural.types import GridError, GridSpec, PointCloudError
@@ -48,6 +50,14 @@ def _time_margin_option(parser: argparse.ArgumentParser) -> None:
         help="headroom the dynamic scheduler asks of the stages it predicts by per-frame fits "
         "(pfe, sparse): a resolution fits when predicted total + FRACTION x (pfe + sparse) <= "
         "time left (default: the runtime's 0.1; 0 is the paper's Algorithm 1)")
+
+
+def _columns_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--columns", type=int, choices=(4, 5), default=None,
+        help="floats per point in plain .bin files: 4 (x y z intensity, KITTI) or 5 (x y z "
+        "intensity time_lag, as `mural data synth --format bin` writes); default: inferred "
+        "from the file sizes, 4 when both fit (with a warning). Not for nuScenes folders")
 
 
 def _range(text: str) -> tuple[float, ...]:
@@ -94,7 +104,8 @@ def cmd_data_synth(args: argparse.Namespace) -> None:
 def cmd_data_info(args: argparse.Namespace) -> None:
     from mural.data.sources import open_source, summarize
 
-    source = open_source(args.path, split=args.split, sweeps=args.sweeps, version=args.version)
+    source = open_source(args.path, split=args.split, sweeps=args.sweeps, version=args.version,
+                         columns=args.columns)
     print(summarize(source).format_table())
 
 
@@ -103,7 +114,8 @@ def _eval_frames(args: argparse.Namespace) -> list:
     if args.data:
         from mural.data.sources import open_source
 
-        return list(open_source(args.data, split=args.split, sweeps=args.sweeps))
+        return list(open_source(args.data, split=args.split, sweeps=args.sweeps,
+                                columns=args.columns))
     from mural.data.sim import recipe_frames
 
     return recipe_frames(args.recipe, args.scenes, args.frames)
@@ -159,7 +171,7 @@ def cmd_calibrate(args: argparse.Namespace) -> None:
     model = calibrate_checkpoint(
         args.checkpoint, args.data, args.out, args.samples, split=args.split,
         device=args.device, progress=not args.no_progress, resume=not args.no_resume,
-        passes=args.passes,
+        passes=args.passes, columns=args.columns,
     )
     print(f"wrote {args.out} ({len(model.resolutions)} resolutions)")
 
@@ -171,7 +183,7 @@ def cmd_run(args: argparse.Namespace) -> None:
     given = {"time_margin": args.time_margin, "drift_alpha": args.drift_alpha}
     options = RuntimeOptions(**{k: v for k, v in given.items() if v is not None})
     result = run_trace(args.checkpoint, args.data, args.deadline_ms, args.trace, args.latency,
-                       max_frames=args.max_frames, options=options)
+                       max_frames=args.max_frames, options=options, columns=args.columns)
     point = result.points[0]
     accuracy = (f"mAP {point.mean_ap:.4f}, NDS {point.nds:.4f}" if math.isfinite(point.mean_ap)
                 else "no annotations, so no mAP")
@@ -189,6 +201,7 @@ def cmd_bench_deadlines(args: argparse.Namespace) -> None:
         args.checkpoint, args.data, args.deadlines, args.methods, args.out, args.timing,
         args.latency, fixed=args.fixed, period=args.period_ms / 1e3, max_frames=args.max_frames,
         emulate_device_factor=args.device_factor, seed=args.seed, time_margin=args.time_margin,
+        columns=args.columns,
     )
     print(f"wrote {path} and the figures and tables beside it")
 
@@ -209,7 +222,7 @@ def _pick_frame(args: argparse.Namespace):
     if args.data:
         from mural.data.sources import open_source
 
-        source = open_source(args.data)
+        source = open_source(args.data, columns=args.columns)
         for i, frame in enumerate(source):
             if i == args.index:
                 return frame
@@ -273,6 +286,7 @@ def _add_data_parsers(sub: argparse._SubParsersAction) -> None:
     info.add_argument("--split", default=None, help="nuScenes split (train, val, ...); default all")
     info.add_argument("--sweeps", type=int, default=10, help="sweeps merged per keyframe (default 10)")
     info.add_argument("--version", default=None, help="nuScenes version folder when there are several")
+    _columns_option(info)
     info.set_defaults(func=cmd_data_info)
 
 
@@ -315,6 +329,7 @@ def _add_eval_parser(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--data", default=None, help="data folder or file (default: simulate)")
     ev.add_argument("--split", default=None, help="nuScenes split (e.g. val)")
     ev.add_argument("--sweeps", type=int, default=10, help="sweeps merged per keyframe")
+    _columns_option(ev)
     ev.add_argument("--recipe", default="val", help="recipe when simulating (default val)")
     ev.add_argument("--scenes", type=int, default=4, help="scenes when simulating (default 4)")
     ev.add_argument("--frames", type=int, default=10, help="keyframes per simulated scene")
@@ -356,6 +371,7 @@ def _add_calibrate_parser(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("checkpoint", help="model .safetensors")
     cal.add_argument("--data", required=True, help="data folder or file (e.g. a mural data synth output)")
     cal.add_argument("--split", default=None, help="nuScenes split")
+    _columns_option(cal)
     cal.add_argument("--out", required=True, help="latency JSON to write")
     cal.add_argument("--samples", type=int, default=200, help="samples per resolution (default 200)")
     cal.add_argument("--passes", type=int, default=2,
@@ -381,6 +397,7 @@ def _add_run_parser(sub: argparse._SubParsersAction) -> None:
     )
     run.add_argument("checkpoint", help="model .safetensors")
     run.add_argument("--data", required=True, help="data folder or file, frames in drive order")
+    _columns_option(run)
     run.add_argument("--latency", required=True, help="latency JSON from `mural calibrate`")
     run.add_argument("--deadline-ms", type=float, required=True, help="deadline per frame (ms)")
     run.add_argument("--trace", required=True, help="per-frame JSONL trace to write")
@@ -409,6 +426,7 @@ def _add_bench_parsers(sub: argparse._SubParsersAction) -> None:
     )
     bd.add_argument("checkpoint", help="multi-resolution model .safetensors")
     bd.add_argument("--data", required=True, help="data folder or file, frames in drive order")
+    _columns_option(bd)
     bd.add_argument("--latency", required=True, help="latency JSON from `mural calibrate`")
     bd.add_argument("--deadlines", default="60:240:30",
                     help="ms: start:stop:step, stop included, or a comma-separated list "
@@ -440,6 +458,7 @@ def _add_viz_parsers(sub: argparse._SubParsersAction) -> None:
         "is simulated.",
     )
     frame.add_argument("--data", default=None, help="data folder or file (default: simulate)")
+    _columns_option(frame)
     frame.add_argument("--recipe", default="demo", help="recipe when simulating (default demo)")
     frame.add_argument("--seed", type=int, default=0)
     frame.add_argument("--index", type=int, default=0, help="frame index (default 0)")
@@ -504,13 +523,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: TextIO | None = None, line: str | None = None) -> None:
+    """Warnings as one line addressed to the user, without the source line that raised them."""
+    print(f"mural: warning: {message}", file=file or sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from mural.train.trainer import TrainingDiverged
 
     args = build_parser().parse_args(argv)
     func: Callable[[argparse.Namespace], None] = args.func
     try:
-        func(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            func(args)
     except (*USER_ERRORS, TrainingDiverged) as err:
         if args.traceback:
             raise

@@ -655,12 +655,13 @@ def calibrate_checkpoint(
     progress: bool = True,
     resume: bool = True,
     passes: int = 2,
+    columns: int | None = None,
 ) -> LatencyModel:
     """``mural calibrate CKPT --data D --out latency.json [--samples N] [--passes K]``."""
     from mural.data.sources import open_source
     from mural.models.checkpoint import build_from_checkpoint
 
     model = build_from_checkpoint(checkpoint, device)
-    frames = open_source(data, split)
+    frames = open_source(data, split, columns=columns)
     return calibrate(model, None, frames, samples, out, progress=progress, resume=resume,
                      passes=passes)

@@ -9,15 +9,17 @@ Two layouts are read and written:
 
 Column inference (``columns=None``): a ``*.pcd.bin`` file has 5 columns (the nuScenes layout).
 Otherwise the byte size decides: divisible by 16 bytes only means 4 columns, by 20 only means
-5; divisible by both (80 bytes) is ambiguous and defaults to 4, as KITTI does, so pass
-``columns=5`` for such files. A folder is inferred once for all its plain ``.bin`` files (the
-column count that fits every file, 4 when both fit), so one file's size cannot flip its layout.
+5; divisible by both (80 bytes) is ambiguous and defaults to 4, as KITTI does, with an
+:class:`AmbiguousColumnsWarning` that says to pass ``columns=5`` (``--columns 5``) for such
+files. A folder is inferred once for all its plain ``.bin`` files (the column count that fits
+every file, 4 when both fit, again with the warning), so one file's size cannot flip its layout.
 A size that is not a whole number of 4-byte floats is reported as a truncated file.
 """
 
 from __future__ import annotations
 
 import re
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +37,18 @@ _US_TIMESTAMP = re.compile(r"(\d{16})$")
 
 class BinFileError(ValueError):
     """A ``.bin`` point file that cannot be read as float32 rows of 4 or 5 columns."""
+
+
+class AmbiguousColumnsWarning(UserWarning):
+    """A plain ``.bin`` whose size fits 4 and 5 columns alike, read as 4."""
+
+
+def _warn_ambiguous(subject: str) -> None:
+    warnings.warn(
+        f"{subject} fits both 4 and 5 float32 columns, so it is read as 4 (x, y, z, intensity, "
+        "as KITTI); if its rows have a fifth value, pass columns=5 (--columns 5)",
+        AmbiguousColumnsWarning, stacklevel=3,
+    )
 
 
 def is_nuscenes_bin(path: str | Path) -> bool:
@@ -73,6 +87,8 @@ def infer_columns(path: str | Path, size: int | None = None) -> int:
             f"{path}: {size} bytes fits neither 4 nor 5 float32 columns (16 or 20 bytes a "
             "row); the file is truncated or has another layout"
         )
+    if len(fits) == 2:
+        _warn_ambiguous(f"{path}: its size ({size} bytes)")
     return 4 if 4 in fits else 5
 
 
@@ -166,6 +182,8 @@ def folder_columns(files: Sequence[Path]) -> dict[Path, int]:
             f"{plain[0].parent}: the .bin files do not share one column count (some fit only 4 "
             "columns, others only 5); pass columns explicitly"
         )
+    if plain and len(common) == 2:
+        _warn_ambiguous(f"{plain[0].parent}: the size of every .bin file")
     plain_cols = 4 if 4 in common else 5
     return {f: 5 if is_nuscenes_bin(f) else plain_cols for f in files}
 

@@ -62,23 +62,30 @@ def open_source(
     sweeps: int = 10,
     *,
     version: str | None = None,
+    columns: int | None = None,
 ) -> FrameSource:
     """Open ``path`` as a FrameSource.
 
     ``split`` (nuScenes only): a split name or None for every scene. ``sweeps``: sweeps merged
-    per nuScenes keyframe, the keyframe included.
+    per nuScenes keyframe, the keyframe included. ``columns`` (plain ``.bin`` files only): 4 or
+    5 floats a point, or None to infer it from the file sizes (:mod:`mural.data.kitti`).
     """
+    if columns not in (None, 4, 5):
+        raise SourceError(f"columns must be 4 or 5 (or left out to infer), got {columns}")
     path = Path(path)
     if path.is_dir() and path.name.startswith("v1.0-") and (path / "scene.json").exists():
         path, version = path.parent, version or path.name
     kind = source_kind(path)
     if kind == "nuscenes":
+        if columns is not None:
+            raise SourceError(f"{path}: columns={columns} given, but a nuScenes folder's point "
+                              "files always have 5 columns; leave it out")
         return NuScenesSource(path, version, split or "all", sweeps)
     if split is not None:
         raise SourceError(f"{path}: split {split!r} given, but .bin files have no splits")
     if kind == "bin_folder":
-        return BinFolderSource(path)
-    return BinFileSource(path)
+        return BinFolderSource(path, columns)
+    return BinFileSource(path, columns)
 
 
 @dataclass

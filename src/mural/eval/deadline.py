@@ -343,7 +343,8 @@ def model_max_dist(model: torch.nn.Module) -> float:
 
 
 def load_setup(checkpoint: str | Path, data: str | Path, latency_path: str | Path | None,
-               max_frames: int | None = None, force_latency: bool = False) -> BenchSetup:
+               max_frames: int | None = None, force_latency: bool = False,
+               columns: int | None = None) -> BenchSetup:
     from mural.anytime.latency import load_latency
     from mural.data.sources import open_source
     from mural.models.checkpoint import build_from_checkpoint
@@ -351,7 +352,7 @@ def load_setup(checkpoint: str | Path, data: str | Path, latency_path: str | Pat
     model = build_from_checkpoint(checkpoint)
     latency = load_latency(latency_path, model, force=force_latency) if latency_path else None
     frames = []
-    for f in open_source(data):
+    for f in open_source(data, columns=columns):
         frames.append(f)
         if max_frames is not None and len(frames) >= max_frames:
             break
@@ -499,6 +500,7 @@ def bench_deadlines(
     seed: int = 0,
     plots: bool = True,
     time_margin: float | None = None,
+    columns: int | None = None,
 ) -> Path:
     """Run the benchmark and write ``out_dir/results.json`` (+ figures and tables unless
     ``plots`` is off); returns the JSON's path."""
@@ -507,7 +509,7 @@ def bench_deadlines(
 
     if latency_path is None:
         raise ValueError("bench_deadlines: a latency file is needed (run `mural calibrate`)")
-    setup = load_setup(checkpoint, data, latency_path, max_frames)
+    setup = load_setup(checkpoint, data, latency_path, max_frames, columns=columns)
     fixed_models = []
     for i, ck in enumerate(fixed):
         m = build_from_checkpoint(ck)
@@ -536,11 +538,12 @@ def run_trace(
     *,
     period: float = DEFAULT_PERIOD,
     max_frames: int | None = None,
+    columns: int | None = None,
 ) -> DeadlineResult:
     """``mural run CKPT --data D --deadline-ms 120 --trace T.jsonl``: the anytime runtime on
     every frame under one deadline, one trace line per frame; returns the metrics."""
     options = options or RuntimeOptions()
-    setup = load_setup(checkpoint, data, latency_path, max_frames)
+    setup = load_setup(checkpoint, data, latency_path, max_frames, columns=columns)
     method = AnytimeDetector(setup.model, setup.latency, options, name="mural")
     with TraceWriter(trace_path) as trace:
         return run_deadline_benchmark(method, setup.frames, [deadline_ms * 1e-3], period,
