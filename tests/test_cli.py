@@ -84,6 +84,14 @@ def test_columns_option_reads_an_ambiguous_bin_and_the_default_warns(tmp_path, c
     assert "points per frame (mean)         8.0" in captured.out and captured.err == ""
 
 
+def test_run_refuses_a_bad_deadline_in_ms_before_loading_anything(tmp_path, capsys) -> None:
+    argv = ["run", str(tmp_path / "none.safetensors"), "--data", str(tmp_path), "--latency",
+            str(tmp_path / "none.json"), "--trace", str(tmp_path / "t.jsonl")]
+    assert main([*argv, "--deadline-ms", "-5"]) == 2
+    err = capsys.readouterr().err
+    assert "deadline_ms=-5: a deadline must be a positive number of ms" in err
+
+
 def test_bad_pillar_size_names_the_problem(capsys) -> None:
     assert main(["viz", "frame", "--pillar-sizes", "0.3", "--recipe", "demo"]) == 2
     err = capsys.readouterr().err

@@ -86,6 +86,10 @@ def test_parse_deadlines() -> None:
         parse_deadlines_ms("60:abc")
     with pytest.raises(ValueError, match="comma-separated"):
         parse_deadlines_ms("80,x")
+    with pytest.raises(ValueError, match=r"'0,-3,100'.*positive number of ms, got 0, -3"):
+        parse_deadlines_ms("0,-3,100")
+    with pytest.raises(ValueError, match="positive number of ms, got nan"):
+        parse_deadlines_ms([float("nan")])
     with pytest.raises(ValueError, match="exceed the period"):
         check_deadlines([0.1, 0.3], period=0.25)
 

@@ -114,23 +114,37 @@ def spread_ms(lo: float, hi: float, count: int) -> list[float]:
 def parse_deadlines_ms(spec: str | Sequence[float]) -> list[float]:
     """``"60:240:30"`` (start:stop:step, stop inclusive), ``"80,100,150"`` or a list, in ms;
     returns seconds."""
+    return [ms * 1e-3 for ms in _checked_ms(f"deadlines {spec!r}", _deadlines_ms(spec))]
+
+
+def _deadlines_ms(spec: str | Sequence[float]) -> list[float]:
     if not isinstance(spec, str):
-        return [float(v) * 1e-3 for v in spec]
+        return [float(v) for v in spec]
     usage = "expected start:stop:step or a comma-separated list in ms, e.g. 60:240:30 or 80,100,150"
     try:
         if "," in spec:
-            return [float(v) * 1e-3 for v in spec.split(",")]
+            return [float(v) for v in spec.split(",")]
         nums = [float(p) for p in spec.split(":")]
     except ValueError:
         raise ValueError(f"deadlines {spec!r}: {usage}") from None
     if len(nums) == 1:
-        return [nums[0] * 1e-3]
+        return nums
     if len(nums) != 3 or nums[2] <= 0 or nums[1] < nums[0]:
         raise ValueError(f"deadlines {spec!r}: expected start:stop:step with step > 0 and "
                          "stop >= start")
     start, stop, step = nums
     count = int(math.floor((stop - start) / step + 1e-9)) + 1
-    return [(start + i * step) * 1e-3 for i in range(count)]
+    return [start + i * step for i in range(count)]
+
+
+def _checked_ms(label: str, values: list[float]) -> list[float]:
+    """``values``, refused in the user's unit (ms) unless each is a positive finite number
+    (the scheduler would refuse them too, but in seconds and after the data is loaded)."""
+    bad = [v for v in values if not (math.isfinite(v) and v > 0)]
+    if bad or not values:
+        got = ", ".join(f"{v:g}" for v in bad) if bad else "none"
+        raise ValueError(f"{label}: a deadline must be a positive number of ms, got {got}")
+    return values
 
 
 def _class_names(method: Method) -> tuple[str, ...]:
@@ -542,6 +556,7 @@ def run_trace(
 ) -> DeadlineResult:
     """``mural run CKPT --data D --deadline-ms 120 --trace T.jsonl``: the anytime runtime on
     every frame under one deadline, one trace line per frame; returns the metrics."""
+    _checked_ms(f"deadline_ms={deadline_ms:g}", [float(deadline_ms)])
     options = options or RuntimeOptions()
     setup = load_setup(checkpoint, data, latency_path, max_frames, columns=columns)
     method = AnytimeDetector(setup.model, setup.latency, options, name="mural")
