@@ -44,6 +44,7 @@ def test_inference_rule(tmp_path):
         assert infer_columns(write_bin(tmp_path / "a.bin", random_points(3, 4))) == 4  # 48 bytes
         assert infer_columns(write_bin(tmp_path / "b.bin", random_points(3, 5))) == 5  # 60 bytes
         assert infer_columns(write_bin(tmp_path / "d.pcd.bin", random_points(4, 5))) == 5
+        assert infer_columns(write_bin(tmp_path / "e.bin", random_points(0, 4))) == 4  # empty
     with pytest.warns(AmbiguousColumnsWarning, match=r"c\.bin: its size \(80 bytes\) fits both "
                       r"4 and 5 .*read as 4.*--columns 5"):
         assert infer_columns(write_bin(tmp_path / "c.bin", random_points(4, 5))) == 4

@@ -87,7 +87,7 @@ def infer_columns(path: str | Path, size: int | None = None) -> int:
             f"{path}: {size} bytes fits neither 4 nor 5 float32 columns (16 or 20 bytes a "
             "row); the file is truncated or has another layout"
         )
-    if len(fits) == 2:
+    if len(fits) == 2 and size:  # an empty file has no rows to misread
         _warn_ambiguous(f"{path}: its size ({size} bytes)")
     return 4 if 4 in fits else 5
 
@@ -182,7 +182,7 @@ def folder_columns(files: Sequence[Path]) -> dict[Path, int]:
             f"{plain[0].parent}: the .bin files do not share one column count (some fit only 4 "
             "columns, others only 5); pass columns explicitly"
         )
-    if plain and len(common) == 2:
+    if len(common) == 2 and any(f.stat().st_size for f in plain):
         _warn_ambiguous(f"{plain[0].parent}: the size of every .bin file")
     plain_cols = 4 if 4 in common else 5
     return {f: 5 if is_nuscenes_bin(f) else plain_cols for f in files}
