@@ -92,6 +92,18 @@ def test_run_refuses_a_bad_deadline_in_ms_before_loading_anything(tmp_path, caps
     assert "deadline_ms=-5: a deadline must be a positive number of ms" in err
 
 
+def test_ctrl_c_is_one_line_and_exit_130(monkeypatch, capsys) -> None:
+    import mural.cli
+
+    def interrupted(args) -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(mural.cli, "cmd_data_info", interrupted)
+    assert main(["data", "info", "anything"]) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("mural: interrupted") and "--resume" in err and "Traceback" not in err
+
+
 def test_bad_pillar_size_names_the_problem(capsys) -> None:
     assert main(["viz", "frame", "--pillar-sizes", "0.3", "--recipe", "demo"]) == 2
     err = capsys.readouterr().err

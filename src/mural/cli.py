@@ -543,6 +543,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"mural: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        if args.traceback:
+            raise
+        # Every write is atomic, so a stop leaves only whole files; the long commands resume.
+        print("mural: interrupted; files already written are whole. `train --resume`, "
+              "`calibrate` and `sim` continue where they stopped", file=sys.stderr)
+        return 130
     return 0
 
 
