@@ -21,6 +21,7 @@ from collections.abc import Iterator
 from tqdm import tqdm
 
 from mural.closedloop.recording import (
+    FIRST_SELECTION_SEED,
     FIRST_TRAINING_SEED,
     drives_key,
     how_drives_differ,
@@ -37,8 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="cache/drive_train", help="frame cache folder to write")
     p.add_argument("--scenarios", default=",".join(SCENARIOS))
-    p.add_argument("--seeds", type=int, default=6, help=f"drives per scenario, seeds "
-                   f"{FIRST_TRAINING_SEED} on (default 6)")
+    p.add_argument("--seeds", type=int, default=6, help="drives per scenario (default 6)")
+    p.add_argument("--first-seed", type=int, default=FIRST_TRAINING_SEED,
+                   help=f"the first drive's seed (default {FIRST_TRAINING_SEED}; training drives "
+                   f"lie in {FIRST_TRAINING_SEED}-{FIRST_SELECTION_SEED - 1})")
     p.add_argument("--every", type=float, default=2.0,
                    help="seconds between kept keyframes while no hazard is near (default 2)")
     p.add_argument("--near-every", type=float, default=0.3,
@@ -48,7 +51,10 @@ def main(argv: list[str] | None = None) -> int:
                    "(default: --every)")
     args = p.parse_args(argv)
     scenarios = [s for s in args.scenarios.split(",") if s]
-    seeds = list(range(FIRST_TRAINING_SEED, FIRST_TRAINING_SEED + args.seeds))
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    if args.seeds < 1 or not FIRST_TRAINING_SEED <= seeds[0] <= seeds[-1] < FIRST_SELECTION_SEED:
+        p.error(f"--first-seed {args.first_seed} --seeds {args.seeds}: training drives must lie in "
+                f"seeds {FIRST_TRAINING_SEED}-{FIRST_SELECTION_SEED - 1}")
     key = drives_key(scenarios, seeds, args.every, args.near_every, args.dense_every)
     old = cache_key(args.out)
     if old == key:

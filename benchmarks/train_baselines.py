@@ -102,6 +102,10 @@ DRIVE4_RECORD = ("--out cache/drive_hazards4 --scenarios truck,jaywalker,merge -
 DRIVE5_RECORD = ("--out cache/drive_hazards5 --scenarios truck,jaywalker,merge --seeds 24 "
                  "--near-every 0.3", DRIVE4_RECORD[1])
 DRIVE5_CACHES = ("cache/drive_hazards5", "cache/drive_dense2")
+# drive7's: the same hazards and spacing at 24 new seeds (1024-1047), drive4's dense urban
+DRIVE7_RECORD = ("--out cache/drive_hazards7 --scenarios truck,jaywalker,merge --seeds 24 "
+                 "--first-seed 1024 --near-every 0.3", DRIVE4_RECORD[1])
+DRIVE7_CACHES = ("cache/drive_hazards7", "cache/drive_dense2")
 
 RUNS: dict[str, Run] = {
     # In priority order. Fixed-resolution PointPillars baselines, one model per pillar size.
@@ -213,6 +217,12 @@ RUNS: dict[str, Run] = {
     # merge 1); 7/150 in all against drive5-eight's 6 and the shipped model's 13.
     "mural_pp_drive6": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                            extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
+    # drive6 with new drives instead of the same ones: drive5's cycle on new hazard drives
+    # lowered the 150-run collisions (13 to 9), drive6's second cycle on the same drives did
+    # not (6 to 7 with eight sizes), so this asks whether more distinct drives do. Judged as
+    # drive6 was, by the rule set before its runs.
+    "mural_pp_drive7": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
+                           extra_caches=DRIVE7_CACHES, record=DRIVE7_RECORD),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.

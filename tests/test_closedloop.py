@@ -762,6 +762,8 @@ def test_recorded_drive_keeps_annotated_keyframes_densely_near_the_hazard() -> N
 
     with pytest.raises(RecordingError, match="evaluation"):
         record_drive("jaywalker", 3)
+    with pytest.raises(RecordingError, match="chosen from 2000 on"):
+        record_drive("jaywalker", 2005)
     with pytest.raises(RecordingError, match="near_every"):
         record_drive("jaywalker", FIRST_TRAINING_SEED, every=0.5, near_every=1.0)
     frames = record_drive("jaywalker", FIRST_TRAINING_SEED, every=2.0, near_every=0.2)

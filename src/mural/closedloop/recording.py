@@ -8,9 +8,10 @@ by the simulator's own keyframe code (:func:`~mural.data.sim.scene.make_keyframe
 every target in range, points per box, visibility), ready for a frame cache that a training
 run adds to its data (``data.extra_caches``).
 
-Closed-loop evaluation uses seeds ``0 .. runs - 1``; training seeds start at
-:data:`FIRST_TRAINING_SEED` and :func:`record_drive` refuses lower ones, so a model never
-trains on a drive it is evaluated on. Keyframes are kept densely (``near_every``) while a
+Closed-loop evaluation uses seeds ``0 .. runs - 1`` and settings are chosen on seeds from
+:data:`FIRST_SELECTION_SEED` on; training seeds lie between, from :data:`FIRST_TRAINING_SEED`,
+and :func:`record_drive` refuses any other, so a model never trains on a drive it is
+evaluated or chosen on. Keyframes are kept densely (``near_every``) while a
 hazard is ahead, near the path and hit by the newest sweep (the moments that decide a
 collision) and sparsely (``every``) otherwise.
 """
@@ -31,6 +32,7 @@ from mural.data.sim.scene import make_keyframe
 from mural.types import Frame
 
 FIRST_TRAINING_SEED = 1000
+FIRST_SELECTION_SEED = 2000
 NEAR_AHEAD = (-2.0, 40.0)  # m along the ego's heading where a hazard "decides"
 NEAR_SIDE = 20.0  # m either side
 MIN_POINTS = 5  # returns of the newest sweep on the hazard, as the oracle counts
@@ -78,10 +80,11 @@ class Recorder(Oracle):
 def record_drive(scenario: str, seed: int, every: float = 2.0,
                  near_every: float = 0.2) -> list[Frame]:  # fmt: skip
     """The keyframes kept along one oracle drive of ``scenario`` at ``seed``."""
-    if seed < FIRST_TRAINING_SEED:
+    if not FIRST_TRAINING_SEED <= seed < FIRST_SELECTION_SEED:
         raise RecordingError(
-            f"seed {seed}: closed-loop evaluation uses the low seeds; record training drives "
-            f"at seeds from {FIRST_TRAINING_SEED} on"
+            f"seed {seed}: closed-loop evaluation uses the low seeds and settings are chosen "
+            f"from {FIRST_SELECTION_SEED} on; record training drives at seeds "
+            f"{FIRST_TRAINING_SEED} to {FIRST_SELECTION_SEED - 1}"
         )
     if not (0 < near_every <= every):
         raise RecordingError(f"need 0 < near_every <= every, got {near_every} and {every}")
