@@ -523,13 +523,14 @@ def bench_deadlines(
 
     if latency_path is None:
         raise ValueError("bench_deadlines: a latency file is needed (run `mural calibrate`)")
+    deadlines = parse_deadlines_ms(deadlines_ms)  # before loading: a typo fails at once
     setup = load_setup(checkpoint, data, latency_path, max_frames, columns=columns)
     fixed_models = []
     for i, ck in enumerate(fixed):
         m = build_from_checkpoint(ck)
         lp = fixed_latency[i] if i < len(fixed_latency) else None
         fixed_models.append((f"fixed-{Path(ck).stem}", m, load_latency(lp, m) if lp else None))
-    results = bench_results(setup, parse_deadlines_ms(deadlines_ms), methods, timing,
+    results = bench_results(setup, deadlines, methods, timing,
                             period=period, fixed_models=fixed_models,
                             emulate_device_factor=emulate_device_factor, seed=seed,
                             time_margin=time_margin)
