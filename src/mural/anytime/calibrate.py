@@ -324,25 +324,24 @@ def calibrate(
     config = model.config  # type: ignore[attr-defined]
     todo = [(k, i, r) for k in range(passes) for i in range(num_samples) for r in res
             if (k, i, r.name) not in done]
-    finished = None if todo or plots else _finished(out_path, model, res, passes=passes)
-    if finished is None and resume and not plots and not jsonl.exists():
-        # the raw samples were deleted (they are not committed); a finished file of as many
-        # samples still stands, rather than minutes of measuring again
-        finished = _finished(out_path, model, res, num_samples, passes)
+    finished = None if plots else _already_finished(out_path, model, res, num_samples, passes,
+                                                    bool(todo), resume and not jsonl.exists())
     if finished is not None:  # nothing new: the file stands as written (its "created" too)
         apply_resolution(model, res[0])
         return finished
     if not samples:
         jsonl.write_text(json.dumps(header) + "\n")
+
+    def cloud_of(i: int) -> PointCloud:
+        return sample_cloud(frames, i, num_samples, config.point_range, seed, variation)
+
     if todo and warmup > 0:
-        _warm_up(model, res, sample_cloud(frames, 0, num_samples, config.point_range, seed,
-                                          variation), warmup)
+        _warm_up(model, res, cloud_of(0), warmup)
     total = passes * num_samples * len(res)
     bar = tqdm(total=total, initial=total - len(todo), disable=not progress, desc="calibrate",
                unit="run")
     with bar, jsonl.open("a") as f:
-        for k, i, cloud, group in _by_cloud(todo, after_cloud, lambda i: sample_cloud(
-                frames, i, num_samples, config.point_range, seed, variation)):
+        for k, i, cloud, group in _by_cloud(todo, after_cloud, cloud_of):
             for r in group:
                 apply_resolution(model, r)
                 widths = dense_widths if i < dense_width_samples else 0
@@ -358,6 +357,17 @@ def calibrate(
     if plots:
         write_fit_plots(latency, wanted, fits_folder(out_path))
     return latency
+
+
+def _already_finished(out_path: Path, model: nn.Module, res: list[Resolution], num_samples: int,
+                      passes: int, todo: bool, samples_gone: bool) -> LatencyModel | None:
+    """The latency file at ``out_path`` where it stands finished for this request, else None."""
+    finished = None if todo else _finished(out_path, model, res, passes=passes)
+    if finished is None and samples_gone:
+        # the raw samples were deleted (they are not committed); a finished file of as many
+        # samples still stands, rather than minutes of measuring again
+        finished = _finished(out_path, model, res, num_samples, passes)
+    return finished
 
 
 def _check_request(passes: int, num_samples: int, num_frames: int, num_resolutions: int) -> None:
