@@ -635,6 +635,8 @@ def test_runtime_method_is_deterministic_in_emulated_mode(tmp_path) -> None:  # 
         out.append((m.resolution_share, m.mean_latency_ms, m.detections, [f.latency_ms for f in tr.frames]))
     assert out[0] == out[1] and out[0][1] > 0
     assert len(out[0][0]) >= 1
+    # every frame of the trace says why the scheduler ran what it ran
+    assert all(f.reason.startswith(f"{f.resolution} m: predicted") for f in tr.frames)
     # the device factor makes the finest resolution take the target on a given cloud
     from _tiny_runtime import random_cloud
 

@@ -102,6 +102,7 @@ class FrameRecord:
     false_positives: int
     boxes: list[list[float]] = field(default_factory=list)  # world x, y, l, w, yaw
     names: list[str] = field(default_factory=list)
+    reason: str = ""  # why the method ran this resolution (the runtime's trace line)
 
 
 @dataclass
@@ -215,7 +216,7 @@ class ClosedLoop:
         rec = FrameRecord(t, t + out.latency, self.ego.v, 1e3 * deadline, 1e3 * out.latency,
                           out.resolution, out.deadline_met, n_roi, n_fp,
                           [[round(float(v), 3) for v in b[[0, 1, 3, 4, 6]]] for b in world],
-                          list(out.names))
+                          list(out.names), out.reason)
         self.pending = _Pending(t + out.latency, out, kf, rec)
         self.busy_until = t + out.latency
         if self.cfg.snapshot_every and len(self.trace.frames) % self.cfg.snapshot_every == 0:
