@@ -224,7 +224,8 @@ def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: s
     score_threshold.check_classes(model.config.class_names)
     if latency is None and (timing == "emulated" or spec in MURAL_METHODS):
         raise MethodError(f"method {spec!r} with {timing} timing needs a latency file "
-                          "(--latency, from `mural calibrate`)")
+                          "(--latency: from `mural calibrate` of this checkpoint, or one of "
+                          "the same architecture and sizes with --force-latency)")
     from mural.anytime.runtime import AnytimeDetector, RuntimeOptions
 
     if spec in MURAL_METHODS:
