@@ -620,9 +620,14 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "stage_mix_recal/profile_b_eight_slots.json --force-latency`: drive5 with the shipped "
      "eight sizes' slots (`mural synthesize --grids 224,160,104,192,184`) on their profile"),
     ("drive6_eight_selection/haz", "drive6_eight_selection/dense",
-     "`--checkpoint runs/mural_pp_drive6/synth8.safetensors`, the row above's profile: "
+     "`--checkpoint runs/mural_pp_drive6/synth8.safetensors`, `profile_b_eight_slots.json`: "
      "drive5 after a second cycle at half the LR (`train_baselines.py --runs "
-     "mural_pp_drive6`), the same eight sizes"),
+     "mural_pp_drive6`), the eight sizes of drive5's row"),
+    ("drive7_eight_selection/haz", "drive7_eight_selection/dense",
+     "`--checkpoint runs/mural_pp_drive7/synth8.safetensors`, `profile_b_eight_slots.json`: "
+     "drive5 after a second cycle at half the LR on 24 new drives of each hazard (seeds "
+     "1024-1047; `train_baselines.py --runs mural_pp_drive7`), the eight sizes of drive5's "
+     "row"),
 )
 
 
@@ -759,7 +764,10 @@ RETRAINED = (  # (the model as the table names it, its results folder)
     ("mural_pp_drive54", "drive54_selection"),
     ("mural_pp_drive5, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
      "drive5_eight_selection"),
-    ("mural_pp_drive6, the same eight sizes and profile", "drive6_eight_selection"),
+    ("mural_pp_drive6, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
+     "drive6_eight_selection"),
+    ("mural_pp_drive7, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
+     "drive7_eight_selection"),
 )
 
 
