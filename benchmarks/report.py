@@ -794,11 +794,14 @@ def retrained_eval_section(d: dict) -> list[str]:
              "| model | hazards 0-9 | jaywalker / merge / truck | hazards 10-29 | total | dense "
              "completed | dense median (s) | dense FP (%) | fixed 0.25 m dense median (s) | "
              "ratio |", "|---" * 10 + "|"]
+    totals: dict[str, tuple[int, int]] = {}
     for name, sel, haz, haz_more, dn in [*runs, ("shipped", selection, shipped, shipped_more,
                                                  shipped)]:
         h = _mural_of(haz)["hazard"]
         hm = _mural_of(haz_more)["hazard"] if haz_more else {}
         total = _hazard_total([sel, haz, haz_more]) if sel and haz_more else "n/a"
+        if sel and haz_more:
+            totals[name] = _hazard_counts([sel, haz, haz_more])
         md = dn["methods"].get("mural", {}).get("dense", {})
         fd = dn["methods"].get("fixed:0.25", {}).get("dense", {})
         ratio = dn["checks"].get("mural_over_finest_median_time")
@@ -806,13 +809,33 @@ def retrained_eval_section(d: dict) -> list[str]:
                      f"{_ratio(hm, 'collisions')} | {total} | "
                      f"{_dense_cells(md) if md else 'not run | - | -'} | "
                      f"{_f(fd.get('median_time_s'), '.2f')} | {_f(ratio, '.2f')} |")
+    if "shipped" in totals and len(totals) > 1:
+        lines += ["", _fisher_against(totals, "shipped")]
     return [*lines, ""]
+
+
+def _hazard_counts(runs: list[dict]) -> tuple[int, int]:
+    """MURAL's hazard collisions and runs over several runs."""
+    hazards = [_mural_of(r)["hazard"] for r in runs]
+    return sum(h["collisions"] for h in hazards), sum(h["runs"] for h in hazards)
 
 
 def _hazard_total(runs: list[dict]) -> str:
     """MURAL's hazard collisions over several runs, as ``collisions/runs``."""
-    hazards = [_mural_of(r)["hazard"] for r in runs]
-    return f"{sum(h['collisions'] for h in hazards)}/{sum(h['runs'] for h in hazards)}"
+    return "{}/{}".format(*_hazard_counts(runs))
+
+
+def _fisher_against(totals: dict[str, tuple[int, int]], reference: str) -> str:
+    """Each total's two-sided Fisher exact p against ``reference``'s, as one sentence."""
+    from scipy.stats import fisher_exact
+
+    k0, n0 = totals[reference]
+    ps = {name: fisher_exact([[k, n - k], [k0, n0 - k0]]).pvalue
+          for name, (k, n) in totals.items() if name != reference}
+    return (f"Each total against the {reference} model's {k0}/{n0} by Fisher's exact test "
+            "(two-sided): " + "; ".join(f"{name} p = {p:.2f}" for name, p in ps.items())
+            + (". None differs at the 5% level." if all(p >= 0.05 for p in ps.values())
+               else "."))
 
 
 def mural_trained_eval_section(d: dict) -> list[str]:

@@ -200,3 +200,11 @@ def test_setting_probes_section_lists_the_settings_whose_runs_both_exist(tmp_pat
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     rows = [line for line in report.setting_probes_section({}) if line.startswith("| ")][1:]
     assert rows == ["| the shipped setup | 3/30 | 3/10 | 0/10 | 0/10 | 10/10 | 39.50 | 14.0 |"]
+
+
+def test_fisher_sentence_says_when_no_total_differs_from_the_reference() -> None:
+    close = report._fisher_against({"a": (6, 150), "shipped": (13, 150)}, "shipped")
+    assert "shipped model's 13/150" in close and "a p = 0.15" in close
+    assert close.endswith("None differs at the 5% level.")
+    far = report._fisher_against({"b": (0, 150), "shipped": (30, 150)}, "shipped")
+    assert "b p = 0.00" in far and "None differs" not in far
