@@ -30,8 +30,10 @@ machine's clock.
 Scenarios: dense_urban (completion time, false-positive rate), truck, merge, jaywalker
 (hazards at about 8 m/s: collisions). Methods: mural, fixed:SIZE (e.g. fixed:0.25, the
 checkpoint at one pillar size), oracle or oracle:MS (true boxes of what the sweep saw, after
-MS milliseconds). One JSON per run under OUT/runs (finished runs are skipped, so a killed
-command resumes); then OUT/closed_loop.json, closed_loop.md (tables) and closed_loop_strip.png.
+MS milliseconds). One JSON per run under OUT/runs, with its per-frame trace (deadline,
+resolution and why the scheduler chose it, latency, boxes) and the planner's command at each
+step; finished runs are skipped, so a killed command resumes. Then OUT/closed_loop.json,
+closed_loop.md (tables) and closed_loop_strip.png.
 """
 
 
