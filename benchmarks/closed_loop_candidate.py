@@ -210,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
               *extra]
     out = Path(args.out)
     work = Path(args.work) if args.work else out / "work"
-    (work / "logs").mkdir(parents=True, exist_ok=True)
+    for folder in (out, work / "logs"):
+        folder.mkdir(parents=True, exist_ok=True)
     rule, plan, got = shipped_rule(), stages(args.finest), {}
     got |= run_step(plan["selection"], out, work, common, args.jobs)
     result = verdict(rule, got)

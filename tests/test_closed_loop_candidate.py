@@ -63,13 +63,13 @@ def test_evaluation_runs_only_after_the_selection_passes(tmp_path: Path, monkeyp
         (folder / "closed_loop.json").write_text(json.dumps(fake[stage.name]))
 
     monkeypatch.setattr(cand, "_call", fake_call)
-    out = tmp_path / "cand"
+    out, work = tmp_path / "cand", tmp_path / "elsewhere"  # the work need not lie in OUT
     assert cand.main(["--checkpoint", "c.safetensors", "--latency", "l.json", "--out", str(out),
-                      "--", "--score-noise"]) == 0
+                      "--work", str(work), "--", "--score-noise"]) == 0
     verdict = json.loads((out / "verdict.json").read_text())
     names = {name for name, *_ in called}
     assert ("haz", 2010, 10, False) in called and ("haz", 2010, 20, True) in called
-    assert not list((out / "work" / "reports").glob(".*"))  # the chunks' own reports are gone
+    assert not list((work / "reports").glob(".*"))  # the chunks' own reports are gone
     if selection_collisions < 6:
         assert verdict["selection"]["passed"] and names == set(fake)
         assert verdict["evaluation"] == {"hazards": "1/30", "dense_ratio": 1.1, "ships": False}
