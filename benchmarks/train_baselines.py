@@ -220,7 +220,10 @@ RUNS: dict[str, Run] = {
     # drive6 with new drives instead of the same ones: drive5's cycle on new hazard drives
     # lowered the 150-run collisions (13 to 9), drive6's second cycle on the same drives did
     # not (6 to 7 with eight sizes), so this asks whether more distinct drives do. Judged as
-    # drive6 was, by the rule set before its runs.
+    # drive6 was, by the rule set before its runs; 58 min here, the drives 6 min. Not shipped
+    # (2026-12-24, benchmarks/closed_loop_candidate.py, benchmarks/results/
+    # drive7_eight_selection): selection hazards 5/60, dense urban 36.47 s; on seeds 0-9 2/30
+    # (jaywalker 1, merge 1), dense urban 1.07x fixed 0.25 m; 10/150 in all (jaywalker 8).
     "mural_pp_drive7": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                            extra_caches=DRIVE7_CACHES, record=DRIVE7_RECORD),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
