@@ -43,7 +43,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from mural.atomic import atomic_write_json
+from mural.atomic import atomic_write_bytes, atomic_write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -83,6 +83,10 @@ def stages(finest: str) -> dict[str, list[Stage]]:
                        Stage("eval_dense", f"mural,fixed:{finest}", "dense_urban", 0, 10)],
         "more": [Stage("more_haz", "mural", HAZARDS, 10, 20)],
     }
+
+
+class StageError(RuntimeError):
+    """A closed_loop.py call that failed (the message names its log)."""
 
 
 @dataclass(frozen=True)
@@ -156,7 +160,7 @@ def _call(stage: Stage, first: int, seeds: int, work: Path, common: Sequence[str
         code = subprocess.call(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
                                env=os.environ | {"OMP_NUM_THREADS": "1"})
     if code:
-        raise RuntimeError(f"closed_loop.py for {stage.name} seeds {first}-{first + seeds - 1} "
+        raise StageError(f"closed_loop.py for {stage.name} seeds {first}-{first + seeds - 1} "
                            f"exited with status {code}; its log: {log.name}")
 
 
@@ -171,9 +175,9 @@ def run_step(step: list[Stage], out: Path, work: Path, common: Sequence[str],
     got = {}
     for s in step:
         _call(s, s.first_seed, s.seeds, work, common, True)
-        src = work / "reports" / s.name / "closed_loop.json"
-        shutil.copyfile(src, out / f"{s.name}.json")
-        got[s.name] = json.loads(src.read_text())
+        text = (work / "reports" / s.name / "closed_loop.json").read_bytes()
+        atomic_write_bytes(out / f"{s.name}.json", text)
+        got[s.name] = json.loads(text)
     for tmp in (work / "reports").glob(".*"):
         shutil.rmtree(tmp, ignore_errors=True)
     return got
@@ -213,11 +217,15 @@ def main(argv: list[str] | None = None) -> int:
     for folder in (out, work / "logs"):
         folder.mkdir(parents=True, exist_ok=True)
     rule, plan, got = shipped_rule(), stages(args.finest), {}
-    got |= run_step(plan["selection"], out, work, common, args.jobs)
-    result = verdict(rule, got)
-    if result["selection"]["passed"]:
-        got |= run_step(plan["evaluation"] + plan["more"], out, work, common, args.jobs)
+    try:
+        got |= run_step(plan["selection"], out, work, common, args.jobs)
         result = verdict(rule, got)
+        if result["selection"]["passed"]:
+            got |= run_step(plan["evaluation"] + plan["more"], out, work, common, args.jobs)
+            result = verdict(rule, got)
+    except StageError as err:
+        print(f"closed_loop_candidate: error: {err}", file=sys.stderr)
+        return 2
     atomic_write_json(out / "verdict.json", result)
     print(json.dumps(result, indent=2))
     return 0

@@ -78,3 +78,15 @@ def test_evaluation_runs_only_after_the_selection_passes(tmp_path: Path, monkeyp
     else:
         assert not verdict["selection"]["passed"] and names == {"haz", "dense"}
         assert "evaluation" not in verdict and "total" not in verdict
+
+
+def test_a_failed_stage_is_one_line_naming_its_log_and_no_verdict(tmp_path: Path, monkeypatch,
+                                                                  capsys) -> None:
+    def failing_call(stage, first, seeds, work, common, report) -> None:  # noqa: ANN001
+        raise cand.StageError(f"closed_loop.py for {stage.name} exited with status 1; its log: L")
+
+    monkeypatch.setattr(cand, "_call", failing_call)
+    out = tmp_path / "cand"
+    assert cand.main(["--checkpoint", "c", "--latency", "l", "--out", str(out)]) == 2
+    assert "closed_loop_candidate: error: closed_loop.py for" in capsys.readouterr().err
+    assert not (out / "verdict.json").exists()
