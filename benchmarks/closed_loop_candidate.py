@@ -44,6 +44,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from mural.atomic import atomic_write_bytes, atomic_write_json
+from mural.closedloop.recording import FIRST_SELECTION_SEED
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -77,8 +78,9 @@ class Stage:
 
 def stages(finest: str) -> dict[str, list[Stage]]:
     return {
-        "selection": [Stage("haz", "mural", HAZARDS, 2010, 20),
-                      Stage("dense", "mural", "dense_urban", 2000, 10)],
+        # seeds that neither training (FIRST_TRAINING_SEED on) nor the evaluation use
+        "selection": [Stage("haz", "mural", HAZARDS, FIRST_SELECTION_SEED + 10, 20),
+                      Stage("dense", "mural", "dense_urban", FIRST_SELECTION_SEED, 10)],
         "evaluation": [Stage("eval_haz", "mural", HAZARDS, 0, 10),
                        Stage("eval_dense", f"mural,fixed:{finest}", "dense_urban", 0, 10)],
         "more": [Stage("more_haz", "mural", HAZARDS, 10, 20)],
