@@ -44,7 +44,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from mural.atomic import atomic_write_bytes, atomic_write_json
-from mural.closedloop.recording import FIRST_SELECTION_SEED
+from mural.closedloop.scenarios import FIRST_SELECTION_SEED
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"

@@ -898,3 +898,15 @@ def test_a_run_recorded_before_tentative_boxes_answers_none_and_not_a_score() ->
     assert "association_score None, not 0.1" in stale_reason(rec, scored, DEFAULT_LOOP,
                                                              "mural", digest)
     assert stale_reason(rec, scored, DEFAULT_LOOP, "oracle", digest) is None
+
+
+def test_runs_on_the_training_drives_seeds_are_warned_of() -> None:
+    import warnings
+
+    from mural.closedloop.runner import _warn_on_training_seeds
+
+    with pytest.warns(UserWarning, match=r"seeds 1005-1007 lie in the training drives' range"):
+        _warn_on_training_seeds([999, 1005, 1007, 2000])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _warn_on_training_seeds(list(range(30)) + list(range(2000, 2030)))

@@ -27,12 +27,15 @@ import numpy as np
 from mural.closedloop.loop import ClosedLoop
 from mural.closedloop.methods import DetectionJob, JobOutcome, Oracle
 from mural.closedloop.runner import RECORD_VERSION
-from mural.closedloop.scenarios import build_scenario, scenario_sha256
+from mural.closedloop.scenarios import (
+    FIRST_SELECTION_SEED,
+    FIRST_TRAINING_SEED,
+    build_scenario,
+    scenario_sha256,
+)
 from mural.data.sim.scene import make_keyframe
 from mural.types import Frame
 
-FIRST_TRAINING_SEED = 1000
-FIRST_SELECTION_SEED = 2000
 NEAR_AHEAD = (-2.0, 40.0)  # m along the ego's heading where a hazard "decides"
 NEAR_SIDE = 20.0  # m either side
 MIN_POINTS = 5  # returns of the newest sweep on the hazard, as the oracle counts

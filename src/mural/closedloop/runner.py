@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import re
 import time
+import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -25,7 +26,12 @@ from mural.closedloop.methods import (
     device_factor_for,
     velocity_sigma,
 )
-from mural.closedloop.scenarios import build_scenario, scenario_sha256
+from mural.closedloop.scenarios import (
+    FIRST_SELECTION_SEED,
+    FIRST_TRAINING_SEED,
+    build_scenario,
+    scenario_sha256,
+)
 from mural.closedloop.score import ScoreThreshold
 
 # 2: the planner ignores still tracks beside the ego; 3: and holds vehicles whose speed is
@@ -201,6 +207,16 @@ def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig, metho
     return None if loops[0] == loops[1] else "other loop settings (tracker, planner, vehicle)"
 
 
+def _warn_on_training_seeds(seeds: Sequence[int]) -> None:
+    seen = sorted(s for s in seeds if FIRST_TRAINING_SEED <= s < FIRST_SELECTION_SEED)
+    if seen:
+        warnings.warn(
+            f"seeds {seen[0]}-{seen[-1]} lie in the training drives' range ({FIRST_TRAINING_SEED}-"
+            f"{FIRST_SELECTION_SEED - 1}, benchmarks/drive_frames.py): a drive model may have "
+            f"trained on these very runs; evaluate on the low seeds, choose settings on "
+            f"{FIRST_SELECTION_SEED} on", stacklevel=3)
+
+
 def run_many(setup: SimSetup, scenarios: Sequence[str], methods: Sequence[str],
              seeds: Sequence[int], out_dir: str | Path, config: LoopConfig = DEFAULT_LOOP,
              progress: bool = True, snapshot_every: int = 8) -> list[dict[str, Any]]:
@@ -209,6 +225,7 @@ def run_many(setup: SimSetup, scenarios: Sequence[str], methods: Sequence[str],
     raises :class:`StaleRunError` (mixing them would report numbers of no one setup)."""
     for s in scenarios:
         build_scenario(s, 0)  # fail on a bad name before any work
+    _warn_on_training_seeds(seeds)
     built = {m: setup.method(m) for m in methods}
     jobs = [(s, m, seed) for s in scenarios for m in methods for seed in seeds]
     records: list[dict[str, Any]] = []

@@ -49,6 +49,12 @@ from mural.data.sim.world import (
 # The training recipes' cross-section (mural/recipes/train.yaml): two lanes per direction, a
 # bike lane, a parking strip, a sidewalk; the ego in lane 0 (innermost). The models never saw
 # another street, so the scenarios keep this one and differ in what stands and moves on it.
+# Who uses which seeds: the evaluation the low ones (0-29 so far), training drives
+# (closedloop.recording) FIRST_TRAINING_SEED up to FIRST_SELECTION_SEED, and the choice of
+# settings and candidates FIRST_SELECTION_SEED on, so that none is judged on what shaped it.
+FIRST_TRAINING_SEED = 1000
+FIRST_SELECTION_SEED = 2000
+
 LANES = 2
 LANE = 3.5
 BIKE = 1.5
