@@ -905,8 +905,10 @@ def test_runs_on_the_training_drives_seeds_are_warned_of() -> None:
 
     from mural.closedloop.runner import _warn_on_training_seeds
 
-    with pytest.warns(UserWarning, match=r"seeds 1005-1007 lie in the training drives' range"):
+    with pytest.warns(UserWarning, match=r"seeds 1005-1007 in the training drives' range"):
         _warn_on_training_seeds([999, 1005, 1007, 2000])
+    with pytest.warns(UserWarning, match=r"^seed 1003 in the training drives' range"):
+        _warn_on_training_seeds([1003])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         _warn_on_training_seeds(list(range(30)) + list(range(2000, 2030)))

@@ -210,8 +210,9 @@ def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig, metho
 def _warn_on_training_seeds(seeds: Sequence[int]) -> None:
     seen = sorted(s for s in seeds if FIRST_TRAINING_SEED <= s < FIRST_SELECTION_SEED)
     if seen:
+        which = f"seed {seen[0]}" if len(seen) == 1 else f"seeds {seen[0]}-{seen[-1]}"
         warnings.warn(
-            f"seeds {seen[0]}-{seen[-1]} lie in the training drives' range ({FIRST_TRAINING_SEED}-"
+            f"{which} in the training drives' range ({FIRST_TRAINING_SEED}-"
             f"{FIRST_SELECTION_SEED - 1}, benchmarks/drive_frames.py): a drive model may have "
             f"trained on these very runs; evaluate on the low seeds, choose settings on "
             f"{FIRST_SELECTION_SEED} on", stacklevel=3)
