@@ -628,6 +628,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "drive5 after a second cycle at half the LR on 24 new drives of each hazard (seeds "
      "1024-1047; `train_baselines.py --runs mural_pp_drive7`), the eight sizes of drive5's "
      "row"),
+    ("soup67_eight_selection/haz", "soup67_eight_selection/dense",
+     "`--checkpoint runs/soup67/synth8.safetensors`, `profile_b_eight_slots.json`: the "
+     "average of drive6's and drive7's weights (`benchmarks/average_weights.py`, a model "
+     "soup), the eight sizes of drive5's row"),
 )
 
 
@@ -768,6 +772,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "drive6_eight_selection"),
     ("mural_pp_drive7, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
      "drive7_eight_selection"),
+    ("soup of drive6 and drive7, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
+     "soup67_eight_selection"),
 )
 
 
