@@ -24,9 +24,9 @@ import torch
 
 from mural.models.checkpoint import (
     CheckpointError,
+    CheckpointMeta,
     build_from_checkpoint,
     load_checkpoint,
-    load_meta,
     save_checkpoint,
 )
 
@@ -44,8 +44,7 @@ def average_state(states: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.
     return out
 
 
-def _check_same_model(paths: Sequence[Path]) -> None:
-    metas = [load_meta(p) for p in paths]
+def _check_same_model(paths: Sequence[Path], metas: Sequence[CheckpointMeta]) -> None:
     for path, meta in zip(paths[1:], metas[1:], strict=True):
         if meta.model_config != metas[0].model_config:
             raise CheckpointError(f"{path}: another model config than {paths[0]}'s; only "
@@ -60,16 +59,17 @@ def average_checkpoints(paths: Sequence[str | Path], out: str | Path) -> Path:
     paths = [Path(p) for p in paths]
     if len(paths) < 2:
         raise CheckpointError("averaging needs two or more checkpoints")
-    _check_same_model(paths)
-    states = [load_checkpoint(p)[1] for p in paths]
+    loaded = [load_checkpoint(p) for p in paths]  # (config, tensors, meta), hashes checked
+    states, metas = [state for _, state, _ in loaded], [meta for _, _, meta in loaded]
+    _check_same_model(paths, metas)
     if any(s.keys() != states[0].keys() for s in states[1:]):
         raise CheckpointError("the checkpoints hold different tensors; they are not one model")
     model = build_from_checkpoint(paths[0])
     model.load_state_dict(average_state(states))
-    first = load_meta(paths[0])
-    ingredients = [{"path": str(p), "weights_sha256": load_meta(p).weights_sha256} for p in paths]
-    save_checkpoint(out, model, {"averaged_from": ingredients}, step=first.step,
-                    resolutions=first.resolutions)
+    ingredients = [{"path": str(p), "weights_sha256": m.weights_sha256}
+                   for p, m in zip(paths, metas, strict=True)]
+    save_checkpoint(out, model, {"averaged_from": ingredients}, step=metas[0].step,
+                    resolutions=metas[0].resolutions)
     return Path(out)
 
 
