@@ -23,6 +23,8 @@ from tqdm import tqdm
 from mural.closedloop.recording import (
     FIRST_SELECTION_SEED,
     FIRST_TRAINING_SEED,
+    RecordingError,
+    check_training_seed,
     drives_key,
     how_drives_differ,
     record_drive,
@@ -52,9 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     scenarios = [s for s in args.scenarios.split(",") if s]
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-    if args.seeds < 1 or not FIRST_TRAINING_SEED <= seeds[0] <= seeds[-1] < FIRST_SELECTION_SEED:
-        p.error(f"--first-seed {args.first_seed} --seeds {args.seeds}: training drives must lie in "
-                f"seeds {FIRST_TRAINING_SEED}-{FIRST_SELECTION_SEED - 1}")
+    if args.seeds < 1:
+        p.error(f"--seeds must be at least 1, got {args.seeds}")
+    try:  # before any drive: record_drive would refuse a bad seed only when it comes up
+        for seed in (seeds[0], seeds[-1]):
+            check_training_seed(seed)
+    except RecordingError as err:
+        p.error(f"--first-seed {args.first_seed} --seeds {args.seeds}: {err}")
     key = drives_key(scenarios, seeds, args.every, args.near_every, args.dense_every)
     old = cache_key(args.out)
     if old == key:

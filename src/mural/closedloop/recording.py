@@ -80,15 +80,20 @@ class Recorder(Oracle):
         self.last_kept = job.time
 
 
-def record_drive(scenario: str, seed: int, every: float = 2.0,
-                 near_every: float = 0.2) -> list[Frame]:  # fmt: skip
-    """The keyframes kept along one oracle drive of ``scenario`` at ``seed``."""
+def check_training_seed(seed: int) -> None:
+    """Refuse a seed outside the training drives' range (the module docstring says why)."""
     if not FIRST_TRAINING_SEED <= seed < FIRST_SELECTION_SEED:
         raise RecordingError(
             f"seed {seed}: closed-loop evaluation uses the low seeds and settings are chosen "
             f"from {FIRST_SELECTION_SEED} on; record training drives at seeds "
             f"{FIRST_TRAINING_SEED} to {FIRST_SELECTION_SEED - 1}"
         )
+
+
+def record_drive(scenario: str, seed: int, every: float = 2.0,
+                 near_every: float = 0.2) -> list[Frame]:  # fmt: skip
+    """The keyframes kept along one oracle drive of ``scenario`` at ``seed``."""
+    check_training_seed(seed)
     if not (0 < near_every <= every):
         raise RecordingError(f"need 0 < near_every <= every, got {near_every} and {every}")
     sc = build_scenario(scenario, seed)

@@ -167,13 +167,14 @@ def load_pcd_bin(path: str | Path) -> Frame:
 
 def folder_columns(files: Sequence[Path]) -> dict[Path, int]:
     """Columns of each file, inferring plain ``.bin`` files once for the whole folder."""
-    plain = [f for f in files if not is_nuscenes_bin(f)]
+    sizes = {f: f.stat().st_size for f in files if not is_nuscenes_bin(f)}
+    plain = list(sizes)
     common = {4, 5}
-    for f in plain:
-        fits = set(fitting_columns(f, f.stat().st_size))
+    for f, size in sizes.items():
+        fits = set(fitting_columns(f, size))
         if not fits:
             raise BinFileError(
-                f"{f}: {f.stat().st_size} bytes fits neither 4 nor 5 float32 columns; "
+                f"{f}: {size} bytes fits neither 4 nor 5 float32 columns; "
                 "the file is truncated or has another layout"
             )
         common &= fits
@@ -182,7 +183,7 @@ def folder_columns(files: Sequence[Path]) -> dict[Path, int]:
             f"{plain[0].parent}: the .bin files do not share one column count (some fit only 4 "
             "columns, others only 5); pass columns explicitly"
         )
-    if len(common) == 2 and any(f.stat().st_size for f in plain):
+    if len(common) == 2 and any(sizes.values()):
         _warn_ambiguous(f"{plain[0].parent}: the size of every .bin file")
     plain_cols = 4 if 4 in common else 5
     return {f: 5 if is_nuscenes_bin(f) else plain_cols for f in files}
