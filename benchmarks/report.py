@@ -498,6 +498,49 @@ def closed_loop_more_section(d: dict, folder: str) -> list[str]:
     return [*lines, ""]
 
 
+def collision_anatomy_section(d: dict) -> list[str]:
+    """Each hazard collision's chain (mural.closedloop.anatomy), counted by verdict per
+    method, and MURAL's listed one by one."""
+    from mural.closedloop.anatomy import VERDICTS
+    from mural.closedloop.report import collision_rows
+
+    last = d["first_seed"] + d["seeds"] - 1
+    lines = [f"## Hazard collisions link by link, seeds {d['first_seed']}-{last} "
+             "(`benchmarks/closed_loop.py`, `mural.closedloop.anatomy`)", "",
+             f"_Measured {d['created']}; the evaluation's setup (model "
+             f"`{d['setup'].get('checkpoint')}`, profile `{d['setup'].get('latency_file')}`, "
+             "emulated latency), hazards only. Each collision's chain: the hazard's manoeuvre "
+             "starts; a box first lies on it (within 2 m) in a run of frames the tracker "
+             "would confirm, and reaches the tracker after the job's latency; the tracker can "
+             "confirm it at the run's second delivery; the planner first commands a stop. "
+             "The verdict names the first link from which a full brake (7 m/s^2) could no "
+             "longer have stopped the ego within what it drove before the hit: `detected too "
+             "late`, `confirmed too late`, or, when the confirmation still left room, `tracked "
+             "in time, stopped late` (the time went in reading the track as a conflict). The "
+             "check leaves the hazard's motion as it was, so room to stop is necessary for "
+             "avoiding the hit, not sufficient._", "",
+             "| method | collisions | " + " | ".join(VERDICTS) +
+             " | median delivery to stop (s) |", "|---|---:|" + "---:|" * len(VERDICTS) + "---:|"]
+    rows = d["collisions"]
+    for m, x in d["methods"].items():
+        mine = [a for a in rows if a["method"] == m]
+        waits = [a["stop_at"] - a["delivered_at"] for a in mine
+                 if a["stop_at"] is not None and a["delivered_at"] is not None]
+        lines.append(f"| {m} | {x['hazard']['collisions']}/{x['hazard']['runs']} | "
+                     + " | ".join(str(sum(a["verdict"] == v for a in mine)) for v in VERDICTS)
+                     + f" | {_f(statistics.median(waits) if waits else None, '.2f')} |")
+    late = {m: (sum(a["verdict"] == VERDICTS[-1] for a in rows if a["method"] == m),
+                x["hazard"]["collisions"]) for m, x in d["methods"].items()}
+    lines += ["", "Collisions that came after a confirmed track with room to stop: "
+              + ", ".join(f"{m} {k} of {n}" for m, (k, n) in late.items()) + "."]
+    mural = [a for a in rows if a["method"] == "mural"]
+    if mural:
+        lines += ["", "MURAL's collisions (s of sim time; brake / left: the metres a full "
+                  "brake from that link needs, and what the ego drove from it to the hit):", "",
+                  *collision_rows(mural)]
+    return [*lines, ""]
+
+
 def _rate_with_interval(k: int, n: int) -> str:
     """``k/n (rate %, low-high %)``: the 95% Wilson score interval, which stays inside 0-100%
     and is not degenerate at 0 collisions, as the normal approximation is."""
@@ -632,6 +675,9 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/soup67/synth8.safetensors`, `profile_b_eight_slots.json`: the "
      "average of drive6's and drive7's weights (`benchmarks/average_weights.py`, a model "
      "soup), the eight sizes of drive5's row"),
+    ("soup567_eight_selection/haz", "soup567_eight_selection/dense",
+     "`--checkpoint runs/soup567/synth8.safetensors`, `profile_b_eight_slots.json`: the "
+     "average of drive5's, drive6's and drive7's weights, the eight sizes of drive5's row"),
 )
 
 
@@ -774,6 +820,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "drive7_eight_selection"),
     ("soup of drive6 and drive7, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
      "soup67_eight_selection"),
+    ("soup of drive5, drive6 and drive7, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
+     "soup567_eight_selection"),
 )
 
 
@@ -1109,6 +1157,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "truck,merge,jaywalker --first-seed 10 --seeds 20 --work W --out "
      "benchmarks/results/closed_loop_seeds10_29",
      partial(closed_loop_more_section, folder="closed_loop_seeds10_29")),
+    ("collision_anatomy/closed_loop", "benchmarks/closed_loop.py --scenarios truck,merge,jaywalker "
+     "--methods mural,fixed:0.25,fixed:0.32,fixed:0.5 --seeds 30 --work W --out "
+     "benchmarks/results/collision_anatomy", collision_anatomy_section),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
     ("stage_mix_whatif/eval", "benchmarks/closed_loop.py --latency "

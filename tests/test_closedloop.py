@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from _blocked_lane import blocked_lane
 from _shared import one_thread  # noqa: F401 - autouse fixture
 
 from mural.closedloop.cli import add_sim_parser
@@ -38,27 +39,9 @@ from mural.closedloop.vehicle import (
     sensor_pose,
     step,
 )
-from mural.data.sim.world import CLASS_MEAN_SIZE, Motion, RoadLayout, World, make_target
+from mural.data.sim.world import CLASS_MEAN_SIZE
 
 # ---------------------------------------------------------------- helpers
-
-
-def blocked_lane(obstacle_x: float = 40.0, speed: float = 8.0, time_limit: float = 6.0,
-                 seed: int = 0, appear_gap: float | None = None) -> Scenario:
-    """A straight street with one stopped car in the ego's lane ``obstacle_x`` ahead; with
-    ``appear_gap`` it waits 10 m to the right and jumps into the lane (in 50 ms) when the ego
-    comes within that many metres."""
-    road = RoadLayout(-60.0, 160.0, 6.0, 4.0, 3.5, 1)
-    motion: object = Motion(obstacle_x, EGO_Y, 0.0)
-    scripted = []
-    if appear_gap is not None:
-        motion = Scripted((obstacle_x, EGO_Y - 10.0), 0.0, np.array([0.0, 0.05]),
-                          np.array([[0.0, 0.0], [0.0, 10.0]]), trigger_gap=appear_gap)
-        scripted = [motion]
-    car = make_target(0, "car", CLASS_MEAN_SIZE["car"], motion, "stopped")  # type: ignore[arg-type]
-    return Scenario("blocked", "hazard", seed, World(road, [car]),
-                    Route.straight(0.0, EGO_Y, 0.0, 100.0), from_centre(0.0, EGO_Y, 0.0, speed),
-                    speed, time_limit, (0,), scripted)  # type: ignore[arg-type]
 
 
 def first_time(trace, reason: str) -> float:  # noqa: ANN001

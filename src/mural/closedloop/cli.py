@@ -33,7 +33,10 @@ checkpoint at one pillar size), oracle or oracle:MS (true boxes of what the swee
 MS milliseconds). One JSON per run under OUT/runs, with its per-frame trace (deadline,
 resolution and why the scheduler chose it, latency, boxes) and the planner's command at each
 step; finished runs are skipped, so a killed command resumes. Then OUT/closed_loop.json,
-closed_loop.md (tables) and closed_loop_strip.png.
+closed_loop.md (tables) and closed_loop_strip.png. Both list each hazard collision link by
+link: when the hazard started, when a detection first lay on it and reached the tracker, when
+the planner first stopped, and whether a full brake from that first delivery could still have
+stopped short (if so, the detection came in time and the tracker or planner lost the time).
 """
 
 

@@ -103,6 +103,10 @@ class FrameRecord:
     boxes: list[list[float]] = field(default_factory=list)  # world x, y, l, w, yaw
     names: list[str] = field(default_factory=list)
     reason: str = ""  # why the method ran this resolution (the runtime's trace line)
+    # per scenario hazard (Scenario.hazards' order), for closedloop.anatomy: the newest
+    # sweep's returns on it, and its true box (world x, y, l, w, yaw) at the keyframe's time
+    hazard_points: list[int] = field(default_factory=list)
+    hazard_boxes: list[list[float]] = field(default_factory=list)
 
 
 @dataclass
@@ -129,6 +133,8 @@ class RunMetrics:
     collision_kind: str | None
     collision_time: float | None
     hazard_collision: bool
+    collision_hazard: int | None  # which of Scenario.hazards was hit
+    hazard_starts: list[float | None]  # when each hazard's manoeuvre began (None: never)
     hazard_triggered: bool  # every hazard started (a run that stalled before it never met it)
     sim_time: float
     frames: int  # detector calls
@@ -178,6 +184,7 @@ class ClosedLoop:
         self.sensing = Sensing(scenario.world, sweeps=config.sweeps, seed=scenario.seed)
         self.tracker = Tracker(config.tracker)
         self.targets = target_index(scenario.world)
+        self.hazard_rows = [int(np.flatnonzero(self.targets == h)[0]) for h in scenario.hazards]
         self.names = [scenario.world.objects[i].kind for i in self.targets]
         self.ego = scenario.start
         self.trace = RunTrace()
@@ -216,7 +223,10 @@ class ClosedLoop:
         rec = FrameRecord(t, t + out.latency, self.ego.v, 1e3 * deadline, 1e3 * out.latency,
                           out.resolution, out.deadline_met, n_roi, n_fp,
                           [[round(float(v), 3) for v in b[[0, 1, 3, 4, 6]]] for b in world],
-                          list(out.names), out.reason)
+                          list(out.names), out.reason,
+                          [int(counts[r]) for r in self.hazard_rows],
+                          [[round(float(v), 3) for v in truth[r, [0, 1, 3, 4, 6]]]
+                           for r in self.hazard_rows])
         self.pending = _Pending(t + out.latency, out, kf, rec)
         self.busy_until = t + out.latency
         if self.cfg.snapshot_every and len(self.trace.frames) % self.cfg.snapshot_every == 0:
@@ -332,6 +342,9 @@ class ClosedLoop:
             completed=completed_at is not None, completion_time=completed_at,
             collided=collided is not None, collision_kind=kind, collision_time=collision_at,
             hazard_collision=collided is not None and collided in self.sc.hazards,
+            collision_hazard=(self.sc.hazards.index(collided)
+                              if collided is not None and collided in self.sc.hazards else None),
+            hazard_starts=[self._start_of(i) for i in self.sc.hazards],
             hazard_triggered=all(getattr(self.sc.world.objects[i].motion, "triggered", True)
                                  for i in self.sc.hazards),
             sim_time=t_end, frames=len(frames),
@@ -344,6 +357,10 @@ class ClosedLoop:
             min_speed_after_start=float(min(settled)),
             wall_s=wall, detector_wall_s=self.detector_wall,
         )
+
+    def _start_of(self, index: int) -> float | None:
+        t = getattr(self.sc.world.objects[index].motion, "t_trigger", 0.0)
+        return float(t) if math.isfinite(t) else None
 
 
 def run_closed_loop(scenario: Scenario, method: ClosedLoopMethod,

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from mural.atomic import atomic_write, atomic_write_json, atomic_write_text
+from mural.closedloop.anatomy import VERDICTS, anatomies
 from mural.closedloop.methods import MURAL_METHODS
 
 FINEST_TOLERANCE = 0.15  # the target: MURAL's median time within 15 % of the finest fixed one
@@ -71,7 +72,8 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         hazard = [r for r in runs if r["metrics"]["kind"] == "hazard"]
         rows[m] = {"dense": _dense_row(dense), "hazard": _hazard_row(hazard),
                    "mean_latency_ms": _frames_latency(runs)}
-    return {"methods": rows, "checks": _checks(rows)}
+    return {"methods": rows, "checks": _checks(rows),
+            "collisions": [a.to_dict() for a in anatomies(list(records))]}
 
 
 def _dense_row(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -203,10 +205,47 @@ def tables_markdown(summary: dict[str, Any]) -> str:
             cells = [f"{per[s]['collisions']}/{per[s]['runs']}" if s in per else "-" for s in scen]
             out.append(f"| {m} | " + " | ".join(cells) + " |")
         out.append("")
+    out += _collisions_markdown(summary.get("collisions", []))
     checks = summary["checks"]
     if checks:
         out += ["Targets:", ""] + [f"- {k}: {_verdict(v)}" for k, v in checks.items()] + [""]
     return "\n".join(out)
+
+
+def _brake(brake: float | None, left: float | None) -> str:
+    return "-" if brake is None or left is None else f"{brake:.1f} / {left:.1f}"
+
+
+def collision_rows(collisions: Sequence[dict[str, Any]]) -> list[str]:
+    """A markdown table of :mod:`mural.closedloop.anatomy` chains, one row each."""
+    out = ["| Method | Scenario | Seed | Start | Visible | Detected | Delivered (size) | "
+           "Confirmed | Stop | Hit (m/s) | Brake / left at delivery (m) | at confirmation (m) | "
+           "Verdict |", "|---|---|---:|---:|---:|---:|---|---:|---:|---|---|---|---|"]
+    for a in collisions:
+        size = f" ({a['resolution']})" if a["resolution"] else ""
+        out.append(f"| {a['method']} | {a['scenario']} | {a['seed']} | "
+                   f"{a['started_at']:.2f} | {_fmt(a['visible_at'], '.2f')} | "
+                   f"{_fmt(a['detected_at'], '.2f')} | {_fmt(a['delivered_at'], '.2f')}{size} | "
+                   f"{_fmt(a['confirmed_at'], '.2f')} | {_fmt(a['stop_at'], '.2f')} | "
+                   f"{a['collision_at']:.2f} ({a['collision_speed']:.1f}) | "
+                   f"{_brake(a['braking_at_delivery'], a['left_at_delivery'])} | "
+                   f"{_brake(a['braking_at_confirmation'], a['left_at_confirmation'])} | "
+                   f"{a['verdict']} |")
+    return out
+
+
+def _collisions_markdown(collisions: Sequence[dict[str, Any]]) -> list[str]:
+    """Each hazard collision's chain and the verdicts counted per method (none: no lines)."""
+    if not collisions:
+        return []
+    out = ["Hazard collisions link by link (s of sim time; brake / left: the metres a full "
+           "brake from that link needs, and what the ego drove from it to the hit; "
+           "mural.closedloop.anatomy):", "", *collision_rows(collisions), ""]
+    for m in dict.fromkeys(a["method"] for a in collisions):
+        verdicts = [a["verdict"] for a in collisions if a["method"] == m]
+        out.append(f"- {m}: " + ", ".join(f"{verdicts.count(v)} {v}" for v in VERDICTS
+                                          if v in verdicts))
+    return out + [""]
 
 
 def write_report(records: Sequence[dict[str, Any]], out_dir: str | Path,
@@ -221,6 +260,9 @@ def write_report(records: Sequence[dict[str, Any]], out_dir: str | Path,
     }
     if strip is not None:
         paths["strip"] = plot_strip(strip, out / f"{prefix}_strip.png")
+    if summary["collisions"]:
+        paths["collisions"] = plot_collisions(summary["collisions"],
+                                              out / f"{prefix}_collisions.png")
     return paths
 
 
@@ -256,6 +298,37 @@ def plot_strip(record: dict[str, Any], path: str | Path, panels: int = 5) -> Pat
     fig.suptitle(f"{m['scenario']} seed {m['seed']}, {m['method']}: {done}{coll}", fontsize=10)
     fig.tight_layout()
     return atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=90))
+
+
+#: (field, label, colour) of each link of a collision's chain, in order
+_LINKS = (("detected_at", "detected", "tab:blue"), ("delivered_at", "delivered", "tab:cyan"),
+          ("confirmed_at", "confirmed", "tab:green"), ("stop_at", "stop", "tab:orange"),
+          ("collision_at", "hit", "tab:red"))
+
+
+def plot_collisions(collisions: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """One row per hazard collision: its chain's links in seconds after the hazard started,
+    the row labelled with method, scenario, seed and verdict."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(9.0, 1.2 + 0.28 * len(collisions)))
+    ax = fig.add_subplot(1, 1, 1)
+    labelled: set[str] = set()
+    for row, a in enumerate(collisions):
+        ax.plot([0.0, a["collision_at"] - a["started_at"]], [row, row], color="0.8", zorder=1)
+        for key, label, color in _LINKS:
+            if a[key] is not None:
+                ax.scatter(a[key] - a["started_at"], row, color=color, s=18, zorder=2,
+                           label=None if label in labelled else label)
+                labelled.add(label)
+    ax.set_yticks(range(len(collisions)),
+                  [f"{a['method']} {a['scenario']} {a['seed']}: {a['verdict']}" for a in collisions],
+                  fontsize=6)
+    ax.invert_yaxis()
+    ax.set_xlabel("s after the hazard started")
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return atomic_write(path, lambda p: fig.savefig(p, format="png", dpi=90, bbox_inches="tight"))
 
 
 def _bev_panel(ax: Any, snap: dict[str, Any], frame: dict[str, Any] | None) -> None:
