@@ -109,7 +109,8 @@ def _parser() -> argparse.ArgumentParser:
                     "active cells, not on the weights' values)")
     ap.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
                     help="the detector's velocity noise for the tracker: m/s, 'measured' "
-                    "(default: the model's mAVE on simulated val keyframes) or 'tracker'")
+                    "(default: the model's mAVE on simulated val keyframes), "
+                    "'measured-per-class' (each class's AVE there) or 'tracker'")
     ap.add_argument("--score-threshold", type=parse_score_threshold, default=DEFAULT_SCORE,
                     help="detections below it never reach the tracker: one score or per "
                     f"class, e.g. 0.3,car=0.4 (default {DEFAULT_SCORE})")

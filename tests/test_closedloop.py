@@ -30,7 +30,7 @@ from mural.closedloop.report import summarize, write_report
 from mural.closedloop.route import Route
 from mural.closedloop.scenarios import EGO_Y, Scenario, ScenarioError, build_scenario
 from mural.closedloop.sensing import Sensing
-from mural.closedloop.tracker import Observation, Tracker, TrackerConfig, TrackView
+from mural.closedloop.tracker import ClassNoise, Observation, Tracker, TrackerConfig, TrackView
 from mural.closedloop.vehicle import (
     DEFAULT_PARAMS,
     VehicleState,
@@ -120,6 +120,38 @@ def test_tracker_weighs_detector_velocity_by_the_observations_noise() -> None:
         (view,) = tr.confirmed(0.75)
         est[sigma] = view.vy
     assert est[0.1] < 0.5 and est[3.6] > 3.0
+    # per class: the truck's box gets the truck's noise, whatever the other classes' are
+    per_class = ClassNoise(0.1, (("truck", 3.6), ("bus", 0.1)))
+    tr = Tracker(TrackerConfig())
+    for k in range(6):
+        xy = np.array([10.0, -12.0]) + v * 0.15 * k
+        box = np.array([[*xy, 0.0, 7.0, 2.5, 3.0, 1.57, 0.0, 0.0]])
+        tr.update(Observation(box, ["truck"], np.ones(1), 0.15 * k, vel_sigma=per_class))
+    assert math.isclose(tr.confirmed(0.75)[0].vy, est[3.6])
+    assert per_class.of("car") == 0.1 and per_class.describe()["per_class"]["truck"] == 3.6
+
+
+def test_velocity_sigma_per_class_keeps_each_class_with_an_error_and_the_mean_for_others(
+        monkeypatch) -> None:  # noqa: ANN001
+    from types import SimpleNamespace
+
+    import mural.data.sim
+    import mural.eval.evaluate
+    from mural.closedloop.methods import velocity_sigma
+
+    def cls(name: str, vel: float) -> SimpleNamespace:
+        return SimpleNamespace(name=name, tp=SimpleNamespace(vel=vel))
+
+    metrics = SimpleNamespace(tp=SimpleNamespace(vel=2.5),
+                              classes=(cls("pedestrian", 0.9), cls("bus", 6.7),
+                                       cls("barrier", math.nan)))
+    monkeypatch.setattr(mural.data.sim, "recipe_frames", lambda *a: [])
+    monkeypatch.setattr(mural.eval.evaluate, "evaluate_model",
+                        lambda *a: SimpleNamespace(metrics=metrics))
+    model = SimpleNamespace(resolutions=[SimpleNamespace(synthesized=False, pillar_size=0.25)])
+    assert velocity_sigma(model) == 2.5
+    noise = velocity_sigma(model, per_class=True)
+    assert noise.of("pedestrian") == 0.9 and noise.of("bus") == 6.7 and noise.of("barrier") == 2.5
 
 
 def test_score_noise_lets_a_weak_box_pull_a_track_less_than_a_confident_one() -> None:
@@ -692,6 +724,7 @@ def test_cli_parser_and_help(capsys: pytest.CaptureFixture[str]) -> None:
     base = ["sim", "--scenario", "truck", "--out", "x", "--vel-sigma"]
     assert p.parse_args([*base, "tracker"]).vel_sigma is None
     assert p.parse_args([*base, "2.5"]).vel_sigma == 2.5
+    assert p.parse_args([*base, "measured-per-class"]).vel_sigma == "measured-per-class"
     for bad in ("-1", "fast"):
         with pytest.raises(SystemExit):
             p.parse_args([*base, bad])
@@ -835,6 +868,10 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
     rec = {"version": RECORD_VERSION, "setup": setup.describe(), "scenario_sha256": truck,
            "loop": loop_dict(dataclasses.replace(DEFAULT_LOOP, snapshot_every=8))}
     assert stale_reason(rec, setup, DEFAULT_LOOP, "mural", truck) is None  # pictures do not count
+    per_class = dataclasses.replace(setup, vel_sigma=ClassNoise(2.0, (("pedestrian", 0.9),)))
+    assert "detector_vel_sigma" in stale_reason(rec, per_class, DEFAULT_LOOP, "mural", truck)
+    rec_pc = json.loads(json.dumps({**rec, "setup": per_class.describe()}))
+    assert stale_reason(rec_pc, per_class, DEFAULT_LOOP, "mural", truck) is None
     other = dataclasses.replace(setup, checkpoint_sha256="bbb")
     assert "checkpoint_sha256 'aaa', not 'bbb'" in stale_reason(rec, other, DEFAULT_LOOP, "mural", truck)
     assert stale_reason(rec, other, DEFAULT_LOOP, "oracle:50", truck) is None  # no model reaches it

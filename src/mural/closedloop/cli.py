@@ -94,7 +94,8 @@ def add_sim_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentP
     p.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
                    help="the detector's velocity noise for the tracker, m/s; 'measured' "
                    "(default: the model's mAVE on 40 simulated val keyframes, under a "
-                   "minute) or 'tracker' (the tracker config's 1 m/s)")
+                   "minute), 'measured-per-class' (each class's AVE there, the mean for "
+                   "classes without one) or 'tracker' (the tracker config's 1 m/s)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sim)
@@ -120,13 +121,15 @@ def parse_score_threshold(text: str) -> ScoreThreshold:
 
 
 def parse_vel_sigma(text: str) -> float | str | None:
-    """``--vel-sigma``: m/s, ``measured`` or ``tracker`` (None: the tracker config's)."""
-    if text in ("measured", "tracker"):
+    """``--vel-sigma``: m/s, ``measured``, ``measured-per-class`` or ``tracker`` (None: the
+    tracker config's)."""
+    if text in ("measured", "measured-per-class", "tracker"):
         return None if text == "tracker" else text
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected m/s, 'measured' or 'tracker', got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected m/s, 'measured', 'measured-per-class' or 'tracker', got {text!r}") from None
     if not value > 0:
         raise argparse.ArgumentTypeError(f"velocity noise must be positive m/s, got {text}")
     return value

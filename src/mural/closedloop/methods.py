@@ -21,6 +21,7 @@ import numpy as np
 
 from mural.closedloop.score import ScoreThreshold
 from mural.closedloop.sensing import Keyframe
+from mural.closedloop.tracker import ClassNoise, VelocityNoise
 from mural.types import PointCloudError
 
 DEFAULT_ORACLE_MS = 50.0
@@ -68,7 +69,7 @@ class JobOutcome:
     resolution: str  # pillar size name, or the method's label
     deadline_met: bool
     reason: str = ""
-    vel_sigma: float | None = None  # m/s: noise of the boxes' velocities (None: the tracker's)
+    vel_sigma: VelocityNoise | None = None  # m/s: of the boxes' velocities (None: the tracker's)
     # boxes (J, 9) under the score threshold but at least the method's association score: they
     # may keep a track alive but never start one (see RuntimeMethod.association_score)
     tentative: np.ndarray = field(default_factory=lambda: np.zeros((0, 9)))
@@ -89,7 +90,7 @@ class RuntimeMethod:
     detector: Any
     name: str
     score_threshold: ScoreThreshold = ScoreThreshold(DEFAULT_SCORE)
-    vel_sigma: float | None = None  # m/s: the model's measured velocity error (see velocity_sigma)
+    vel_sigma: VelocityNoise | None = None  # m/s: the model's measured velocity error (velocity_sigma)
     # ByteTrack's second association: a box scoring at least this but under the threshold goes
     # to the tracker as tentative (None: dropped, as before 2026-12-22). At 0.4 m the drive
     # model reads a pedestrian stepping out or a truck pulling out from behind cover at 0.1-0.3
@@ -188,19 +189,26 @@ def device_factor_for(latency: Any, finest_ms: float, model: Any = None,
     return finest_ms / 1e3 / seconds
 
 
-def velocity_sigma(model: Any, scenes: int = 4, frames: int = 10) -> float:
+def velocity_sigma(model: Any, scenes: int = 4, frames: int = 10,
+                   per_class: bool = False) -> VelocityNoise:
     """The model's velocity error (m/s): the devkit's mAVE at its finest trained resolution on
     simulated val keyframes. The tracker weighs the detector's velocities by it: the small
     reference models learn velocity poorly (mAVE of several m/s), and trusting their
     near-zero velocity for a crossing truck hides its approach until it is in the lane.
-    1 m/s (the tracker's default) when the keyframes give no estimate (no true positives)."""
+    1 m/s (the tracker's default) when the keyframes give no estimate (no true positives).
+    ``per_class``: each class's AVE (:class:`ClassNoise`), the mean for classes without one."""
     from mural.data.sim import recipe_frames
     from mural.eval.evaluate import evaluate_model
 
     val = recipe_frames("val", scenes, frames)
     finest = min((r for r in model.resolutions if not r.synthesized), key=lambda r: r.pillar_size)
-    vel = float(evaluate_model(model, val, finest.pillar_size).metrics.tp.vel)
-    return vel if math.isfinite(vel) and vel > 0 else 1.0
+    metrics = evaluate_model(model, val, finest.pillar_size).metrics
+    mean = float(metrics.tp.vel)
+    mean = mean if math.isfinite(mean) and mean > 0 else 1.0
+    if not per_class:
+        return mean
+    return ClassNoise(mean, tuple((c.name, float(c.tp.vel)) for c in metrics.classes
+                                  if math.isfinite(c.tp.vel) and c.tp.vel > 0))
 
 
 #: MURAL's method names: whether its scheduler's candidates include synthesized resolutions.
@@ -210,7 +218,7 @@ MURAL_METHODS = {"mural": True, "mural:trained": False}
 def build_method(spec: str, model: Any = None, latency: Any = None, *, timing: str = "emulated",
                  device_factor: float = 1.0, seed: int = 0,
                  score_threshold: float | str | ScoreThreshold = DEFAULT_SCORE,
-                 vel_sigma: float | None = None,
+                 vel_sigma: VelocityNoise | None = None,
                  association_score: float | None = None) -> ClosedLoopMethod:
     """A method by name (see the module doc); detectors need ``model`` and ``latency``;
     ``score_threshold`` is one score or per class (:class:`ScoreThreshold`);

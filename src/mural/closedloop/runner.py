@@ -33,6 +33,7 @@ from mural.closedloop.scenarios import (
     scenario_sha256,
 )
 from mural.closedloop.score import ScoreThreshold
+from mural.closedloop.tracker import ClassNoise, VelocityNoise
 
 # 2: the planner ignores still tracks beside the ego; 3: and holds vehicles whose speed is
 # within their noise; 4: emulated dense and post follow the attribute path that ran, which
@@ -52,7 +53,7 @@ class SimSetup:
     device_factor: float = 1.0
     score_threshold: ScoreThreshold = ScoreThreshold(DEFAULT_SCORE)
     checkpoint: str | None = None
-    vel_sigma: float | None = None  # m/s: the detector's velocity noise for the tracker
+    vel_sigma: VelocityNoise | None = None  # m/s: the detector's velocity noise for the tracker
     checkpoint_sha256: str | None = None
     association_score: float | None = None  # tentative boxes for the tracker (None: none)
 
@@ -70,7 +71,8 @@ class SimSetup:
                 "timing": self.timing,
                 "device_factor": self.device_factor,
                 "score_threshold": self.score_threshold.describe(),
-                "detector_vel_sigma": self.vel_sigma,
+                "detector_vel_sigma": (self.vel_sigma.describe()
+                                       if isinstance(self.vel_sigma, ClassNoise) else self.vel_sigma),
                 "association_score": self.association_score,
                 "latency_device": getattr(self.latency, "device", None)}
 
@@ -84,8 +86,8 @@ def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | Non
     """The model and latency profile; the device factor is given, or set so that the finest
     resolution's end-to-end p99 takes ``finest_ms`` (emulated timing only). ``vel_sigma`` is
     the detector's velocity noise for the tracker: m/s, ``"measured"`` (the model's mAVE on
-    val keyframes, :func:`~mural.closedloop.methods.velocity_sigma`) or None (the tracker
-    config's). ``score_threshold``: one score or per class (:class:`ScoreThreshold`);
+    val keyframes, :func:`~mural.closedloop.methods.velocity_sigma`), ``"measured-per-class"``
+    (each class's AVE there) or None (the tracker config's). ``score_threshold``: one score or per class (:class:`ScoreThreshold`);
     ``association_score``: :attr:`~mural.closedloop.methods.RuntimeMethod.association_score`."""
     score_threshold = ScoreThreshold.parse(score_threshold)
     check_association_score(association_score)
@@ -105,10 +107,11 @@ def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | Non
         factor = float(device_factor)
     elif finest_ms is not None and latency is not None and timing == "emulated":
         factor = device_factor_for(latency, finest_ms, model, reference_cloud())
-    if vel_sigma == "measured":
-        vel_sigma = velocity_sigma(model)
+    if vel_sigma in ("measured", "measured-per-class"):
+        vel_sigma = velocity_sigma(model, per_class=vel_sigma == "measured-per-class")
     elif isinstance(vel_sigma, str):
-        raise ValueError(f"vel_sigma: m/s, 'measured' or None, got {vel_sigma!r}")
+        raise ValueError(f"vel_sigma: m/s, 'measured', 'measured-per-class' or None, "
+                         f"got {vel_sigma!r}")
     return SimSetup(model, latency, timing, factor, score_threshold, str(checkpoint), vel_sigma,
                     sha256_file(Path(checkpoint)), association_score)
 

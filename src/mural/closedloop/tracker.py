@@ -27,6 +27,7 @@ sure of pulls its track harder than one it barely kept. Tentative boxes keep the
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -63,16 +64,37 @@ class TrackerConfig:
                              f"0 <= score_noise_ref < 1; got {self}")
 
 
+@dataclass(frozen=True)
+class ClassNoise:
+    """A detector's velocity noise (m/s) per class, ``default`` for the classes it has none
+    for: a model's velocity error differs by class (the small drive model's devkit AVE is 0.9
+    m/s for pedestrians and 6.7 for buses), and one mean over them under-trusts the classes
+    it reads well."""
+
+    default: float
+    per_class: tuple[tuple[str, float], ...] = ()
+
+    def of(self, name: str) -> float:
+        return dict(self.per_class).get(name, self.default)
+
+    def describe(self) -> dict[str, Any]:
+        return {"default": self.default, "per_class": dict(self.per_class)}
+
+
+#: m/s for every box, or per class
+VelocityNoise = float | ClassNoise
+
+
 @dataclass
 class Observation:
     """World-frame detections of one frame: boxes (K, 9), class names, scores, time, and the
-    detector's velocity noise (m/s; None: the tracker config's ``vel_sigma``)."""
+    detector's velocity noise (m/s, one or per class; None: the tracker config's ``vel_sigma``)."""
 
     boxes: np.ndarray
     names: list[str]
     scores: np.ndarray
     time: float
-    vel_sigma: float | None = None
+    vel_sigma: VelocityNoise | None = None
     tentative: np.ndarray = field(default_factory=lambda: np.zeros((0, 9)))  # (J, 9)
 
 
@@ -189,23 +211,29 @@ class Tracker:
     def update(self, obs: Observation) -> None:
         """Predict every track to the observation's time, associate, update, spawn, prune."""
         t = obs.time
-        vel_sigma = self.config.vel_sigma if obs.vel_sigma is None else obs.vel_sigma
+        noise = self.config.vel_sigma if obs.vel_sigma is None else obs.vel_sigma
+
+        def vel_sigma(name: str) -> float:
+            return noise.of(name) if isinstance(noise, ClassNoise) else noise
+
         for tr in self.tracks:
             self._predict(tr, t)
         boxes = np.asarray(obs.boxes, np.float64).reshape(-1, 9)
         matched = self._associate(list(range(len(self.tracks))), boxes, t, self.config.gate)
         for r, c in matched:
-            self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma, obs.scores[c])
+            self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma(obs.names[c]),
+                         obs.scores[c])
         left = sorted(set(range(len(self.tracks))) - {r for r, _ in matched})
         if self.config.tentative_confirms_only:
             left = [r for r in left if self.tracks[r].hits < self.config.min_hits]
         tentative = np.asarray(obs.tentative, np.float64).reshape(-1, 9)
         for r, c in self._associate(left, tentative, t, self.config.tentative_gate):
-            self._update_state(self.tracks[r], tentative[c], t, vel_sigma, velocity=False)
+            self._update_state(self.tracks[r], tentative[c], t, vel_sigma(self.tracks[r].name),
+                               velocity=False)
         used = {c for _, c in matched}
         for j in range(len(boxes)):
             if j not in used:
-                self._new(boxes[j], obs.names[j], t, vel_sigma)
+                self._new(boxes[j], obs.names[j], t, vel_sigma(obs.names[j]))
         self.tracks = [tr for tr in self.tracks if t - tr.last_update <= self.config.max_age]
 
     def _associate(self, rows: list[int], boxes: np.ndarray, t: float,
