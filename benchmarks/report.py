@@ -533,6 +533,14 @@ def collision_anatomy_section(d: dict) -> list[str]:
                 x["hazard"]["collisions"]) for m, x in d["methods"].items()}
     lines += ["", "Collisions that came after a confirmed track with room to stop: "
               + ", ".join(f"{m} {k} of {n}" for m, (k, n) in late.items()) + "."]
+    reads = [a.get("read_as") or "unknown" for a in rows
+             if a["method"] == "mural" and a["verdict"] == VERDICTS[-1]]
+    if reads:
+        lines += ["", "How the planner read the hazard's track on most plan steps from its "
+                  "confirmation to the stop, in MURAL's collisions of that kind: "
+                  + ", ".join(f"{r} {reads.count(r)}" for r in dict.fromkeys(reads))
+                  + " (held still: the walking-pace rule, or a vehicle's speed within its "
+                  "noise; moving clear: extrapolated, but not into the corridor)."]
     mural = [a for a in rows if a["method"] == "mural"]
     if mural:
         lines += ["", "MURAL's collisions (s of sim time; brake / left: the metres a full "
@@ -675,6 +683,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/soup67/synth8.safetensors`, `profile_b_eight_slots.json`: the "
      "average of drive6's and drive7's weights (`benchmarks/average_weights.py`, a model "
      "soup), the eight sizes of drive5's row"),
+    ("per_class_vel_selection/haz", "per_class_vel_selection/dense",
+     "`--vel-sigma measured-per-class`: the tracker weighs each box's velocity by its "
+     "class's measured AVE (on the same val keyframes as `measured`, recorded in the runs' "
+     "setup) instead of the mean over classes"),
     ("soup567_eight_selection/haz", "soup567_eight_selection/dense",
      "`--checkpoint runs/soup567/synth8.safetensors`, `profile_b_eight_slots.json`: the "
      "average of drive5's, drive6's and drive7's weights, the eight sizes of drive5's row"),

@@ -18,7 +18,7 @@ from mural.closedloop.anatomy import (
     _on_hazard,
     collision_anatomy,
 )
-from mural.closedloop.loop import DEFAULT_LOOP, LoopConfig, run_closed_loop
+from mural.closedloop.loop import DEFAULT_LOOP, HazardTrack, LoopConfig, run_closed_loop
 from mural.closedloop.methods import Oracle, parse_oracle
 from mural.closedloop.planner import PlannerConfig
 from mural.closedloop.report import summarize, tables_markdown, write_report
@@ -35,11 +35,15 @@ def record(scenario: Scenario, method: Any, config: LoopConfig = DEFAULT_LOOP) -
 
 
 def test_frames_record_the_returns_on_each_hazard_and_its_true_box() -> None:
-    rec = record(blocked_lane(time_limit=2.0), parse_oracle("oracle:50"))
+    rec = record(blocked_lane(time_limit=6.0), parse_oracle("oracle:50"))
     first = rec["trace"]["frames"][0]
     assert first["hazard_points"][0] > 0
     assert first["hazard_boxes"][0][:2] == [40.0, EGO_Y] and first["boxes"][0][:2] == [40.0, EGO_Y]
     assert rec["metrics"]["hazard_starts"] == [0.0]  # a standing car: there from the start
+    reads = [r[0] for r in rec["trace"]["hazard_tracks"]]
+    assert len(reads) == len(rec["trace"]["ego"]) and reads[0] == HazardTrack.NONE
+    assert reads[-1] == HazardTrack.CONFLICT  # it stopped the ego
+    assert HazardTrack.STILL in reads  # before: a standing car, not yet close enough to stop for
 
 
 def test_a_blind_detector_never_detected_the_car_it_hit() -> None:
@@ -64,6 +68,7 @@ def test_a_confirmed_track_the_planner_reads_late_was_stopped_late() -> None:
     assert a is not None and a.verdict == STOPPED_LATE
     assert a.delivered_at < a.confirmed_at < 1.0 < a.stop_at < a.collision_at
     assert a.braking_at_confirmation < a.left_at_confirmation
+    assert a.read_as == HazardTrack.STILL  # a standing car, beyond the planner's lookahead
 
 
 def test_the_detection_is_the_first_run_of_boxes_the_tracker_would_confirm() -> None:
@@ -100,6 +105,11 @@ def test_no_anatomy_without_a_hazard_collision_or_for_records_made_before_sighti
     old = record(blocked_lane(), Oracle(0.05, min_points=10**9))
     del old["metrics"]["collision_hazard"]
     assert collision_anatomy(old) is None
+    config = dataclasses.replace(DEFAULT_LOOP, planner=PlannerConfig(lookahead=0.5))
+    unread = record(blocked_lane(), parse_oracle("oracle:50"), config)
+    del unread["trace"]["hazard_tracks"]  # recorded before the loop kept the planner's reading
+    a = collision_anatomy(unread)
+    assert a is not None and a.verdict == STOPPED_LATE and a.read_as is None
 
 
 def test_the_report_lists_each_collision_counts_the_verdicts_and_draws_the_chains(

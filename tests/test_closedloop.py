@@ -308,8 +308,8 @@ def test_track_speed_sigma_shrinks_with_updates() -> None:
 
 def _car(x: float, y: float, vx: float = 0.0, vy: float = 0.0, length: float = 4.6,
          width: float = 1.9, yaw: float = 0.0, speed_sigma: float = 0.0,
-         name: str = "car", hits: int = 20) -> TrackView:
-    return TrackView(0, x, y, vx, vy, length, width, yaw, name, speed_sigma, hits)
+         name: str = "car", hits: int = 20, uid: int = 0) -> TrackView:
+    return TrackView(uid, x, y, vx, vy, length, width, yaw, name, speed_sigma, hits)
 
 
 def test_planner_stops_for_the_corridor_not_beside_it() -> None:
@@ -325,6 +325,11 @@ def test_planner_stops_for_the_corridor_not_beside_it() -> None:
     crossing = plan(ego, route, [_car(14.0, EGO_Y - 6.0, vy=4.0)], 8.0)
     assert plan(ego, route, [_car(14.0, EGO_Y - 6.0)], 8.0).reason == "cruise"
     assert crossing.reason == "stop"
+    # the tracks a stop is for: the standing car and the crossing one alike, not the one beside
+    both = plan(ego, route, [_car(15.0, EGO_Y, uid=1), _car(14.0, EGO_Y - 6.0, vy=4.0, uid=2),
+                             _car(15.0, EGO_Y + 3.5, uid=3)], 8.0)
+    assert both.stopping_uids == (1, 2) and both.conflict_uids == (2,)  # a hold: moving only
+    assert beside.stopping_uids == ()
 
 
 def test_planner_holds_slow_tracks_still() -> None:

@@ -25,7 +25,10 @@ the first link from which it would not have: ``detected too late`` (a shorter la
 earlier detection was needed), ``confirmed too late`` (the tracker's confirmation cost it),
 or, when even the confirmation left room, ``tracked in time, stopped late``: the time went
 in reading the track as a conflict (its box and velocity lagging the manoeuvre, as a cutting-
-in car's do, or the planner's rules). The check stops the ego on its recorded path and leaves
+in car's do, or the planner's rules). ``read_as`` says how the planner read the hazard's track
+on most plan steps from the confirmation to the stop (the loop records it per step): held
+still (the walking-pace rule, or a vehicle's speed within its noise), moving clear of the
+corridor, or no confirmed track on it at all. The check stops the ego on its recorded path and leaves
 the hazard as it moved, so "would have stopped" is necessary for avoiding the hit, not
 sufficient (a pedestrian can walk into a stopped car).
 """
@@ -75,6 +78,10 @@ class CollisionAnatomy:
     braking_at_confirmation: float | None
     left_at_confirmation: float | None
     verdict: str
+    # how the planner read the hazard's track on most plan steps from the confirmation to the
+    # stop (or the hit): loop.HazardTrack's none, held still, moving clear (None: no window,
+    # or a record made before the loop kept it)
+    read_as: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -111,9 +118,10 @@ def collision_anatomy(record: dict[str, Any]) -> CollisionAnatomy | None:
         verdict = CONFIRMED_TOO_LATE
     else:
         verdict = STOPPED_LATE
-    return CollisionAnatomy(*head, run[0]["t_start"], t_d, run[0]["resolution"], t_k,
-                            _first_stop(trace, t_d, t_c), brake_d, left_d, brake_k, left_k,
-                            verdict)
+    stop = _first_stop(trace, t_d, t_c)
+    read = _read_as(trace, hazard, t_k, stop if stop is not None else t_c) if t_k else None
+    return CollisionAnatomy(*head, run[0]["t_start"], t_d, run[0]["resolution"], t_k, stop,
+                            brake_d, left_d, brake_k, left_k, verdict, read)
 
 
 def _settings(record: dict[str, Any]) -> tuple[float, int, float, float]:
@@ -184,6 +192,17 @@ def _first_stop(trace: dict[str, Any], t0: float, t1: float) -> float | None:
         if t0 - 1e-9 <= t <= t1 and reason == "stop":
             return float(t)
     return None
+
+
+def _read_as(trace: dict[str, Any], hazard: int, t0: float, t1: float) -> str | None:
+    """The planner's most frequent reading of the hazard's track on the plan steps in
+    [t0, t1) (see ``read_as``)."""
+    reads = trace.get("hazard_tracks")
+    if not reads:
+        return None
+    window = [r[hazard] for (t, *_), r in zip(trace["ego"], reads, strict=True)
+              if t0 - 1e-9 <= t < t1 - 1e-9]
+    return max(dict.fromkeys(window), key=window.count) if window else None
 
 
 def anatomies(records: list[dict[str, Any]]) -> list[CollisionAnatomy]:

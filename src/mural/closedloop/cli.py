@@ -34,9 +34,10 @@ MS milliseconds). One JSON per run under OUT/runs, with its per-frame trace (dea
 resolution and why the scheduler chose it, latency, boxes) and the planner's command at each
 step; finished runs are skipped, so a killed command resumes. Then OUT/closed_loop.json,
 closed_loop.md (tables) and closed_loop_strip.png. Both list each hazard collision link by
-link: when the hazard started, when a detection first lay on it and reached the tracker, when
-the planner first stopped, and whether a full brake from that first delivery could still have
-stopped short (if so, the detection came in time and the tracker or planner lost the time).
+link (closed_loop_collisions.png draws them): when the hazard started, when a detection first
+lay on it and reached the tracker, when the tracker could confirm it, when the planner first
+stopped, and the first of these links from which a full brake could no longer have stopped
+short: detected too late, confirmed too late, or tracked in time but stopped late.
 """
 
 

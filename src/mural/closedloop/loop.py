@@ -24,7 +24,7 @@ import numpy as np
 
 from mural.closedloop.collision import overlapping
 from mural.closedloop.methods import ClosedLoopMethod, DetectionJob, JobOutcome
-from mural.closedloop.planner import PlannerConfig, SpeedCommand, plan
+from mural.closedloop.planner import VULNERABLE, PlannerConfig, SpeedCommand, held_still, plan
 from mural.closedloop.route import pure_pursuit
 from mural.closedloop.scenarios import Scenario
 from mural.closedloop.sensing import (
@@ -36,7 +36,7 @@ from mural.closedloop.sensing import (
     points_per_object,
     target_index,
 )
-from mural.closedloop.tracker import Observation, Tracker, TrackerConfig
+from mural.closedloop.tracker import Observation, Tracker, TrackerConfig, TrackView
 from mural.closedloop.vehicle import (
     DEFAULT_PARAMS,
     VehicleParams,
@@ -155,16 +155,29 @@ class RunMetrics:
                 for k, v in d.items()}
 
 
+class HazardTrack:
+    """How the planner read a hazard's track at one plan step (RunTrace.hazard_tracks)."""
+
+    NONE = "none"  # no confirmed track on it
+    STILL = "held still"  # held where it is: walking pace, or a vehicle within its speed noise
+    CLEAR = "moving clear"  # extrapolated, but no conflict of its own in the corridor
+    CONFLICT = "conflict"  # it stops the ego
+
+
 @dataclass
 class RunTrace:
     frames: list[FrameRecord] = field(default_factory=list)
     ego: list[list[float]] = field(default_factory=list)  # t, x, y, yaw, v (plan rate)
     commands: list[str] = field(default_factory=list)  # planner reason per ego sample
+    # per ego sample and scenario hazard: how the planner read the confirmed track on it
+    # (HazardTrack: none, held still, moving clear, conflict; for closedloop.anatomy)
+    hazard_tracks: list[list[str]] = field(default_factory=list)
     snapshots: list[Snapshot] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return {"frames": [asdict(f) for f in self.frames], "ego": self.ego,
-                "commands": self.commands, "snapshots": [asdict(s) for s in self.snapshots]}
+                "commands": self.commands, "hazard_tracks": self.hazard_tracks,
+                "snapshots": [asdict(s) for s in self.snapshots]}
 
 
 @dataclass
@@ -325,6 +338,26 @@ class ClosedLoop:
         self.trace.ego.append([round(t, 3), round(e.x, 3), round(e.y, 3), round(e.yaw, 4),
                                round(e.v, 3)])
         self.trace.commands.append(self.command.reason)
+        self.trace.hazard_tracks.append(self._hazard_tracks(t, tracks))
+
+    def _hazard_tracks(self, t: float, tracks: list[TrackView]) -> list[str]:
+        """Per hazard: how the planner read the confirmed track nearest its true centre (of
+        the same kind of road user, within fp_match_dist), or ``none``."""
+        truth = self._truth(t)
+        still = held_still(tracks, self.sc.route, self.cfg.planner)
+        out = []
+        for r in self.hazard_rows:
+            vulnerable = self.names[r] in VULNERABLE
+            near = [(math.hypot(tr.x - truth[r, 0], tr.y - truth[r, 1]), k)
+                    for k, tr in enumerate(tracks) if (tr.name in VULNERABLE) == vulnerable]
+            d, k = min(near, default=(math.inf, -1))
+            if d > self.cfg.fp_match_dist:
+                out.append(HazardTrack.NONE)
+            elif tracks[k].uid in self.command.stopping_uids:
+                out.append(HazardTrack.CONFLICT)
+            else:
+                out.append(HazardTrack.STILL if still[k] else HazardTrack.CLEAR)
+        return out
 
     def _metrics(self, completed_at: float | None, collided: int | None,
                  collision_at: float | None, t_end: float, speeds: list[float],

@@ -111,7 +111,8 @@ class SpeedCommand:
     v_allowed: float  # m/s
     reason: str  # "cruise", "caution", "creep", "stop"
     conflict_gap: float | None = None  # m from the front bumper to the nearest conflict
-    conflict_uids: tuple[int, ...] = ()  # on a stop: tracks in conflict by their own boxes
+    conflict_uids: tuple[int, ...] = ()  # on a stop: moving tracks in conflict by their own boxes
+    stopping_uids: tuple[int, ...] = ()  # on a stop: every track it stops for
 
 
 @dataclass(frozen=True)
@@ -148,6 +149,14 @@ def _predict(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> _Exte
     half_s = 0.5 * (ln * np.abs(np.cos(rel)) + wd * np.abs(np.sin(rel)))
     half_d = 0.5 * (ln * np.abs(np.sin(rel)) + wd * np.abs(np.cos(rel)))
     return _Extents(s, d, half_s, half_d, still, along)
+
+
+def held_still(tracks: list[TrackView], route: Route, cfg: PlannerConfig) -> np.ndarray:
+    """(N,) bool: the tracks the planner holds where they are (not extrapolated; see the
+    module doc), as :func:`plan` reads them."""
+    if not tracks:
+        return np.zeros(0, dtype=bool)
+    return _predict(tracks, route, cfg).still
 
 
 def _sizing_yaw(track: TrackView, heading: float, narrowest: bool) -> float:
@@ -206,7 +215,7 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
     cx, cy = centre(ego, params)
     s_ego = float(route.frenet(np.array([cx, cy]))[0])
     front = s_ego + params.length / 2
-    v_allowed, reason, gap_min, uids = target_speed, "cruise", None, ()
+    v_allowed, reason, gap_min, uids, stopping = target_speed, "cruise", None, (), ()
     if tracks:
         ext = _predict(tracks, route, cfg)
         near_end = ext.s - ext.half_s[:, None]  # (T, S) nearest point along the route
@@ -226,6 +235,7 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         creep = conflict & _creepable(tracks, ext, corridor, cfg)[:, None]
         stop = conflict & ~creep
         if stop.any():
+            stopping = tuple(t.uid for t, c in zip(tracks, stop.any(axis=1), strict=True) if c)
             gap_min = float(np.min(np.where(stop, near_end - front, np.inf)))
             v_stop = _stop_speed(gap_min, cfg)
             if v_stop < v_allowed:
@@ -251,4 +261,4 @@ def plan(ego: VehicleState, route: Route, tracks: list[TrackView], target_speed:
         free = gap_min - cfg.stop_gap
         accel = -cfg.max_decel if free <= 0.1 else -min(ego.v**2 / (2 * free), cfg.max_decel)
     return SpeedCommand(max(accel, -cfg.max_decel), v_allowed, reason, gap_min,
-                        uids if reason == "stop" else ())
+                        uids if reason == "stop" else (), stopping if reason == "stop" else ())

@@ -220,7 +220,8 @@ def collision_rows(collisions: Sequence[dict[str, Any]]) -> list[str]:
     """A markdown table of :mod:`mural.closedloop.anatomy` chains, one row each."""
     out = ["| Method | Scenario | Seed | Start | Visible | Detected | Delivered (size) | "
            "Confirmed | Stop | Hit (m/s) | Brake / left at delivery (m) | at confirmation (m) | "
-           "Verdict |", "|---|---|---:|---:|---:|---:|---|---:|---:|---|---|---|---|"]
+           "Verdict | Read until the stop as |",
+           "|---|---|---:|---:|---:|---:|---|---:|---:|---|---|---|---|---|"]
     for a in collisions:
         size = f" ({a['resolution']})" if a["resolution"] else ""
         out.append(f"| {a['method']} | {a['scenario']} | {a['seed']} | "
@@ -230,7 +231,7 @@ def collision_rows(collisions: Sequence[dict[str, Any]]) -> list[str]:
                    f"{a['collision_at']:.2f} ({a['collision_speed']:.1f}) | "
                    f"{_brake(a['braking_at_delivery'], a['left_at_delivery'])} | "
                    f"{_brake(a['braking_at_confirmation'], a['left_at_confirmation'])} | "
-                   f"{a['verdict']} |")
+                   f"{a['verdict']} | {a.get('read_as') or '-'} |")
     return out
 
 

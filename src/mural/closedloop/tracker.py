@@ -67,9 +67,11 @@ class TrackerConfig:
 @dataclass(frozen=True)
 class ClassNoise:
     """A detector's velocity noise (m/s) per class, ``default`` for the classes it has none
-    for: a model's velocity error differs by class (the small drive model's devkit AVE is 0.9
-    m/s for pedestrians and 6.7 for buses), and one mean over them under-trusts the classes
-    it reads well."""
+    for: a model's velocity error differs by class (the drive model's devkit AVE is 0.9 m/s for
+    pedestrians and 6.7 for buses: the setup of benchmarks/results/per_class_vel_selection/),
+    and one mean over them under-trusts the classes it reads well. It did not help that model
+    in the closed loop: 9 hazard collisions of 60 on the selection seeds against 6 (the same
+    folder)."""
 
     default: float
     per_class: tuple[tuple[str, float], ...] = ()
