@@ -95,7 +95,8 @@ def _loop_config(args: argparse.Namespace) -> LoopConfig:
                                     use_velocity=not args.no_detector_velocity,
                                     score_noise=args.score_noise,
                                     score_noise_ref=args.score_noise_ref,
-                                    score_noise_velocity=not args.score_noise_positions_only),
+                                    score_noise_velocity=not args.score_noise_positions_only,
+                                    accel_sigma=args.accel_sigma),
         planner=dataclasses.replace(DEFAULT_LOOP.planner, young_hits=args.young_hits))
 
 
@@ -136,6 +137,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--score-noise-positions-only", action="store_true",
                     help="with --score-noise, scale the position noise only: the velocity "
                     "noise stays --vel-sigma (TrackerConfig.score_noise_velocity off)")
+    ap.add_argument("--accel-sigma", type=float, default=DEFAULT_LOOP.tracker.accel_sigma,
+                    help="the tracker's process noise, m/s^2 of white acceleration: how fast "
+                    "a track's velocity may follow a manoeuvre (TrackerConfig.accel_sigma; "
+                    f"default {DEFAULT_LOOP.tracker.accel_sigma})")
     ap.add_argument("--young-hits", type=int, default=DEFAULT_LOOP.planner.young_hits,
                     help="vehicle tracks with fewer updates are not held still by their speed "
                     f"noise (PlannerConfig.young_hits; default {DEFAULT_LOOP.planner.young_hits}"

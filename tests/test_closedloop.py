@@ -469,6 +469,8 @@ def test_tracker_keeps_the_latest_yaws() -> None:
     assert view.recent_yaws == (3.1, -1.0) and view.yaw == -1.0
     with pytest.raises(ValueError, match="yaw_history"):
         TrackerConfig(yaw_history=0)
+    with pytest.raises(ValueError, match="accel_sigma > 0"):
+        TrackerConfig(accel_sigma=-3.0)
 
 
 def test_planner_holds_a_vehicle_whose_speed_is_within_its_noise() -> None:

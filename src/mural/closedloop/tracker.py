@@ -57,10 +57,10 @@ class TrackerConfig:
 
     def __post_init__(self) -> None:
         if (self.min_hits < 1 or not self.gate > 0 or not self.tentative_gate > 0
-                or not self.max_age > 0 or self.yaw_history < 1
+                or not self.max_age > 0 or not self.accel_sigma > 0 or self.yaw_history < 1
                 or not 0 < self.score_noise_floor <= 1 or not 0 <= self.score_noise_ref < 1):
             raise ValueError("TrackerConfig: min_hits >= 1, gate > 0, tentative_gate > 0, "
-                             f"max_age > 0, yaw_history >= 1, 0 < score_noise_floor <= 1 and "
+                             f"max_age > 0, accel_sigma > 0, yaw_history >= 1, 0 < score_noise_floor <= 1 and "
                              f"0 <= score_noise_ref < 1; got {self}")
 
 
