@@ -683,6 +683,9 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/soup67/synth8.safetensors`, `profile_b_eight_slots.json`: the "
      "average of drive6's and drive7's weights (`benchmarks/average_weights.py`, a model "
      "soup), the eight sizes of drive5's row"),
+    ("accel6_selection/haz", "accel6_selection/dense",
+     "`--accel-sigma 6`: the tracker's process noise (white acceleration) 6 m/s^2 instead of "
+     "3, so that a track's velocity follows a manoeuvre's start sooner"),
     ("per_class_vel_selection/haz", "per_class_vel_selection/dense",
      "`--vel-sigma measured-per-class`: the tracker weighs each box's velocity by its "
      "class's measured AVE (on the same val keyframes as `measured`, recorded in the runs' "
@@ -834,6 +837,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "soup67_eight_selection"),
     ("soup of drive5, drive6 and drive7, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
      "soup567_eight_selection"),
+    ("the shipped model, the tracker's process noise doubled (`--accel-sigma 6`)",
+     "accel6_selection"),
 )
 
 
@@ -848,9 +853,10 @@ def retrained_eval_section(d: dict) -> list[str]:
     selection = _load("association_selection/base_haz")
     shipped_more = _load("closed_loop_seeds10_29/closed_loop")
     when = ", ".join(f"{name} {haz['created']}" for name, _, haz, _, _ in runs)
-    lines = ["## Closed loop: the retrained drive models on the evaluation's seeds "
-             "(`benchmarks/closed_loop.py --checkpoint runs/RUN/synth*.safetensors "
-             "--force-latency`)", "",
+    lines = ["## Closed loop: the retrained drive models (and other candidates) on the "
+             "evaluation's seeds (`benchmarks/closed_loop.py --checkpoint "
+             "runs/RUN/synth*.safetensors --force-latency`, `benchmarks/closed_loop_candidate.py`)",
+             "",
              f"_Measured {when}; MURAL (and, in dense urban, fixed 0.25 m of the same "
              "checkpoint and profile), the shipped setup otherwise (the committed profile "
              "unless the row names another), each after passing the selection rule "
