@@ -343,8 +343,9 @@ class ClosedLoop:
     def _hazard_tracks(self, t: float, tracks: list[TrackView]) -> list[str]:
         """Per hazard: how the planner read the confirmed track nearest its true centre (of
         the same kind of road user, within fp_match_dist), or ``none``."""
+        if not self.hazard_rows:
+            return []
         truth = self._truth(t)
-        still = held_still(tracks, self.sc.route, self.cfg.planner)
         out = []
         for r in self.hazard_rows:
             vulnerable = self.names[r] in VULNERABLE
@@ -355,8 +356,9 @@ class ClosedLoop:
                 out.append(HazardTrack.NONE)
             elif tracks[k].uid in self.command.stopping_uids:
                 out.append(HazardTrack.CONFLICT)
-            else:
-                out.append(HazardTrack.STILL if still[k] else HazardTrack.CLEAR)
+            else:  # the planner's rule for one track depends on that track alone
+                still = held_still([tracks[k]], self.sc.route, self.cfg.planner)[0]
+                out.append(HazardTrack.STILL if still else HazardTrack.CLEAR)
         return out
 
     def _metrics(self, completed_at: float | None, collided: int | None,

@@ -87,8 +87,9 @@ def load_sim_setup(checkpoint: str | Path | None, latency_path: str | Path | Non
     resolution's end-to-end p99 takes ``finest_ms`` (emulated timing only). ``vel_sigma`` is
     the detector's velocity noise for the tracker: m/s, ``"measured"`` (the model's mAVE on
     val keyframes, :func:`~mural.closedloop.methods.velocity_sigma`), ``"measured-per-class"``
-    (each class's AVE there) or None (the tracker config's). ``score_threshold``: one score or per class (:class:`ScoreThreshold`);
-    ``association_score``: :attr:`~mural.closedloop.methods.RuntimeMethod.association_score`."""
+    (each class's AVE there) or None (the tracker config's). ``score_threshold``: one score
+    or per class (:class:`ScoreThreshold`); ``association_score``:
+    :attr:`~mural.closedloop.methods.RuntimeMethod.association_score`."""
     score_threshold = ScoreThreshold.parse(score_threshold)
     check_association_score(association_score)
     if checkpoint is None:

@@ -60,8 +60,8 @@ class TrackerConfig:
                 or not self.max_age > 0 or not self.accel_sigma > 0 or self.yaw_history < 1
                 or not 0 < self.score_noise_floor <= 1 or not 0 <= self.score_noise_ref < 1):
             raise ValueError("TrackerConfig: min_hits >= 1, gate > 0, tentative_gate > 0, "
-                             f"max_age > 0, accel_sigma > 0, yaw_history >= 1, 0 < score_noise_floor <= 1 and "
-                             f"0 <= score_noise_ref < 1; got {self}")
+                             "max_age > 0, accel_sigma > 0, yaw_history >= 1, "
+                             f"0 < score_noise_floor <= 1 and 0 <= score_noise_ref < 1; got {self}")
 
 
 @dataclass(frozen=True)
