@@ -501,7 +501,7 @@ def closed_loop_more_section(d: dict, folder: str) -> list[str]:
 def collision_anatomy_section(d: dict) -> list[str]:
     """Each hazard collision's chain (mural.closedloop.anatomy), counted by verdict per
     method, and MURAL's listed one by one."""
-    from mural.closedloop.anatomy import VERDICTS
+    from mural.closedloop.anatomy import STOPPED_LATE, VERDICTS, verdict_counts
     from mural.closedloop.report import collision_rows
 
     last = d["first_seed"] + d["seeds"] - 1
@@ -522,26 +522,25 @@ def collision_anatomy_section(d: dict) -> list[str]:
              "| method | collisions | " + " | ".join(VERDICTS) +
              " | median delivery to stop (s) |", "|---|---:|" + "---:|" * len(VERDICTS) + "---:|"]
     rows = d["collisions"]
+    counts = verdict_counts(rows)
+    none = dict.fromkeys(VERDICTS, 0)
     for m, x in d["methods"].items():
-        mine = [a for a in rows if a["method"] == m]
-        waits = [a["stop_at"] - a["delivered_at"] for a in mine
-                 if a["stop_at"] is not None and a["delivered_at"] is not None]
+        waits = [a["stop_at"] - a["delivered_at"] for a in rows if a["method"] == m
+                 and a["stop_at"] is not None and a["delivered_at"] is not None]
         lines.append(f"| {m} | {x['hazard']['collisions']}/{x['hazard']['runs']} | "
-                     + " | ".join(str(sum(a["verdict"] == v for a in mine)) for v in VERDICTS)
+                     + " | ".join(map(str, counts.get(m, none).values()))
                      + f" | {_f(statistics.median(waits) if waits else None, '.2f')} |")
-    late = {m: (sum(a["verdict"] == VERDICTS[-1] for a in rows if a["method"] == m),
-                x["hazard"]["collisions"]) for m, x in d["methods"].items()}
     lines += ["", "Collisions that came after a confirmed track with room to stop: "
-              + ", ".join(f"{m} {k} of {n}" for m, (k, n) in late.items()) + "."]
-    reads = [a.get("read_as") or "unknown" for a in rows
-             if a["method"] == "mural" and a["verdict"] == VERDICTS[-1]]
+              + ", ".join(f"{m} {counts.get(m, none)[STOPPED_LATE]} of "
+                          f"{x['hazard']['collisions']}" for m, x in d["methods"].items()) + "."]
+    mural = [a for a in rows if a["method"] == "mural"]
+    reads = [a.get("read_as") or "unknown" for a in mural if a["verdict"] == STOPPED_LATE]
     if reads:
         lines += ["", "How the planner read the hazard's track on most plan steps from its "
                   "confirmation to the stop, in MURAL's collisions of that kind: "
                   + ", ".join(f"{r} {reads.count(r)}" for r in dict.fromkeys(reads))
                   + " (held still: the walking-pace rule, or a vehicle's speed within its "
                   "noise; moving clear: extrapolated, but not into the corridor)."]
-    mural = [a for a in rows if a["method"] == "mural"]
     if mural:
         lines += ["", "MURAL's collisions (s of sim time; brake / left: the metres a full "
                   "brake from that link needs, and what the ego drove from it to the hit):", "",

@@ -205,6 +205,16 @@ def _read_as(trace: dict[str, Any], hazard: int, t0: float, t1: float) -> str | 
     return max(dict.fromkeys(window), key=window.count) if window else None
 
 
+def verdict_counts(collisions: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """Per method (in first-seen order): how many of its collisions had each verdict (as
+    :meth:`CollisionAnatomy.to_dict` dicts)."""
+    out: dict[str, dict[str, int]] = {}
+    for a in collisions:
+        per = out.setdefault(a["method"], dict.fromkeys(VERDICTS, 0))
+        per[a["verdict"]] += 1
+    return out
+
+
 def anatomies(records: list[dict[str, Any]]) -> list[CollisionAnatomy]:
     """Every hazard collision in ``records`` that has a chain, in method, scenario, seed
     order."""

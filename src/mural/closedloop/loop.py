@@ -345,11 +345,11 @@ class ClosedLoop:
         the same kind of road user, within fp_match_dist), or ``none``."""
         if not self.hazard_rows:
             return []
-        truth = self._truth(t)
+        truth = boxes_world(self.sc.world, t, np.asarray(self.sc.hazards))  # the hazards only
         out = []
-        for r in self.hazard_rows:
+        for r, box in zip(self.hazard_rows, truth, strict=True):
             vulnerable = self.names[r] in VULNERABLE
-            near = [(math.hypot(tr.x - truth[r, 0], tr.y - truth[r, 1]), k)
+            near = [(math.hypot(tr.x - box[0], tr.y - box[1]), k)
                     for k, tr in enumerate(tracks) if (tr.name in VULNERABLE) == vulnerable]
             d, k = min(near, default=(math.inf, -1))
             if d > self.cfg.fp_match_dist:

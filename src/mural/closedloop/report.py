@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from mural.atomic import atomic_write, atomic_write_json, atomic_write_text
-from mural.closedloop.anatomy import VERDICTS, anatomies
+from mural.closedloop.anatomy import anatomies, verdict_counts
 from mural.closedloop.methods import MURAL_METHODS
 
 FINEST_TOLERANCE = 0.15  # the target: MURAL's median time within 15 % of the finest fixed one
@@ -242,10 +242,8 @@ def _collisions_markdown(collisions: Sequence[dict[str, Any]]) -> list[str]:
     out = ["Hazard collisions link by link (s of sim time; brake / left: the metres a full "
            "brake from that link needs, and what the ego drove from it to the hit; "
            "mural.closedloop.anatomy):", "", *collision_rows(collisions), ""]
-    for m in dict.fromkeys(a["method"] for a in collisions):
-        verdicts = [a["verdict"] for a in collisions if a["method"] == m]
-        out.append(f"- {m}: " + ", ".join(f"{verdicts.count(v)} {v}" for v in VERDICTS
-                                          if v in verdicts))
+    for m, counts in verdict_counts(list(collisions)).items():
+        out.append(f"- {m}: " + ", ".join(f"{n} {v}" for v, n in counts.items() if n))
     return out + [""]
 
 
