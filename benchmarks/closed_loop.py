@@ -93,6 +93,7 @@ def _loop_config(args: argparse.Namespace) -> LoopConfig:
         tracker=dataclasses.replace(DEFAULT_LOOP.tracker,
                                     tentative_confirms_only=args.tentative_confirms_only,
                                     use_velocity=not args.no_detector_velocity,
+                                    velocity_along_only=args.velocity_along_only,
                                     score_noise=args.score_noise,
                                     score_noise_ref=args.score_noise_ref,
                                     score_noise_velocity=not args.score_noise_positions_only,
@@ -125,6 +126,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-detector-velocity", action="store_true",
                     help="the tracker's filter measures positions only, not the detector's "
                     "velocities (TrackerConfig.use_velocity off)")
+    ap.add_argument("--velocity-along-only", action="store_true",
+                    help="the filter measures only the detector velocity's component along the "
+                    "ego's heading; motion across it comes from the positions "
+                    "(TrackerConfig.velocity_along_only)")
     ap.add_argument("--score-noise", action=argparse.BooleanOptionalAction,
                     default=DEFAULT_LOOP.tracker.score_noise,
                     help="a detection's position and velocity noise in the tracker's filter "

@@ -548,6 +548,37 @@ def collision_anatomy_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+def hazard_evidence_section(d: dict, name: str) -> list[str]:
+    """What the boxes and the tracks said of the hazard before the stop, hit or not
+    (mural.closedloop.evidence), per scenario and outcome; the script's picture beside its
+    JSON (``name``.png)."""
+    lines = [f"## What the detector said of the hazard, {d['method']} "
+             "(`benchmarks/hazard_evidence.py`)", "",
+             f"_Measured {d['created']}; every hazard run of `{d['method']}` in "
+             f"`{d['results']}`, run again with `mural.closedloop.evidence.EvidenceLog` "
+             "watching (each ended as its results say). Per run, from the hazard's start to "
+             "the planner's first stop for its track (or the hit), the medians over its "
+             "delivered results: how much farther from the ego's path the box on the hazard "
+             "stood than the truth at its keyframe (lag), and the speed towards the path of "
+             "the truth, of the detector's own velocity and of the confirmed track the planner "
+             "read. The table gives the medians of those over the runs._", "",
+             "| scenario | outcome | runs | never stopped for it | start to stop (s) | box lag (m) "
+             "| true towards path (m/s) | detector's (m/s) | track's (m/s) |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for key, g in d["by_outcome"].items():
+        scenario, outcome = key.split(" ", 1)
+        lines.append(f"| {scenario} | {outcome} | {g['runs']} | {g['never_reacted']} | "
+                     f"{_f(g['reaction_s'], '.2f')} | {_f(g['lag_m'], '.2f')} | "
+                     f"{_f(g['true_toward'], '.2f')} | {_f(g['box_toward'], '.2f')} | "
+                     f"{_f(g['track_toward'], '.2f')} |")
+    if (RESULTS / f"{name}.png").exists():
+        lines += ["", "Each collision's evidence (truth, boxes at their keyframes, the track "
+                  "at each delivery; green: the stop for it, red: the hit):", "",
+                  f"![the hazard's offset from the path and speed towards it before each "
+                  f"collision](../benchmarks/results/{name}.png)"]
+    return [*lines, ""]
+
+
 def _rate_with_interval(k: int, n: int) -> str:
     """``k/n (rate %, low-high %)``: the 95% Wilson score interval, which stays inside 0-100%
     and is not degenerate at 0 collisions, as the normal approximation is."""
@@ -1177,6 +1208,13 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("collision_anatomy/closed_loop", "benchmarks/closed_loop.py --scenarios truck,merge,jaywalker "
      "--methods mural,fixed:0.25,fixed:0.32,fixed:0.5 --seeds 30 --work W --out "
      "benchmarks/results/collision_anatomy", collision_anatomy_section),
+    ("hazard_evidence", "benchmarks/hazard_evidence.py --checkpoint "
+     "reference/mural_pp_drive.safetensors --latency "
+     "benchmarks/results/closed_loop_latency_profile.json --vel-sigma 2.567545307631307",
+     partial(hazard_evidence_section, name="hazard_evidence")),
+    ("hazard_evidence_fixed_0.25", "benchmarks/hazard_evidence.py (as above) --method fixed:0.25 "
+     "--out benchmarks/results/hazard_evidence_fixed_0.25.json",
+     partial(hazard_evidence_section, name="hazard_evidence_fixed_0.25")),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
     ("stage_mix_whatif/eval", "benchmarks/closed_loop.py --latency "

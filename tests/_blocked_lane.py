@@ -1,11 +1,17 @@
-"""A test scene for the closed loop: one car in the ego's lane of a straight street."""
+"""A test scene for the closed loop (one car in the ego's lane of a straight street), and run
+records made on such scenes as the runner writes them."""
 
 from __future__ import annotations
 
+import json
+from typing import Any
+
 import numpy as np
 
+from mural.closedloop.loop import DEFAULT_LOOP, LoopConfig, run_closed_loop
 from mural.closedloop.motion import Scripted
 from mural.closedloop.route import Route
+from mural.closedloop.runner import loop_dict
 from mural.closedloop.scenarios import EGO_Y, Scenario
 from mural.closedloop.vehicle import from_centre
 from mural.data.sim.world import CLASS_MEAN_SIZE, Motion, RoadLayout, World, make_target
@@ -27,3 +33,11 @@ def blocked_lane(obstacle_x: float = 40.0, speed: float = 8.0, time_limit: float
     return Scenario("blocked", "hazard", seed, World(road, [car]),
                     Route.straight(0.0, EGO_Y, 0.0, 100.0), from_centre(0.0, EGO_Y, 0.0, speed),
                     speed, time_limit, (0,), scripted)  # type: ignore[arg-type]
+
+
+def record(scenario: Scenario, method: Any, config: LoopConfig = DEFAULT_LOOP) -> dict[str, Any]:
+    """A run record as the runner writes it (metrics, trace, loop), through JSON as the
+    report reads it."""
+    metrics, trace = run_closed_loop(scenario, method, config)
+    return json.loads(json.dumps({"metrics": metrics.to_dict(), "trace": trace.to_dict(),
+                                  "loop": loop_dict(config)}))

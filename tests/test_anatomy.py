@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-import json
-from typing import Any
 
-from _blocked_lane import blocked_lane
+from _blocked_lane import blocked_lane, record
 from _shared import one_thread  # noqa: F401 - autouse fixture
 
 from mural.closedloop.anatomy import (
@@ -18,20 +16,12 @@ from mural.closedloop.anatomy import (
     _on_hazard,
     collision_anatomy,
 )
-from mural.closedloop.loop import DEFAULT_LOOP, HazardTrack, LoopConfig, run_closed_loop
+from mural.closedloop.loop import DEFAULT_LOOP, HazardTrack
 from mural.closedloop.methods import Oracle, parse_oracle
 from mural.closedloop.planner import PlannerConfig
 from mural.closedloop.report import summarize, tables_markdown, write_report
-from mural.closedloop.runner import loop_dict
-from mural.closedloop.scenarios import EGO_Y, Scenario
+from mural.closedloop.scenarios import EGO_Y
 from mural.closedloop.tracker import TrackerConfig
-
-
-def record(scenario: Scenario, method: Any, config: LoopConfig = DEFAULT_LOOP) -> dict[str, Any]:
-    """A run record as the runner writes it, through JSON as the report reads it."""
-    metrics, trace = run_closed_loop(scenario, method, config)
-    return json.loads(json.dumps({"metrics": metrics.to_dict(), "trace": trace.to_dict(),
-                                  "loop": loop_dict(config)}))
 
 
 def test_frames_record_the_returns_on_each_hazard_and_its_true_box() -> None:

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from _blocked_lane import blocked_lane
+from _blocked_lane import blocked_lane, record
 from _shared import one_thread  # noqa: F401 - autouse fixture
 
 from mural.closedloop.cli import add_sim_parser
@@ -129,6 +129,34 @@ def test_tracker_weighs_detector_velocity_by_the_observations_noise() -> None:
         tr.update(Observation(box, ["truck"], np.ones(1), 0.15 * k, vel_sigma=per_class))
     assert math.isclose(tr.confirmed(0.75)[0].vy, est[3.6])
     assert per_class.of("car") == 0.1 and per_class.describe()["per_class"]["truck"] == 3.6
+
+
+def test_along_only_velocity_leaves_motion_across_the_heading_to_the_positions() -> None:
+    """A truck crossing the ego's heading that the detector reports as still (its velocity
+    across reads zero) while its along-heading velocity reads right: measured along the
+    heading only, the crossing comes from the positions; the along component is still used."""
+    v = np.array([1.0, 6.0])
+    reads = {}
+    for along_only in (False, True):
+        tr = Tracker(TrackerConfig(velocity_along_only=along_only))
+        for k in range(6):
+            t = 0.15 * k
+            xy = np.array([10.0, -12.0]) + v * t
+            box = np.array([[*xy, 0.0, 7.0, 2.5, 3.0, 1.57, 1.0, 0.0]])  # vy read as 0
+            tr.update(Observation(box, ["truck"], np.ones(1), t, vel_sigma=0.5, heading=0.0))
+        (view,) = tr.confirmed(0.75)
+        reads[along_only] = (view.vx, view.vy)
+    assert reads[False][1] < 1.0  # the zero across, trusted at 0.5 m/s, holds the track back
+    assert reads[True][1] > 4.0 and abs(reads[True][0] - 1.0) < 0.3
+    # along another heading the roles turn: x is across, its velocity comes from positions
+    tr = Tracker(TrackerConfig(velocity_along_only=True))
+    box = np.array([[0.0, 0.0, 0.0, 4.5, 1.9, 1.7, 0.0, 2.0, 3.0]])
+    tr.update(Observation(box, ["car"], np.ones(1), 0.0, heading=math.pi / 2))
+    assert np.allclose(tr.tracks[0].x[2:], [0.0, 3.0])  # only the along-heading part kept
+    # without a heading the observation measures both axes as before
+    tr = Tracker(TrackerConfig(velocity_along_only=True))
+    tr.update(Observation(box, ["car"], np.ones(1), 0.0))
+    assert np.allclose(tr.tracks[0].x[2:], [2.0, 3.0])
 
 
 def test_velocity_sigma_per_class_keeps_each_class_with_an_error_and_the_mean_for_others(
@@ -759,9 +787,7 @@ def test_cli_runs_oracle_and_resumes(tmp_path, capsys: pytest.CaptureFixture[str
 
 
 def _record(scenario: Scenario, method, snapshot_every: int = 0) -> dict:  # noqa: ANN001
-    cfg = dataclasses.replace(DEFAULT_LOOP, snapshot_every=snapshot_every)
-    m, tr = run_closed_loop(scenario, method, cfg)
-    return {"metrics": m.to_dict(), "trace": tr.to_dict()}
+    return record(scenario, method, dataclasses.replace(DEFAULT_LOOP, snapshot_every=snapshot_every))
 
 
 def test_report_writes_tables_json_and_strip(tmp_path) -> None:  # noqa: ANN001

@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 
-from mural.closedloop.loop import DEFAULT_LOOP
 from mural.closedloop.planner import VULNERABLE
 
 #: Returns on the hazard in the newest sweep for it to count as visible (the oracle's
@@ -125,12 +124,9 @@ def collision_anatomy(record: dict[str, Any]) -> CollisionAnatomy | None:
 
 
 def _settings(record: dict[str, Any]) -> tuple[float, int, float, float]:
-    """The loop settings the chain depends on: match distance, the tracker's min_hits and
-    max_age, the planner's max_decel (the defaults where a record does not keep its loop)."""
-    loop = record.get("loop")
-    if not loop:
-        d = DEFAULT_LOOP
-        return d.fp_match_dist, d.tracker.min_hits, d.tracker.max_age, d.planner.max_decel
+    """The loop settings the chain depends on, as the run recorded them: match distance, the
+    tracker's min_hits and max_age, the planner's max_decel."""
+    loop = record["loop"]
     return (float(loop["fp_match_dist"]), int(loop["tracker"]["min_hits"]),
             float(loop["tracker"]["max_age"]), float(loop["planner"]["max_decel"]))
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -188,12 +189,17 @@ class _Pending:
     record: FrameRecord
 
 
+#: Called after each delivered result has updated the tracker, with the loop, the sim time
+#: and the observation: what a diagnostic reads of the tracker's state (it must not change it).
+Observer = Callable[["ClosedLoop", float, Observation], None]
+
+
 class ClosedLoop:
     """One run of one method in one scenario; :meth:`run` returns metrics and a trace."""
 
     def __init__(self, scenario: Scenario, method: ClosedLoopMethod,
-                 config: LoopConfig = DEFAULT_LOOP) -> None:
-        self.sc, self.method, self.cfg = scenario, method, config
+                 config: LoopConfig = DEFAULT_LOOP, observer: Observer | None = None) -> None:
+        self.sc, self.method, self.cfg, self.observer = scenario, method, config, observer
         self.sensing = Sensing(scenario.world, sweeps=config.sweeps, seed=scenario.seed)
         self.tracker = Tracker(config.tracker)
         self.targets = target_index(scenario.world)
@@ -275,12 +281,15 @@ class ClosedLoop:
         if p is None or t < p.done - 1e-9:
             return
         out = p.outcome
-        self.tracker.update(Observation(boxes_to_world(out.boxes, p.keyframe.pose),
-                                        list(out.names), out.scores, p.keyframe.time,
-                                        out.vel_sigma,
-                                        boxes_to_world(out.tentative, p.keyframe.pose)))
+        pose = p.keyframe.pose
+        obs = Observation(boxes_to_world(out.boxes, pose), list(out.names), out.scores,
+                          p.keyframe.time, out.vel_sigma, boxes_to_world(out.tentative, pose),
+                          math.atan2(pose[1, 0], pose[0, 0]))
+        self.tracker.update(obs)
         self.trace.frames.append(p.record)
         self.pending = None
+        if self.observer is not None:
+            self.observer(self, t, obs)
 
     # ----- the loop ---------------------------------------------------------------------
 
@@ -399,6 +408,7 @@ class ClosedLoop:
 
 
 def run_closed_loop(scenario: Scenario, method: ClosedLoopMethod,
-                    config: LoopConfig = DEFAULT_LOOP) -> tuple[RunMetrics, RunTrace]:
+                    config: LoopConfig = DEFAULT_LOOP,
+                    observer: Observer | None = None) -> tuple[RunMetrics, RunTrace]:
     """One run (see the module doc); deterministic for a seed when the method's timing is."""
-    return ClosedLoop(scenario, method, config).run()
+    return ClosedLoop(scenario, method, config, observer).run()

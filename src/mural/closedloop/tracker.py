@@ -22,6 +22,14 @@ With ``score_noise`` a confident detection's measurement noise (position and vel
 variance) is the configured one times ``(1 - score) / (1 - score_noise_ref)``, the NSA Kalman
 filter of StrongSORT (Du et al., IEEE TMM 2023) at ``score_noise_ref`` 0: a box the detector is
 sure of pulls its track harder than one it barely kept. Tentative boxes keep the plain noise.
+
+With ``velocity_along_only`` a detection measures only its velocity's component along the
+sensor's heading at the keyframe; a new track's velocity across it starts at zero with
+``init_vel_sigma``. The reference models read motion across the ego's heading as still: on the
+hazards of seeds 0-29, the boxes' speed towards the ego's path was 0.0 m/s for a pedestrian
+stepping out at 1.9 and a truck pulling out at 6.4 (medians over runs, fixed 0.25 m;
+benchmarks/results/hazard_evidence_fixed_0.25.json), and that zero, taken as a measurement at
+every update, pulls a crossing track's velocity back towards it.
 """
 
 from __future__ import annotations
@@ -54,6 +62,9 @@ class TrackerConfig:
     score_noise_velocity: bool = True  # the velocity noise too (False: positions only)
     score_noise_floor: float = 0.1  # the smallest (1 - score) counted
     yaw_history: int = 3  # latest detections' yaws kept per track (the planner's still rule)
+    # measure only the detector velocity's component along the sensor's heading (Observation.
+    # heading); the component across it is left to the positions (see the module doc)
+    velocity_along_only: bool = False
 
     def __post_init__(self) -> None:
         if (self.min_hits < 1 or not self.gate > 0 or not self.tentative_gate > 0
@@ -98,6 +109,7 @@ class Observation:
     time: float
     vel_sigma: VelocityNoise | None = None
     tentative: np.ndarray = field(default_factory=lambda: np.zeros((0, 9)))  # (J, 9)
+    heading: float | None = None  # rad, world frame: the sensor's x axis at ``time``
 
 
 @dataclass
@@ -171,21 +183,36 @@ class Tracker:
         track.p = f @ track.p @ f.T + q
         track.t = t
 
+    def _along(self, heading: float | None) -> np.ndarray | None:
+        """The unit vector the detector's velocity is measured along (None: both axes)."""
+        if not self.config.velocity_along_only or heading is None:
+            return None
+        return np.array([np.cos(heading), np.sin(heading)])
+
     def _measure(self, box: np.ndarray, vel_sigma: float, velocity: bool = True,
-                 score: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 score: float | None = None, heading: float | None = None,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.config
         pos_scale = vel_scale = 1.0
         if c.score_noise and score is not None:
             pos_scale = max(1.0 - float(score), c.score_noise_floor) / (1.0 - c.score_noise_ref)
             vel_scale = pos_scale if c.score_noise_velocity else 1.0
-        if velocity and c.use_velocity and np.isfinite(box[7:9]).all():
-            r = np.diag([pos_scale * c.pos_sigma**2] * 2 + [vel_scale * vel_sigma**2] * 2)
-            return box[[0, 1, 7, 8]], np.eye(4), r
-        return box[:2], np.eye(4)[:2], np.diag([pos_scale * c.pos_sigma**2] * 2)
+        pos_r = [pos_scale * c.pos_sigma**2] * 2
+        if not (velocity and c.use_velocity and np.isfinite(box[7:9]).all()):
+            return box[:2], np.eye(4)[:2], np.diag(pos_r)
+        u = self._along(heading)
+        if u is None:
+            return box[[0, 1, 7, 8]], np.eye(4), np.diag(pos_r + [vel_scale * vel_sigma**2] * 2)
+        h = np.zeros((3, 4))
+        h[0, 0] = h[1, 1] = 1.0
+        h[2, 2:] = u
+        z = np.array([box[0], box[1], float(box[7:9] @ u)])
+        return z, h, np.diag(pos_r + [vel_scale * vel_sigma**2])
 
     def _update_state(self, track: Track, box: np.ndarray, t: float, vel_sigma: float,
-                      velocity: bool = True, score: float | None = None) -> None:
-        z, h, r = self._measure(box, vel_sigma, velocity, score)
+                      velocity: bool = True, score: float | None = None,
+                      heading: float | None = None) -> None:
+        z, h, r = self._measure(box, vel_sigma, velocity, score, heading)
         s = h @ track.p @ h.T + r
         k = track.p @ h.T @ np.linalg.inv(s)
         track.x = track.x + k @ (z - h @ track.x)
@@ -194,17 +221,24 @@ class Tracker:
         track.last_update = t
 
     def _update(self, track: Track, box: np.ndarray, name: str, t: float, vel_sigma: float,
-                score: float) -> None:
-        self._update_state(track, box, t, vel_sigma, score=score)
+                score: float, heading: float | None) -> None:
+        self._update_state(track, box, t, vel_sigma, score=score, heading=heading)
         track.size = 0.7 * track.size + 0.3 * box[3:6]
         track.yaw, track.name = float(box[6]), name
         track.recent_yaws = [*track.recent_yaws, track.yaw][-self.config.yaw_history:]
 
-    def _new(self, box: np.ndarray, name: str, t: float, vel_sigma: float) -> None:
+    def _new(self, box: np.ndarray, name: str, t: float, vel_sigma: float,
+             heading: float | None) -> None:
         c = self.config
-        vel = box[7:9] if c.use_velocity and np.isfinite(box[7:9]).all() else np.zeros(2)
+        measured = c.use_velocity and np.isfinite(box[7:9]).all()
+        vel = box[7:9] if measured else np.zeros(2)
         vs = vel_sigma if c.use_velocity else c.init_vel_sigma
         p = np.diag([c.pos_sigma**2] * 2 + [vs**2] * 2)
+        u = self._along(heading)
+        if measured and u is not None:  # along u as measured; across it unknown
+            across = np.array([-u[1], u[0]])
+            vel = float(box[7:9] @ u) * u
+            p[2:, 2:] = vs**2 * np.outer(u, u) + c.init_vel_sigma**2 * np.outer(across, across)
         self.tracks.append(Track(self.next_uid, np.array([box[0], box[1], *vel], float), p, t,
                                  box[3:6].astype(float), float(box[6]), name, 1, t,
                                  [float(box[6])]))
@@ -224,7 +258,7 @@ class Tracker:
         matched = self._associate(list(range(len(self.tracks))), boxes, t, self.config.gate)
         for r, c in matched:
             self._update(self.tracks[r], boxes[c], obs.names[c], t, vel_sigma(obs.names[c]),
-                         obs.scores[c])
+                         obs.scores[c], obs.heading)
         left = sorted(set(range(len(self.tracks))) - {r for r, _ in matched})
         if self.config.tentative_confirms_only:
             left = [r for r in left if self.tracks[r].hits < self.config.min_hits]
@@ -235,7 +269,7 @@ class Tracker:
         used = {c for _, c in matched}
         for j in range(len(boxes)):
             if j not in used:
-                self._new(boxes[j], obs.names[j], t, vel_sigma(obs.names[j]))
+                self._new(boxes[j], obs.names[j], t, vel_sigma(obs.names[j]), obs.heading)
         self.tracks = [tr for tr in self.tracks if t - tr.last_update <= self.config.max_age]
 
     def _associate(self, rows: list[int], boxes: np.ndarray, t: float,
