@@ -226,6 +226,16 @@ RUNS: dict[str, Run] = {
     # (jaywalker 1, merge 1), dense urban 1.07x fixed 0.25 m; 10/150 in all (jaywalker 8).
     "mural_pp_drive7": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                            extra_caches=DRIVE7_CACHES, record=DRIVE7_RECORD),
+    # drive6 with the velocity weighted as the box (code weights 1 each, CenterPoint's 0.2
+    # for velocity otherwise): benchmarks/hazard_evidence.py found the shipped model's boxes
+    # moving towards the ego's path at 0.1 m/s for a pedestrian stepping out at 1.8 and 0.3
+    # for a truck pulling out at 6.4 (seeds 0-29, hit or not), and its tracks reading the
+    # crossing late from positions. The same start, data and schedule as drive6, so the
+    # weight is the one difference; judged as drive6 was (eight sizes, its profile) by the
+    # rule set before its runs.
+    "mural_pp_drive5v": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
+                            extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
+                            record=DRIVE5_RECORD),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
