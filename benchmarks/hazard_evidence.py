@@ -42,7 +42,7 @@ from mural.closedloop.cli import parse_association_score, parse_score_threshold,
 from mural.closedloop.evidence import EvidenceLog, median_or_none, summarize
 from mural.closedloop.loop import DEFAULT_LOOP, HazardTrack, RunTrace, run_closed_loop
 from mural.closedloop.methods import DEFAULT_ASSOCIATION_SCORE, DEFAULT_SCORE
-from mural.closedloop.runner import SimSetup, load_sim_setup, loop_dict
+from mural.closedloop.runner import SimSetup, load_sim_setup, same_loop
 from mural.closedloop.scenarios import HAZARD_SCENARIOS, build_scenario
 from mural.eval.deadline import machine_info
 from mural.models.checkpoint import CheckpointError
@@ -116,10 +116,9 @@ def check_setup(results: dict[str, Any], setup: SimSetup) -> str | None:
     for key in SETUP_KEYS:
         if have.get(key) != want.get(key):
             return f"{key} {have.get(key)!r}, not {want.get(key)!r}"
-    loops = [dict(results.get("loop", {})), loop_dict(DEFAULT_LOOP)]
-    for loop in loops:
-        loop.pop("snapshot_every", None)
-    return None if loops[0] == loops[1] else "other loop settings than the defaults"
+    if same_loop(results.get("loop", {}), DEFAULT_LOOP):
+        return None
+    return "other loop settings than the defaults"
 
 
 def plot(cases: list[dict[str, Any]], path: Path) -> Path:

@@ -892,6 +892,7 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
         loop_dict,
         run_file,
         run_many,
+        same_loop,
         stale_reason,
     )
     from mural.closedloop.scenarios import scenario_sha256
@@ -917,7 +918,9 @@ def test_a_finished_run_of_another_setup_is_refused_not_mixed_in(tmp_path) -> No
     # planner sized still vehicles by their latest yaw)
     older = json.loads(json.dumps(rec))
     del older["loop"]["planner"]["still_narrowest_yaw"], older["loop"]["tracker"]["yaw_history"]
+    del older["loop"]["tracker"]["velocity_along_only"]
     assert stale_reason(older, setup, DEFAULT_LOOP, "mural", truck) is None
+    assert same_loop(older["loop"], DEFAULT_LOOP) and not same_loop(older["loop"], looser)
     narrow = dataclasses.replace(DEFAULT_LOOP, planner=dataclasses.replace(
         DEFAULT_LOOP.planner, still_narrowest_yaw=True))
     assert "loop settings" in stale_reason(older, setup, narrow, "mural", truck)

@@ -206,10 +206,19 @@ def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig, metho
     for key in () if method.startswith("oracle") else _DETECTOR_SETUP:
         if have.get(key) != want.get(key):
             return f"{key} {have.get(key)!r}, not {want.get(key)!r}"
-    loops = [_with_added_fields(rec.get("loop", {})), loop_dict(config)]
+    if same_loop(rec.get("loop", {}), config):
+        return None
+    return "other loop settings (tracker, planner, vehicle)"
+
+
+def same_loop(recorded: dict[str, Any], config: LoopConfig) -> bool:
+    """Whether a run's recorded loop settings are ``config``'s: settings added since it was
+    recorded count as the value that reproduces it (:data:`ADDED_LOOP_FIELDS`), and the
+    pictures' spacing does not count."""
+    loops = [_with_added_fields(recorded), loop_dict(config)]
     for loop in loops:
-        loop.pop("snapshot_every", None)  # pictures only
-    return None if loops[0] == loops[1] else "other loop settings (tracker, planner, vehicle)"
+        loop.pop("snapshot_every", None)
+    return loops[0] == loops[1]
 
 
 def _warn_on_training_seeds(seeds: Sequence[int]) -> None:
