@@ -723,6 +723,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
     ("soup567_eight_selection/haz", "soup567_eight_selection/dense",
      "`--checkpoint runs/soup567/synth8.safetensors`, `profile_b_eight_slots.json`: the "
      "average of drive5's, drive6's and drive7's weights, the eight sizes of drive5's row"),
+    ("along_velocity_selection/haz", "along_velocity_selection/dense",
+     "`--velocity-along-only`: the tracker measures only the detector velocity's component "
+     "along the ego's heading, the motion across it comes from the positions (the model "
+     "reads crossing motion as still: `hazard_evidence.py`)"),
 )
 
 
@@ -869,6 +873,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "soup567_eight_selection"),
     ("the shipped model, the tracker's process noise doubled (`--accel-sigma 6`)",
      "accel6_selection"),
+    ("the shipped model, the detector's velocity measured along the ego's heading only "
+     "(`--velocity-along-only`)", "along_velocity_selection"),
 )
 
 

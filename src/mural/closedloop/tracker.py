@@ -26,10 +26,13 @@ sure of pulls its track harder than one it barely kept. Tentative boxes keep the
 With ``velocity_along_only`` a detection measures only its velocity's component along the
 sensor's heading at the keyframe; a new track's velocity across it starts at zero with
 ``init_vel_sigma``. The reference models read motion across the ego's heading as still: on the
-hazards of seeds 0-29, the boxes' speed towards the ego's path was 0.0 m/s for a pedestrian
-stepping out at 1.9 and a truck pulling out at 6.4 (medians over runs, fixed 0.25 m;
-benchmarks/results/hazard_evidence_fixed_0.25.json), and that zero, taken as a measurement at
-every update, pulls a crossing track's velocity back towards it.
+hazards of seeds 0-29, the boxes' speed towards the ego's path was at most 0.1 m/s for
+pedestrians stepping out at 1.8-1.9 and trucks pulling out at 6.2-6.4 (medians over runs,
+fixed 0.25 m; benchmarks/results/hazard_evidence_fixed_0.25.json), and that zero, taken as a
+measurement at every update, pulls a crossing track's velocity back towards it. Off by
+default: it did not help MURAL in the closed loop (3 hazard collisions of 30 on the
+evaluation's seeds against 1, dense urban at 1.19x the finest fixed size's median;
+benchmarks/results/along_velocity_selection/).
 """
 
 from __future__ import annotations
