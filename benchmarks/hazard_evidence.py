@@ -42,7 +42,7 @@ from mural.closedloop.cli import parse_association_score, parse_score_threshold,
 from mural.closedloop.evidence import EvidenceLog, median_or_none, summarize
 from mural.closedloop.loop import DEFAULT_LOOP, HazardTrack, RunTrace, run_closed_loop
 from mural.closedloop.methods import DEFAULT_ASSOCIATION_SCORE, DEFAULT_SCORE
-from mural.closedloop.runner import SimSetup, load_sim_setup, same_loop
+from mural.closedloop.runner import DETECTOR_SETUP, SimSetup, load_sim_setup, same_loop
 from mural.closedloop.scenarios import HAZARD_SCENARIOS, build_scenario
 from mural.eval.deadline import machine_info
 from mural.models.checkpoint import CheckpointError
@@ -51,9 +51,6 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-#: setup fields a detector run depends on (as runner.stale_reason compares them)
-SETUP_KEYS = ("timing", "score_threshold", "detector_vel_sigma", "checkpoint_sha256",
-              "device_factor", "latency_device", "association_score")
 CONTEXT_S = 0.5  # s of evidence kept before the hazard's start
 
 
@@ -113,7 +110,7 @@ def aggregate(runs: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 def check_setup(results: dict[str, Any], setup: SimSetup) -> str | None:
     """Why ``results`` were not made with ``setup`` and the default loop (None: they were)."""
     have, want = results.get("setup", {}), setup.describe()
-    for key in SETUP_KEYS:
+    for key in DETECTOR_SETUP:
         if have.get(key) != want.get(key):
             return f"{key} {have.get(key)!r}, not {want.get(key)!r}"
     if same_loop(results.get("loop", {}), DEFAULT_LOOP):

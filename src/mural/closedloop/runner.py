@@ -166,7 +166,7 @@ class StaleRunError(ValueError):
 
 #: The setup fields a detector run's result depends on. An oracle depends on none of them:
 #: its boxes are the truth, at its own latency, into the loop's tracker.
-_DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoint_sha256",
+DETECTOR_SETUP = ("timing", "score_threshold", "detector_vel_sigma", "checkpoint_sha256",
                    "device_factor", "latency_device", "association_score")
 
 
@@ -203,7 +203,7 @@ def stale_reason(rec: dict[str, Any], setup: SimSetup, config: LoopConfig, metho
     if have_digest != scenario_digest:
         return f"scenario_sha256 {have_digest!r}, not {scenario_digest!r} (the scenario changed)"
     have, want = rec.get("setup", {}), setup.describe()
-    for key in () if method.startswith("oracle") else _DETECTOR_SETUP:
+    for key in () if method.startswith("oracle") else DETECTOR_SETUP:
         if have.get(key) != want.get(key):
             return f"{key} {have.get(key)!r}, not {want.get(key)!r}"
     if same_loop(rec.get("loop", {}), config):
