@@ -559,7 +559,8 @@ def hazard_evidence_section(d: dict, name: str) -> list[str]:
              "watching (each ended as its results say). Per run, from the hazard's start to "
              "the planner's first stop for its track (or the hit), the medians over its "
              "delivered results: how much farther from the ego's path the box on the hazard "
-             "stood than the truth at its keyframe (lag), and the speed towards the path of "
+             "stood than the truth at its keyframe (lag; negative: nearer, as a truck boxed by "
+             "the front it has out of the alley), and the speed towards the path of "
              "the truth, of the detector's own velocity and of the confirmed track the planner "
              "read. The table gives the medians of those over the runs._", "",
              "| scenario | outcome | runs | never stopped for it | start to stop (s) | box lag (m) "
@@ -571,6 +572,11 @@ def hazard_evidence_section(d: dict, name: str) -> list[str]:
                      f"{_f(g['reaction_s'], '.2f')} | {_f(g['lag_m'], '.2f')} | "
                      f"{_f(g['true_toward'], '.2f')} | {_f(g['box_toward'], '.2f')} | "
                      f"{_f(g['track_toward'], '.2f')} |")
+    shares = [g["box_toward"] / g["true_toward"] for g in d["by_outcome"].values()
+              if g["box_toward"] is not None and g["true_toward"]]
+    if shares:
+        lines += ["", f"Per row, the detector's speed towards the path was {min(shares):.0%} to "
+                  f"{max(shares):.0%} of the truth's."]
     if (RESULTS / f"{name}.png").exists():
         lines += ["", "Each collision's evidence (truth, boxes at their keyframes, the track "
                   "at each delivery; green: the stop for it, red: the hit):", "",
