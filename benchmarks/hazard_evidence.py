@@ -145,9 +145,12 @@ def plot(cases: list[dict[str, Any]], path: Path) -> Path:
                     ax.axvline(x, color=style[0], linestyle="--", linewidth=0.8)
             ax.set_ylabel(unit, fontsize=8)
             ax.set_xlim(min(kt + t) - 0.05, case["collision_at"] + 0.05)
-        a_off.set_title(f"{case['scenario']} seed {case['seed']}: {case['verdict']}"
-                        f" (read as {case['read_as']}; green: stop, red: hit)", fontsize=9)
+        read = f", read as {case['read_as']}" if case.get("read_as") else ""
+        a_off.set_title(f"{case['scenario']} seed {case['seed']}: {case['verdict']}{read}",
+                        fontsize=9, loc="left")
     axes[0][0].legend(fontsize=7)
+    fig.suptitle("Dashed: the planner's first stop for the hazard (green) and the hit (red)",
+                 fontsize=9)
     for ax in axes[-1]:
         ax.set_xlabel("sim time (s)", fontsize=8)
     fig.tight_layout()
@@ -157,8 +160,9 @@ def plot(cases: list[dict[str, Any]], path: Path) -> Path:
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="the checkpoint the runs were made with")
-    ap.add_argument("--latency", required=True, help="their latency JSON")
+    ap.add_argument("--checkpoint", help="the checkpoint the runs were made with (required "
+                    "unless --plot-only)")
+    ap.add_argument("--latency", help="their latency JSON (required unless --plot-only)")
     ap.add_argument("--force-latency", action="store_true",
                     help="as closed_loop.py's (a latency JSON of other weights)")
     ap.add_argument("--vel-sigma", type=parse_vel_sigma, default="measured",
@@ -171,11 +175,24 @@ def _parser() -> argparse.ArgumentParser:
                     "default loop settings")
     ap.add_argument("--method", default="mural", help="whose collisions (default mural)")
     ap.add_argument("--out", default=str(RESULTS / "hazard_evidence.json"))
+    ap.add_argument("--plot-only", action="store_true",
+                    help="draw --out's picture again from its JSON, running nothing")
     return ap
 
 
 def main() -> None:
-    args = _parser().parse_args()
+    ap = _parser()
+    args = ap.parse_args()
+    if not args.plot_only and not (args.checkpoint and args.latency):
+        ap.error("--checkpoint and --latency are required (unless --plot-only)")
+    if args.plot_only:
+        out = Path(args.out)
+        try:
+            runs = json.loads(out.read_text())["runs"]
+        except (OSError, json.JSONDecodeError, KeyError) as err:
+            sys.exit(f"hazard_evidence: error: cannot read the runs of {out}: {err}")
+        print(f"wrote {plot([r for r in runs if r['collision_at'] is not None], out.with_suffix('.png'))}")
+        return
     try:
         setup = load_sim_setup(args.checkpoint, args.latency, "emulated", None, 250.0,
                                args.score_threshold, args.force_latency, args.vel_sigma,

@@ -44,3 +44,15 @@ def test_runs_are_summarized_per_scenario_and_outcome() -> None:
     assert out["merge not hit"] == {"runs": 2, "reaction_s": 0.4, "never_reacted": 0, "lag_m": 0.3,
                                     "true_toward": 2.0, "box_toward": 1.0, "track_toward": 1.0}
     assert out["truck hit"]["never_reacted"] == 1 and out["truck hit"]["reaction_s"] is None
+
+
+def test_the_picture_is_drawn_from_the_json_alone(tmp_path) -> None:  # noqa: ANN001
+    truth = {"offset": -3.0, "toward": 2.0, "heading_error": None}
+    rows = [{"hazard": 0, "time": 1.1 + 0.1 * k, "keyframe_time": 1.0 + 0.1 * k,
+             "resolution": "0.400", "truth": truth, "box": {**truth, "heading_error": 5.0} if k else None,
+             "score": 0.5, "track": truth if k > 1 else None, "track_hits": 2, "held_still": False}
+            for k in range(4)]
+    run = {**_run("merge", 1.6, 1.4, 0.5), "seed": 5, "verdict": "tracked in time, stopped late",
+           "read_as": None, "rows": rows}
+    path = evidence.plot([run], tmp_path / "e.png")
+    assert path.exists() and path.stat().st_size > 0
