@@ -118,10 +118,17 @@ def check_setup(results: dict[str, Any], setup: SimSetup) -> str | None:
     return "other loop settings than the defaults"
 
 
+#: collisions drawn at most (the first, by scenario and seed): a fixed size's 55 would make a
+#: picture 12,000 pixels tall
+MAX_PICTURED = 8
+
+
 def plot(cases: list[dict[str, Any]], path: Path) -> Path:
-    """Per collision: offset from the path and speed towards it, truth, boxes and track."""
+    """Per collision (the first :data:`MAX_PICTURED`): offset from the path and speed towards
+    it, truth, boxes and track."""
     from matplotlib.figure import Figure
 
+    shown, cases = len(cases), cases[:MAX_PICTURED]
     fig = Figure(figsize=(10, 2.4 * len(cases)))
     axes = fig.subplots(len(cases), 2, squeeze=False)
     for (a_off, a_vel), case in zip(axes, cases, strict=True):
@@ -149,8 +156,9 @@ def plot(cases: list[dict[str, Any]], path: Path) -> Path:
         a_off.set_title(f"{case['scenario']} seed {case['seed']}: {case['verdict']}{read}",
                         fontsize=9, loc="left")
     axes[0][0].legend(fontsize=7)
-    fig.suptitle("Dashed: the planner's first stop for the hazard (green) and the hit (red)",
-                 fontsize=9)
+    more = f"; the first {len(cases)} of {shown} collisions" if shown > len(cases) else ""
+    fig.suptitle("Dashed: the planner's first stop for the hazard (green) and the hit (red)"
+                 + more, fontsize=9)
     for ax in axes[-1]:
         ax.set_xlabel("sim time (s)", fontsize=8)
     fig.tight_layout()
