@@ -133,25 +133,25 @@ def plot(cases: list[dict[str, Any]], path: Path) -> Path:
     axes = fig.subplots(len(cases), 2, squeeze=False)
     for (a_off, a_vel), case in zip(axes, cases, strict=True):
         rows = case["rows"]
-        kt = [r["keyframe_time"] for r in rows]
-        t = [r["time"] for r in rows]
-        boxed = [r for r in rows if r["box"]]
-        tracked = [r for r in rows if r["track"]]
+        times = [r["keyframe_time"] for r in rows] + [r["time"] for r in rows]
         for ax, key, unit in ((a_off, "offset", "offset from path (m)"),
                               (a_vel, "toward", "towards path (m/s)")):
-            ax.plot(kt, [abs(r["truth"]["offset"]) if key == "offset" else r["truth"][key]
-                         for r in rows], "k-", label="truth (keyframe)")
-            ax.plot([r["keyframe_time"] for r in boxed],
-                    [abs(r["box"]["offset"]) if key == "offset" else r["box"][key] for r in boxed],
-                    "o", color="tab:orange", label="box (its keyframe)")
-            ax.plot([r["time"] for r in tracked],
-                    [abs(r["track"]["offset"]) if key == "offset" else r["track"][key]
-                     for r in tracked], "s-", color="tab:blue", ms=3, label="track (delivery)")
-            for x, style in ((case["reacted_at"], "g--"), (case["collision_at"], "r--")):
+            # the offset's side does not matter here, its distance from the path does
+            def value(reading: dict[str, Any], key: str = key) -> float:
+                return abs(reading[key]) if key == "offset" else reading[key]
+
+            for source, when, fmt, style, label in (
+                    ("truth", "keyframe_time", "k-", {}, "truth (keyframe)"),
+                    ("box", "keyframe_time", "o", {"color": "tab:orange"}, "box (its keyframe)"),
+                    ("track", "time", "s-", {"color": "tab:blue", "ms": 3}, "track (delivery)")):
+                seen = [r for r in rows if r[source]]
+                ax.plot([r[when] for r in seen], [value(r[source]) for r in seen], fmt,
+                        label=label, **style)
+            for x, color in ((case["reacted_at"], "g"), (case["collision_at"], "r")):
                 if x is not None:
-                    ax.axvline(x, color=style[0], linestyle="--", linewidth=0.8)
+                    ax.axvline(x, color=color, linestyle="--", linewidth=0.8)
             ax.set_ylabel(unit, fontsize=8)
-            ax.set_xlim(min(kt + t) - 0.05, case["collision_at"] + 0.05)
+            ax.set_xlim(min(times) - 0.05, case["collision_at"] + 0.05)
         read = f", read as {case['read_as']}" if case.get("read_as") else ""
         a_off.set_title(f"{case['scenario']} seed {case['seed']}: {case['verdict']}{read}",
                         fontsize=9, loc="left")
