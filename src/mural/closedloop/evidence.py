@@ -78,16 +78,13 @@ def reading(route: Route, x: float, y: float, vx: float, vy: float, yaw: float,
 
 @dataclass
 class EvidenceLog:
-    """Loop observer: the evidence on every hazard of the scenario at every delivered result
-    whose keyframe is at least ``since`` (s of sim time)."""
+    """Loop observer: the evidence on every hazard of the scenario at every delivered result."""
 
-    since: float = 0.0
     rows: list[HazardEvidence] = field(default_factory=list)
 
     def __call__(self, loop: ClosedLoop, t: float, obs: Observation) -> None:
-        if obs.time >= self.since - 1e-9:
-            for k in range(len(loop.sc.hazards)):
-                self.rows.append(self._evidence(loop, t, obs, k))
+        for k in range(len(loop.sc.hazards)):
+            self.rows.append(self._evidence(loop, t, obs, k))
 
     def _evidence(self, loop: ClosedLoop, t: float, obs: Observation,
                   hazard: int) -> HazardEvidence:
