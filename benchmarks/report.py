@@ -729,6 +729,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
     ("soup567_eight_selection/haz", "soup567_eight_selection/dense",
      "`--checkpoint runs/soup567/synth8.safetensors`, `profile_b_eight_slots.json`: the "
      "average of drive5's, drive6's and drive7's weights, the eight sizes of drive5's row"),
+    ("drive5v_eight_selection/haz", "drive5v_eight_selection/dense",
+     "`--checkpoint runs/mural_pp_drive5v/synth8.safetensors`, `profile_b_eight_slots.json`: "
+     "drive6 with the velocity weighted as the box in the loss (`train_baselines.py --runs "
+     "mural_pp_drive5v`: code weights 1 for all ten channels), the eight sizes of drive5's row"),
     ("along_velocity_selection/haz", "along_velocity_selection/dense",
      "`--velocity-along-only`: the tracker measures only the detector velocity's component "
      "along the ego's heading, the motion across it comes from the positions (the model "
@@ -881,6 +885,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "accel6_selection"),
     ("the shipped model, the detector's velocity measured along the ego's heading only "
      "(`--velocity-along-only`)", "along_velocity_selection"),
+    ("mural_pp_drive5v (drive6, velocity weighted as the box), eight sizes (`synth8`, "
+     "`profile_b_eight_slots.json`)", "drive5v_eight_selection"),
 )
 
 
