@@ -35,13 +35,12 @@ sufficient (a pedestrian can walk into a stopped car).
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 
-from mural.closedloop.planner import VULNERABLE
+from mural.closedloop.planner import VULNERABLE, nearest_of_kind
 
 #: Returns on the hazard in the newest sweep for it to count as visible (the oracle's
 #: ``min_points``); reported only, the chain starts with a box on it.
@@ -137,8 +136,8 @@ def _on_hazard(frames: list[dict[str, Any]], hazard: int, vulnerable: bool,
     out = []
     for f in frames:
         x, y = f["hazard_boxes"][hazard][:2]
-        out.append(any((n in VULNERABLE) == vulnerable and math.hypot(b[0] - x, b[1] - y)
-                       <= match_dist for b, n in zip(f["boxes"], f["names"], strict=True)))
+        points = [(b[0], b[1]) for b in f["boxes"]]
+        out.append(nearest_of_kind(points, f["names"], x, y, vulnerable, match_dist) is not None)
     return out
 
 

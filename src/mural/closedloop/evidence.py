@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mural.closedloop.planner import VULNERABLE, held_still
+from mural.closedloop.planner import VULNERABLE, held_still, nearest_of_kind
 from mural.closedloop.sensing import boxes_world
 from mural.closedloop.tracker import Observation
 
@@ -95,12 +95,12 @@ class EvidenceLog:
         truth = reading(route, *true_kf[[0, 1, 7, 8, 6]])
         box, score = self._box(obs, true_kf, vulnerable, loop.cfg.fp_match_dist, route)
         true_now = boxes_world(sc.world, t, np.array([obj]))[0]
-        tracks = [tr for tr in loop.tracker.confirmed(t) if (tr.name in VULNERABLE) == vulnerable]
-        near = min(((math.hypot(tr.x - true_now[0], tr.y - true_now[1]), k)
-                    for k, tr in enumerate(tracks)), default=(math.inf, -1))
+        tracks = loop.tracker.confirmed(t)
+        k = nearest_of_kind([(tr.x, tr.y) for tr in tracks], [tr.name for tr in tracks],
+                            true_now[0], true_now[1], vulnerable, loop.cfg.fp_match_dist)
         track = hits = still = None
-        if near[0] <= loop.cfg.fp_match_dist:
-            tr = tracks[near[1]]
+        if k is not None:
+            tr = tracks[k]
             track = reading(route, tr.x, tr.y, tr.vx, tr.vy, tr.yaw, float(true_now[6]))
             hits = tr.hits
             still = bool(held_still([tr], route, loop.cfg.planner)[0])
@@ -111,12 +111,9 @@ class EvidenceLog:
     def _box(obs: Observation, truth: np.ndarray, vulnerable: bool, match_dist: float,
              route: Route) -> tuple[Reading | None, float | None]:
         boxes = np.asarray(obs.boxes, np.float64).reshape(-1, 9)
-        same = np.array([(n in VULNERABLE) == vulnerable for n in obs.names], bool)
-        if not same.any():
-            return None, None
-        dist = np.where(same, np.hypot(boxes[:, 0] - truth[0], boxes[:, 1] - truth[1]), np.inf)
-        j = int(np.argmin(dist))
-        if dist[j] > match_dist:
+        j = nearest_of_kind([(b[0], b[1]) for b in boxes], list(obs.names), truth[0], truth[1],
+                            vulnerable, match_dist)
+        if j is None:
             return None, None
         b = boxes[j]
         return reading(route, *b[[0, 1, 7, 8, 6]], float(truth[6])), float(obs.scores[j])

@@ -25,7 +25,14 @@ import numpy as np
 
 from mural.closedloop.collision import overlapping
 from mural.closedloop.methods import ClosedLoopMethod, DetectionJob, JobOutcome
-from mural.closedloop.planner import VULNERABLE, PlannerConfig, SpeedCommand, held_still, plan
+from mural.closedloop.planner import (
+    VULNERABLE,
+    PlannerConfig,
+    SpeedCommand,
+    held_still,
+    nearest_of_kind,
+    plan,
+)
 from mural.closedloop.route import pure_pursuit
 from mural.closedloop.scenarios import Scenario
 from mural.closedloop.sensing import (
@@ -357,11 +364,10 @@ class ClosedLoop:
         truth = boxes_world(self.sc.world, t, np.asarray(self.sc.hazards))  # the hazards only
         out = []
         for r, box in zip(self.hazard_rows, truth, strict=True):
-            vulnerable = self.names[r] in VULNERABLE
-            near = [(math.hypot(tr.x - box[0], tr.y - box[1]), k)
-                    for k, tr in enumerate(tracks) if (tr.name in VULNERABLE) == vulnerable]
-            d, k = min(near, default=(math.inf, -1))
-            if d > self.cfg.fp_match_dist:
+            k = nearest_of_kind([(tr.x, tr.y) for tr in tracks], [tr.name for tr in tracks],
+                                box[0], box[1], self.names[r] in VULNERABLE,
+                                self.cfg.fp_match_dist)
+            if k is None:
                 out.append(HazardTrack.NONE)
             elif tracks[k].uid in self.command.stopping_uids:
                 out.append(HazardTrack.CONFLICT)

@@ -69,6 +69,17 @@ from mural.closedloop.vehicle import DEFAULT_PARAMS, VehicleParams, VehicleState
 VULNERABLE = ("pedestrian", "bicycle", "motorcycle")
 
 
+def nearest_of_kind(points: list[tuple[float, float]], names: list[str], x: float, y: float,
+                    vulnerable: bool, max_dist: float) -> int | None:
+    """The index of the point nearest ``(x, y)`` among those of the same kind of road user
+    (vulnerable or vehicle, as the planner treats them), if within ``max_dist`` (else None):
+    how the closed loop's diagnostics find what lies on a hazard."""
+    best = min(((math.hypot(px - x, py - y), k)
+                for k, ((px, py), n) in enumerate(zip(points, names, strict=True))
+                if (n in VULNERABLE) == vulnerable), default=(math.inf, -1))
+    return best[1] if best[0] <= max_dist else None
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     comfort_accel: float = 1.5  # m/s^2
