@@ -13,6 +13,7 @@ the per-step log (``log.jsonl``).
 from __future__ import annotations
 
 import argparse
+import math
 import shutil
 import subprocess
 import sys
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mural.atomic import atomic_write_bytes
+from mural.train.config import load_run_config
 from mural.train.trainer import run_training
 
 REPO = Path(__file__).resolve().parents[1]
@@ -44,6 +46,7 @@ class Run:
     extra_caches: tuple[str, ...] = ()  # frame caches added to the data (repo-relative)
     code_weights: tuple[float, ...] | None = None  # the head's regression weights; None: config's
     record: tuple[str, ...] = ()  # the drive_frames.py arguments that write its extra caches
+    rotation: float | None = None  # the augmentation's largest global rotation (rad); None: config's
 
     @property
     def starts_from_file(self) -> bool:
@@ -80,7 +83,17 @@ class Run:
         if self.init_from is not None:
             out["init_from"] = str(self.init_file(runs_dir) if self.starts_from_file
                                    else runs_dir / self.init_from / "model.safetensors")
+        if self.rotation is not None:
+            out["augment"] = self.augment_with_rotation()
         return out
+
+    def augment_with_rotation(self) -> dict[str, object]:
+        """The config's augmentation with ``rotation`` replaced (an override replaces the
+        whole section, so the other steps are carried over from the file)."""
+        augment = load_run_config(REPO / self.config).train.augment
+        if augment is None:
+            raise InitError(f"{self.config} has no augmentation to set the rotation of")
+        return {**augment.model_dump(mode="json"), "rotation": self.rotation}
 
     def head_overrides(self) -> dict[str, object]:
         return {"code_weights": list(self.code_weights)} if self.code_weights else {}
@@ -236,6 +249,15 @@ RUNS: dict[str, Run] = {
     "mural_pp_drive5v": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD),
+    # drive5v with the global rotation drawn in [-pi, pi] instead of the config's pi/4: on
+    # held-out hazard keyframes (drive_hazards7) the shipped model, drive6 and drive5v read
+    # cars moving along the sensor's x at 0.84-0.89 of their speed but the truck pulling out
+    # across it at 0.00-0.02, and the training data's moving objects mostly move along x.
+    # A full rotation shows that traffic crossing at every angle. The one difference from
+    # drive5v; judged as it was, by the rule set before its runs.
+    "mural_pp_drive5r": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
+                            extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
+                            record=DRIVE5_RECORD, rotation=math.pi),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
