@@ -585,6 +585,30 @@ def hazard_evidence_section(d: dict, name: str) -> list[str]:
     return [*lines, ""]
 
 
+def velocity_reading_section(d: dict) -> list[str]:
+    """How each model reads moving objects' velocity, along the sensor's x and across it."""
+    lines = ["## How the detector reads motion along the road and across it "
+             "(`benchmarks/velocity_reading.py`)", "",
+             f"_Measured {d['created']} on {d['frames']} keyframes of `{d['cache']}` at "
+             f"{d['pillar_size']} m. Every moving object (at least "
+             f"{d['rule']['min_speed']} m/s, {d['rule']['min_points']} points) with the nearest "
+             f"detection of its class scored {d['rule']['min_score']} or more within "
+             f"{d['rule']['max_dist']} m; along: moving mostly along the sensor's x. Read share: "
+             "the detector's velocity along the true one over the true speed (1: right, 0: "
+             "still), median over the objects found; error: median |predicted - true|._", "",
+             "| model | class | direction | moving | found | true speed (m/s) | read share "
+             "| error (m/s) |", "|---|---|---|---:|---:|---:|---:|---:|"]
+    for m in d["models"]:
+        for r in m["readings"]:
+            lines.append(f"| {m['label']} | {r['name']} | {r['direction']} | {r['moving']} | "
+                         f"{r['found']} | {_f(r['true_speed'], '.2f')} | "
+                         f"{_f(r['read_share'], '.2f')} | {_f(r['error'], '.2f')} |")
+    if (RESULTS / "velocity_reading.png").exists():
+        lines += ["", "![read share per class and direction, one bar per model]"
+                  "(../benchmarks/results/velocity_reading.png)"]
+    return [*lines, ""]
+
+
 def _rate_with_interval(k: int, n: int) -> str:
     """``k/n (rate %, low-high %)``: the 95% Wilson score interval, which stays inside 0-100%
     and is not degenerate at 0 collisions, as the normal approximation is."""
@@ -1233,6 +1257,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("hazard_evidence_fixed_0.25", "benchmarks/hazard_evidence.py (as above) --method fixed:0.25 "
      "--out benchmarks/results/hazard_evidence_fixed_0.25.json",
      partial(hazard_evidence_section, name="hazard_evidence_fixed_0.25")),
+    ("velocity_reading", "benchmarks/velocity_reading.py shipped=reference/mural_pp_drive.safetensors "
+     "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
+     "(and the candidates since)", velocity_reading_section),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
     ("stage_mix_whatif/eval", "benchmarks/closed_loop.py --latency "

@@ -245,7 +245,10 @@ RUNS: dict[str, Run] = {
     # for a truck pulling out at 6.4 (seeds 0-29, hit or not), and its tracks reading the
     # crossing late from positions. The same start, data and schedule as drive6, so the
     # weight is the one difference; judged as drive6 was (eight sizes, its profile) by the
-    # rule set before its runs.
+    # rule set before its runs. Not shipped (2026-12-25, benchmarks/results/
+    # drive5v_eight_selection): selection hazards 3/60, dense urban 33.89 s; on seeds 0-9
+    # 2/30 (jaywalker 1, merge 1), dense urban 1.13x fixed 0.25 m; 6/150 in all. Its boxes
+    # still read pedestrians and the crossing truck as still (velocity_reading.py).
     "mural_pp_drive5v": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD),
