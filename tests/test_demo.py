@@ -21,6 +21,7 @@ from mural.models.config import ModelConfig
 from mural.models.detector import Detector
 from mural.models.multires import make_multires
 from mural.models.norm import resolution_norms
+from mural.train.config import load_run_config
 
 REPO = Path(__file__).resolve().parents[1]
 THREE = TINY_MODEL | {"pillar_sizes": [0.2, 0.25, 0.5]}  # grids 80, 64, 32; stride 8
@@ -177,6 +178,18 @@ def test_a_run_started_from_a_committed_file_takes_it_out_of_git(tmp_path: Path)
     init_error = sys.modules[ship_models.Run.__module__].InitError  # train_baselines
     with pytest.raises(init_error, match="git cannot show nosuchrev:reference/mural_pp_synth"):
         bad.train_overrides(tmp_path)
+
+
+def test_a_run_setting_the_rotation_keeps_the_configs_other_augmentations(tmp_path: Path) -> None:
+    """An override replaces the whole augment section, so the run carries the file's flips,
+    scaling and translation over and changes the rotation alone."""
+    config = "configs/pointpillars_synth.yaml"
+    run = ship_models.Run(config, [0.25], rotation=3.0)
+    augment = run.train_overrides(tmp_path)["augment"]
+    expected = load_run_config(REPO / config).train.augment.model_dump(mode="json")
+    assert expected["rotation"] != 3.0
+    assert augment == {**expected, "rotation": 3.0}
+    assert "augment" not in ship_models.Run(config, [0.25]).train_overrides(tmp_path)
 
 
 def test_refresh_commands_rewrites_only_the_retrain_lines(shipped: tuple[Path, dict],
