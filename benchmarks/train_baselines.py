@@ -47,6 +47,7 @@ class Run:
     code_weights: tuple[float, ...] | None = None  # the head's regression weights; None: config's
     record: tuple[str, ...] = ()  # the drive_frames.py arguments that write its extra caches
     rotation: float | None = None  # the augmentation's largest global rotation (rad); None: config's
+    attribute_leak: float | None = None  # the head's attribute branches' leak; None: config's
 
     @property
     def starts_from_file(self) -> bool:
@@ -96,7 +97,12 @@ class Run:
         return {**augment.model_dump(mode="json"), "rotation": self.rotation}
 
     def head_overrides(self) -> dict[str, object]:
-        return {"code_weights": list(self.code_weights)} if self.code_weights else {}
+        out: dict[str, object] = {}
+        if self.code_weights:
+            out["code_weights"] = list(self.code_weights)
+        if self.attribute_leak is not None:
+            out["attribute_leak"] = self.attribute_leak
+        return out
 
     def data_overrides(self) -> dict[str, object]:
         return {"extra_caches": [str(REPO / c) for c in self.extra_caches]} if self.extra_caches else {}
@@ -261,6 +267,14 @@ RUNS: dict[str, Run] = {
     "mural_pp_drive5r": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD, rotation=math.pi),
+    # drive5v with LeakyReLU (slope 0.1) in the head's attribute branches: velocity_reading.py
+    # found the car and truck tasks' velocity branches silent (every hidden unit off, the
+    # output its bias alone) on most parked cars and on 25 of 29 detections of the crossing
+    # truck, so those objects send the branch no gradient; a leak lets them. The same start
+    # (drive5's ReLU weights load unchanged), data and schedule as drive5v. Not trained yet.
+    "mural_pp_drive5l": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
+                            extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
+                            record=DRIVE5_RECORD, attribute_leak=0.1),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.

@@ -7,7 +7,9 @@ of a frame cache (default ``cache/drive_hazards7``, hazard drives at seeds 1024-
 only ``mural_pp_drive7`` trained on), for every moving object with enough points, the velocity
 of the detection on it, split by whether the object moves mostly along the sensor's x or
 across it (``mural.eval.velocity``). ``read share``: the detector's velocity along the true
-one over the true speed (1: read right; 0: read as still), median per class and direction.
+one over the true speed (1: read right; 0: read as still), median per class and direction;
+``silent``: found objects whose velocity is the bias of their task's velocity branch alone
+(every hidden unit off around the peak), which send the branch no gradient to learn from.
 
     .venv/bin/python benchmarks/velocity_reading.py reference/mural_pp_drive.safetensors \\
         drive5v=runs/mural_pp_drive5v/synth8.safetensors
@@ -58,17 +60,30 @@ def parse_model(spec: str) -> tuple[str, str]:
     return (p.parent.name if p.stem in ("model", "synth8") else p.stem), spec
 
 
+def silent_velocities(model: torch.nn.Module) -> dict[str, tuple[float, float]]:
+    """Per class, what its task's velocity branch gives with every hidden unit off: the bias
+    of the branch's last conv (``mural.models.heads.CenterHead``)."""
+    head = model.head
+    out = {}
+    for task, branches in zip(head.config.tasks, head.attribute_heads, strict=True):
+        if "vel" in branches:
+            bias = tuple(float(b) for b in branches["vel"][-1].bias.detach().float().cpu().numpy())
+            out.update(dict.fromkeys(task, bias))
+    return out
+
+
 def read_model(path: str, pillar_size: float, frames: list, rule: MatchRule,
                progress: bool = True) -> list[VelocityReading]:
     model = build_from_checkpoint(path)
     run_at(model, pillar_size)
     model.eval()
+    silent = silent_velocities(model)
     objects = []
     with torch.no_grad():
         for frame in tqdm(frames, desc=f"{Path(path).name} at {pillar_size} m", unit="frame",
                           disable=not progress):
             detections, _ = time_stages(model, frame.cloud)
-            objects += moving_objects(frame, detections, rule)
+            objects += moving_objects(frame, detections, rule, silent)
     return summarize_velocity(objects)
 
 

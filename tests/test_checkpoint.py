@@ -73,6 +73,17 @@ def test_build_from_checkpoint_predicts_like_the_saved_model(tmp_path) -> None:
         assert torch.equal(ta.heatmap, tb.heatmap) and torch.equal(ta.regression, tb.regression)
 
 
+def test_a_leaky_head_is_rebuilt_leaky(tmp_path) -> None:
+    """The head's attribute leak is architecture: the checkpoint's config carries it, and a
+    config without it (every model saved before it existed) keeps ReLU."""
+    torch.manual_seed(0)
+    leaky = Detector(_config(head=TINY["head"] | {"attribute_leak": 0.01}))
+    save_checkpoint(tmp_path / "m", leaky)
+    act = build_from_checkpoint(tmp_path / "m").head.attribute_heads[0]["vel"][2]
+    assert isinstance(act, torch.nn.LeakyReLU) and act.negative_slope == 0.01
+    assert isinstance(_model().head.attribute_heads[0]["vel"][2], torch.nn.ReLU)
+
+
 def test_truncated_or_corrupted_weights_name_the_file(tmp_path) -> None:
     save_checkpoint(tmp_path / "model", _model())
     weights, js = checkpoint_paths(tmp_path / "model")

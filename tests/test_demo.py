@@ -192,6 +192,12 @@ def test_a_run_setting_the_rotation_keeps_the_configs_other_augmentations(tmp_pa
     assert "augment" not in ship_models.Run(config, [0.25]).train_overrides(tmp_path)
 
 
+def test_a_run_setting_the_leak_overrides_the_head_beside_its_code_weights() -> None:
+    run = ship_models.Run("c.yaml", [0.25], code_weights=(1.0,) * 10, attribute_leak=0.1)
+    assert run.head_overrides() == {"code_weights": [1.0] * 10, "attribute_leak": 0.1}
+    assert ship_models.Run("c.yaml", [0.25]).head_overrides() == {}
+
+
 def test_refresh_commands_rewrites_only_the_retrain_lines(shipped: tuple[Path, dict],
                                                           tmp_path: Path) -> None:
     ref, _ = shipped

@@ -243,8 +243,9 @@ def randomise_bn(module: nn.Module) -> None:
             m.bias.data.copy_(torch.randn(m.num_features, generator=g))
 
 
-def test_attributes_at_peaks_equal_full_map():
-    head = make_head()
+@pytest.mark.parametrize("leak", [0.0, 0.1])
+def test_attributes_at_peaks_equal_full_map(leak: float):
+    head = make_head(attribute_leak=leak)
     randomise_bn(head)
     head.eval()
     feats = torch.randn(2, IN_CH, 12, 17)
@@ -347,3 +348,23 @@ def test_structure_and_config_checks():
     assert no_vel(torch.zeros(1, 4, 8, 8)).tasks[0].regression.shape[1] == 8
     with pytest.raises(ValueError, match="features"):
         head(torch.zeros(1, IN_CH + 1, 8, 8))
+
+
+def test_a_leaky_attribute_branch_still_learns_where_a_relu_one_is_silent():
+    """With every hidden unit off a ReLU branch gives its output bias and no gradient to its
+    weights; with a leak the same branch passes one back (the heatmap branches keep ReLU)."""
+    grads = {}
+    for leak in (0.0, 0.01):
+        head = make_head(attribute_leak=leak)
+        vel = head.attribute_heads[0]["vel"]
+        assert isinstance(vel[2], nn.LeakyReLU if leak else nn.ReLU)
+        assert isinstance(head.heatmap_heads[0][2], nn.ReLU)
+        nn.init.constant_(vel[1].bias, -100.0)  # every hidden unit off
+        out = vel(torch.randn(1, 8, 5, 5))
+        if not leak:
+            assert torch.equal(out, vel[-1].bias.detach()[None, :, None, None].expand_as(out))
+        out.sum().backward()
+        grads[leak] = vel[0].weight.grad.abs().sum().item()
+    assert grads[0.0] == 0.0 and grads[0.01] > 0.0
+    with pytest.raises(ValueError, match="attribute_leak"):
+        CenterHeadConfig(in_channels=4, attribute_leak=1.0)

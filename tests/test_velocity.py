@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from mural.eval.velocity import MatchRule, MovingObject, moving_objects, summarize_velocity
+from mural.models.heads import CenterHead, CenterHeadConfig
 from mural.types import Boxes, Detections, Frame, PointCloud
+from tests._benchmarks import load_benchmark
 
 CLASSES = ("car", "pedestrian")
 
@@ -45,6 +48,14 @@ def test_weak_or_far_detections_are_misses() -> None:
     assert moving_objects(frame, _dets([_box(12, 0, 8, 0)], [0], [0.2]), loose)[0].predicted == (8.0, 0.0)
 
 
+def test_a_velocity_equal_to_its_branchs_bias_is_silent() -> None:
+    frame = _frame([_box(10, 0, 8, 0), _box(0, 5, 0, 2)], ["car", "pedestrian"], [50, 50])
+    dets = _dets([_box(10, 0, 0.25, 0.5), _box(0, 5, 0.25, 0.5)], [0, 1], [0.9, 0.9])
+    car, ped = moving_objects(frame, dets, silent_velocity={"car": (0.25, 0.5)})
+    assert car.silent and not ped.silent
+    assert summarize_velocity([car, ped])[0].silent == 1
+
+
 def test_a_source_without_point_counts_counts_every_box() -> None:
     frame = _frame([_box(10, 0, 8, 0)], ["car"], [])
     assert len(moving_objects(frame, _dets([], [], []))) == 1
@@ -61,12 +72,10 @@ def test_readings_give_the_share_of_the_true_velocity_read_per_class_and_directi
     assert along.true_speed == pytest.approx(9.0)
     assert along.error == pytest.approx((5.0 + 5.0) / 2)
     assert (across.direction, across.read_share, across.error) == ("across", 0.0, 6.0)
-    assert (ped.moving, ped.found, ped.read_share) == (1, 0, None)
+    assert (ped.moving, ped.found, ped.silent, ped.read_share) == (1, 0, 0, None)
 
 
 def test_the_benchmark_labels_models_and_draws_its_chart(tmp_path) -> None:  # noqa: ANN001
-    from tests._benchmarks import load_benchmark
-
     bench = load_benchmark("velocity_reading")
     assert bench.parse_model("a=runs/x/model.safetensors") == ("a", "runs/x/model.safetensors")
     assert bench.parse_model("runs/mural_pp_drive6/synth8.safetensors")[0] == "mural_pp_drive6"
@@ -75,3 +84,16 @@ def test_the_benchmark_labels_models_and_draws_its_chart(tmp_path) -> None:  # n
     models = [{"label": "a", "readings": [reading]},
               {"label": "b", "readings": [reading, {**reading, "direction": "across", "read_share": None}]}]
     assert bench.plot(models, tmp_path / "v.png").stat().st_size > 0
+
+
+def test_the_silent_velocity_is_each_tasks_velocity_bias() -> None:
+    class Model(torch.nn.Module):
+        def __init__(self, head: CenterHead) -> None:
+            super().__init__()
+            self.head = head
+
+    head = CenterHead(CenterHeadConfig(in_channels=8, shared_channels=8, head_channels=8,
+                                       tasks=(("car",), ("pedestrian", "bicycle"))))
+    torch.nn.init.constant_(head.attribute_heads[1]["vel"][-1].bias, 0.5)
+    silent = load_benchmark("velocity_reading").silent_velocities(Model(head))
+    assert silent == {"car": (0.0, 0.0), "pedestrian": (0.5, 0.5), "bicycle": (0.5, 0.5)}

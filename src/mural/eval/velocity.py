@@ -5,11 +5,16 @@ crossing the ego's path) need the velocity *across* the ego's heading, which a d
 read poorly while mAVE stays fair, because most traffic moves along the road and so along the
 sensor's x. This splits the reading by the direction of the true motion: ``along`` where
 |vx| >= |vy| in the sensor frame, ``across`` otherwise.
+
+It also counts *silent* readings: a velocity equal to the bias of its task's velocity branch
+alone, which a CenterHead branch (conv-BN-ReLU-conv) gives exactly when every hidden unit
+around the peak is off. Such an object sends the branch no gradient but to that bias, so
+training cannot teach the branch to read it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +31,7 @@ class MovingObject:
     name: str
     truth: tuple[float, float]  # vx, vy (m/s, sensor frame)
     predicted: tuple[float, float] | None
+    silent: bool = False  # the velocity branch gave its bias alone
 
     @property
     def direction(self) -> str:
@@ -43,9 +49,11 @@ class MatchRule:
     min_score: float = 0.3
 
 
-def moving_objects(frame: Frame, detections: Detections, rule: MatchRule = MatchRule()) -> list[MovingObject]:
+def moving_objects(frame: Frame, detections: Detections, rule: MatchRule = MatchRule(),
+                   silent_velocity: Mapping[str, tuple[float, float]] | None = None) -> list[MovingObject]:
     """The frame's moving objects with enough points, each with the velocity of the nearest
-    detection of its class above ``min_score`` within ``max_dist``."""
+    detection of its class above ``min_score`` within ``max_dist``; ``silent_velocity``: per
+    class, the velocity its branch gives with every hidden unit off (its output bias)."""
     boxes, names = frame.boxes.data, frame.boxes.names
     points = frame.num_lidar_pts
     if len(points) != len(boxes):  # a source without point counts: every box counts as seen
@@ -57,8 +65,9 @@ def moving_objects(frame: Frame, detections: Detections, rule: MatchRule = Match
     for box, name, count in zip(boxes, names, points, strict=True):
         if count < rule.min_points or np.hypot(box[7], box[8]) < rule.min_speed:
             continue
-        out.append(MovingObject(name, (float(box[7]), float(box[8])),
-                                _velocity_near(box, det_boxes[det_names == name], rule.max_dist)))
+        predicted = _velocity_near(box, det_boxes[det_names == name], rule.max_dist)
+        silent = predicted is not None and predicted == (silent_velocity or {}).get(name)
+        out.append(MovingObject(name, (float(box[7]), float(box[8])), predicted, silent))
     return out
 
 
@@ -79,6 +88,7 @@ class VelocityReading:
     direction: str
     moving: int
     found: int
+    silent: int  # found ones whose velocity branch gave its bias alone
     true_speed: float | None  # m/s
     read_share: float | None  # detector's velocity along the true one, over the true speed
     error: float | None  # m/s, |predicted - true|
@@ -98,10 +108,11 @@ def summarize_velocity(objects: Sequence[MovingObject]) -> list[VelocityReading]
 def _reading(name: str, direction: str, group: list[MovingObject]) -> VelocityReading:
     found = [o for o in group if o.predicted is not None]
     if not found:
-        return VelocityReading(name, direction, len(group), 0, None, None, None)
+        return VelocityReading(name, direction, len(group), 0, 0, None, None, None)
     truth = np.array([o.truth for o in found])
     pred = np.array([o.predicted for o in found])
     speed = np.hypot(truth[:, 0], truth[:, 1])
     share = np.einsum("ij,ij->i", pred, truth) / speed**2
-    return VelocityReading(name, direction, len(group), len(found), float(np.median(speed)),
-                           float(np.median(share)), float(np.median(np.hypot(*(pred - truth).T))))
+    return VelocityReading(name, direction, len(group), len(found), sum(o.silent for o in found),
+                           float(np.median(speed)), float(np.median(share)),
+                           float(np.median(np.hypot(*(pred - truth).T))))

@@ -62,6 +62,10 @@ class HeadConfig(_Strict):
     # OpenPCDet keeps its LOSS_CONFIG.
     code_weights: list[Annotated[float, Field(ge=0.0)]] | None = Field(
         default=None, min_length=10, max_length=10)
+    # Negative slope of the attribute branches' hidden activation (0: ReLU, CenterPoint's).
+    # A ReLU branch whose hidden units are all off around an object gives its bias alone
+    # and learns nothing from that object (benchmarks/velocity_reading.py counts them).
+    attribute_leak: float = Field(default=0.0, ge=0.0, lt=1.0)
 
 
 class ModelConfig(_Strict):

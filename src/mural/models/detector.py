@@ -67,6 +67,7 @@ class Detector(nn.Module):
                 max_detections=h.max_detections,
                 nms="rotated" if h.nms == "rotated_iou" else "circle",
                 code_weights=None if h.code_weights is None else tuple(h.code_weights),
+                attribute_leak=h.attribute_leak,
             )
         )
         self.grid: GridSpec = config.grid_for(config.pillar_sizes[0])

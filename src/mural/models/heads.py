@@ -82,6 +82,8 @@ class CenterHeadConfig:
     min_overlap: float = 0.1
     min_radius: int = 2
     code_weights: tuple[float, ...] | None = None  # None: 1 each, 0.2 for velocity
+    # negative slope of the attribute branches' hidden activation; 0: ReLU (CenterPoint's)
+    attribute_leak: float = 0.0
     reg_weight: float = 0.25
     heatmap_weight: float = 1.0
     topk: int = 500  # peaks per task and sample
@@ -121,6 +123,10 @@ class CenterHeadConfig:
         for key in ("max_objects", "topk", "max_per_task", "max_detections", "min_radius"):
             if getattr(self, key) < 0:
                 raise ValueError(f"CenterHeadConfig.{key} must be >= 0, got {getattr(self, key)}")
+        if not 0.0 <= self.attribute_leak < 1.0:
+            raise ValueError(
+                f"CenterHeadConfig.attribute_leak must be in [0, 1), got {self.attribute_leak}"
+            )
         if not 0.0 < self.min_overlap < 1.0:
             raise ValueError(
                 f"CenterHeadConfig.min_overlap must be in (0, 1), got {self.min_overlap}"
@@ -270,11 +276,14 @@ def regression_loss(
     return (per_channel * weights).sum()
 
 
-def _branch(cin: int, mid: int, cout: int) -> nn.Sequential:
+def _branch(cin: int, mid: int, cout: int, leak: float = 0.0) -> nn.Sequential:
+    """conv-BN-activation-conv. With every hidden unit off around a cell a ReLU branch gives
+    its output bias there and passes back no gradient; a ``leak`` (LeakyReLU) still does."""
+    act = nn.ReLU(inplace=True) if leak == 0.0 else nn.LeakyReLU(leak, inplace=True)
     return nn.Sequential(
         nn.Conv2d(cin, mid, 3, padding=1, bias=False),
         nn.BatchNorm2d(mid),
-        nn.ReLU(inplace=True),
+        act,
         nn.Conv2d(mid, cout, 3, padding=1, bias=True),
     )
 
@@ -312,7 +321,9 @@ def _fusable(branches: Sequence[nn.Sequential]) -> list[list[nn.Module]] | None:
     layers = _layers(branches)
     for mods in layers:
         kinds = {type(m) for m in mods}
-        if len(kinds) != 1 or kinds.pop() not in (nn.Conv2d, nn.BatchNorm2d, nn.ReLU):
+        if len(kinds) != 1 or kinds.pop() not in (nn.Conv2d, nn.BatchNorm2d, nn.ReLU, nn.LeakyReLU):
+            return None
+        if isinstance(mods[0], nn.LeakyReLU) and len({m.negative_slope for m in mods}) != 1:
             return None
         if isinstance(mods[0], nn.Conv2d) and (mods[0].groups != 1 or len(
                 {(m.kernel_size, m.dilation, m.groups, m.bias is None) for m in mods}) != 1):
@@ -360,6 +371,8 @@ def _run_fused(layers: Sequence[Sequence[nn.Module]], x: torch.Tensor,
             shift = torch.cat([m.bias for m in mods]) - torch.cat(
                 [m.running_mean for m in mods]) * scale
             x = torch.addcmul(shift[:, None, None], x, scale[:, None, None])
+        elif isinstance(m0, nn.LeakyReLU):
+            x = F.leaky_relu(x, m0.negative_slope)
         else:
             x = F.relu(x)
     return x
@@ -383,7 +396,8 @@ class CenterHead(nn.Module):
         )
         self.attribute_heads = nn.ModuleList(
             nn.ModuleDict(
-                {name: _branch(c.shared_channels, c.head_channels, ch) for name, ch in c.attributes}
+                {name: _branch(c.shared_channels, c.head_channels, ch, c.attribute_leak)
+                 for name, ch in c.attributes}
             )
             for _ in c.tasks
         )
