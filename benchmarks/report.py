@@ -595,13 +595,15 @@ def velocity_reading_section(d: dict) -> list[str]:
              f"detection of its class scored {d['rule']['min_score']} or more within "
              f"{d['rule']['max_dist']} m; along: moving mostly along the sensor's x. Read share: "
              "the detector's velocity along the true one over the true speed (1: right, 0: "
-             "still), median over the objects found; error: median |predicted - true|._", "",
-             "| model | class | direction | moving | found | true speed (m/s) | read share "
-             "| error (m/s) |", "|---|---|---|---:|---:|---:|---:|---:|"]
+             "still), median over the objects found; error: median |predicted - true|; "
+             "silent: found objects whose velocity is its branch's output bias alone (every "
+             "hidden unit off around the peak: no gradient reaches the branch from them)._", "",
+             "| model | class | direction | moving | found | silent | true speed (m/s) "
+             "| read share | error (m/s) |", "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     for m in d["models"]:
         for r in m["readings"]:
             lines.append(f"| {m['label']} | {r['name']} | {r['direction']} | {r['moving']} | "
-                         f"{r['found']} | {_f(r['true_speed'], '.2f')} | "
+                         f"{r['found']} | {r['silent']} | {_f(r['true_speed'], '.2f')} | "
                          f"{_f(r['read_share'], '.2f')} | {_f(r['error'], '.2f')} |")
     if (RESULTS / "velocity_reading.png").exists():
         lines += ["", "![read share per class and direction, one bar per model]"
@@ -1259,7 +1261,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      partial(hazard_evidence_section, name="hazard_evidence_fixed_0.25")),
     ("velocity_reading", "benchmarks/velocity_reading.py shipped=reference/mural_pp_drive.safetensors "
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
-     "(and the candidates since)", velocity_reading_section),
+     "drive5r=runs/mural_pp_drive5r/synth8.safetensors", velocity_reading_section),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
     ("stage_mix_whatif/eval", "benchmarks/closed_loop.py --latency "

@@ -263,15 +263,16 @@ RUNS: dict[str, Run] = {
     # cars moving along the sensor's x at 0.84-0.89 of their speed but the truck pulling out
     # across it at 0.00-0.02, and the training data's moving objects mostly move along x.
     # A full rotation shows that traffic crossing at every angle. The one difference from
-    # drive5v; judged as it was, by the rule set before its runs.
+    # drive5v; judged as it was, by the rule set before its runs. Its boxes still read the
+    # truck (0.00) and pedestrians (0.02) as still (velocity_reading.py, 2026-12-25).
     "mural_pp_drive5r": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD, rotation=math.pi),
     # drive5v with LeakyReLU (slope 0.1) in the head's attribute branches: velocity_reading.py
-    # found the car and truck tasks' velocity branches silent (every hidden unit off, the
-    # output its bias alone) on most parked cars and on 25 of 29 detections of the crossing
-    # truck, so those objects send the branch no gradient; a leak lets them. The same start
-    # (drive5's ReLU weights load unchanged), data and schedule as drive5v. Not trained yet.
+    # found the truck task's velocity branch silent (every hidden unit off, the output its
+    # bias alone) on 10 of drive6's and drive5v's 18 detections of the crossing truck, so
+    # those send the branch no gradient; a leak lets them. The same start (drive5's ReLU
+    # weights load unchanged), data and schedule as drive5v. Not trained yet.
     "mural_pp_drive5l": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD, attribute_leak=0.1),
