@@ -759,6 +759,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/mural_pp_drive5v/synth8.safetensors`, `profile_b_eight_slots.json`: "
      "drive6 with the velocity weighted as the box in the loss (`train_baselines.py --runs "
      "mural_pp_drive5v`: code weights 1 for all ten channels), the eight sizes of drive5's row"),
+    ("drive5r_eight_selection/haz", "drive5r_eight_selection/dense",
+     "`--checkpoint runs/mural_pp_drive5r/synth8.safetensors`, `profile_b_eight_slots.json`: "
+     "drive5v with the training's global rotation drawn over the full circle (`train_baselines.py "
+     "--runs mural_pp_drive5r`), the eight sizes of drive5's row"),
     ("along_velocity_selection/haz", "along_velocity_selection/dense",
      "`--velocity-along-only`: the tracker measures only the detector velocity's component "
      "along the ego's heading, the motion across it comes from the positions (the model "
@@ -913,6 +917,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "(`--velocity-along-only`)", "along_velocity_selection"),
     ("mural_pp_drive5v (drive6, velocity weighted as the box), eight sizes (`synth8`, "
      "`profile_b_eight_slots.json`)", "drive5v_eight_selection"),
+    ("mural_pp_drive5r (drive5v, rotations over the full circle), eight sizes (`synth8`, "
+     "`profile_b_eight_slots.json`)", "drive5r_eight_selection"),
 )
 
 
