@@ -263,8 +263,9 @@ RUNS: dict[str, Run] = {
     # cars moving along the sensor's x at 0.84-0.89 of their speed but the truck pulling out
     # across it at 0.00-0.02, and the training data's moving objects mostly move along x.
     # A full rotation shows that traffic crossing at every angle. The one difference from
-    # drive5v; judged as it was, by the rule set before its runs. Its boxes still read the
-    # truck (0.00) and pedestrians (0.02) as still (velocity_reading.py, 2026-12-25).
+    # drive5v; judged as it was, by the rule set before its runs. Not shipped (2026-12-25,
+    # benchmarks/results/drive5r_eight_selection): selection hazards 8/60 (merge 4), dense
+    # urban 34.18 s; its boxes still read the truck (0.00) and pedestrians (0.02) as still.
     "mural_pp_drive5r": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD, rotation=math.pi),
