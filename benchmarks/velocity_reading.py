@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tqdm import tqdm
+from train_baselines import DRIVE7_CACHES, DRIVE7_RECORD
 
 from mural.anytime.timing import time_stages
 from mural.atomic import atomic_write_json
@@ -46,9 +47,8 @@ from mural.models.multires import run_at
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-DEFAULT_CACHE = "cache/drive_hazards7"
-MAKE_DEFAULT_CACHE = ("python benchmarks/drive_frames.py --out cache/drive_hazards7 --scenarios "
-                      "truck,jaywalker,merge --seeds 24 --first-seed 1024 --near-every 0.3")
+DEFAULT_CACHE = DRIVE7_CACHES[0]  # drive7's hazard drives, which no other drive model trained on
+MAKE_DEFAULT_CACHE = f"python benchmarks/drive_frames.py {DRIVE7_RECORD[0]}"
 
 
 def parse_model(spec: str) -> tuple[str, str]:
