@@ -2,7 +2,7 @@
 
 The closed loop's hazard evidence (``hazard_evidence.py``) found the boxes on a pedestrian
 stepping out or a truck pulling out moving towards the ego's path at a fraction of the truth.
-This measures the same thing without a drive, in about a minute per model: on the keyframes
+This measures the same thing without a drive, in a few minutes per model: on the keyframes
 of a frame cache (default ``cache/drive_hazards7``, hazard drives at seeds 1024-1047, which
 only ``mural_pp_drive7`` trained on), for every moving object with enough points, the velocity
 of the detection on it, split by whether the object moves mostly along the sensor's x or
@@ -15,7 +15,7 @@ one over the true speed (1: read right; 0: read as still), median per class and 
         drive5v=runs/mural_pp_drive5v/synth8.safetensors
 
 Writes ``benchmarks/results/velocity_reading.json`` and a bar chart beside it (``.png``).
-A missing cache is made by the command the error names (a few minutes).
+A missing cache is made by the command the error names (about 6 minutes here).
 """
 
 from __future__ import annotations
