@@ -260,8 +260,9 @@ RUNS: dict[str, Run] = {
                             record=DRIVE5_RECORD),
     # drive5v with the global rotation drawn in [-pi, pi] instead of the config's pi/4: on
     # held-out hazard keyframes (drive_hazards7) the shipped model, drive6 and drive5v read
-    # cars moving along the sensor's x at 0.84-0.89 of their speed but the truck pulling out
-    # across it at 0.00-0.02, and the training data's moving objects mostly move along x.
+    # cars moving along the sensor's x at 0.87-0.95 of their speed but the truck pulling out
+    # across it at 0.00 (velocity_reading.py), and most moving objects in the training data
+    # move along x.
     # A full rotation shows that traffic crossing at every angle. The one difference from
     # drive5v; judged as it was, by the rule set before its runs. Not shipped (2026-12-25,
     # benchmarks/results/drive5r_eight_selection): selection hazards 8/60 (merge 4), dense
