@@ -43,7 +43,7 @@ from mural.eval.velocity import (
     summarize_velocity,
 )
 from mural.models.checkpoint import CheckpointError, build_from_checkpoint
-from mural.models.multires import run_at
+from mural.models.multires import ResolutionError, resolutions_of, run_at
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -72,10 +72,21 @@ def silent_velocities(model: torch.nn.Module) -> dict[str, tuple[float, float]]:
     return out
 
 
+def slot_size(model: torch.nn.Module, pillar_size: float) -> float:
+    """The exact pillar size of the model's slot named like ``pillar_size`` (to the mm, as
+    slots are named: 0.333 is the 0.3333 m slot); ResolutionError naming the slots if none."""
+    table = resolutions_of(model)
+    for r in table:
+        if r.name == f"{pillar_size:.3f}":
+            return r.pillar_size
+    raise ResolutionError(f"no slot of {pillar_size:.3f} m; the model holds "
+                          f"{', '.join(r.name for r in table)}")
+
+
 def read_model(path: str, pillar_size: float, frames: list, rule: MatchRule,
                progress: bool = True) -> list[VelocityReading]:
     model = build_from_checkpoint(path)
-    run_at(model, pillar_size)
+    run_at(model, slot_size(model, pillar_size))
     model.eval()
     silent = silent_velocities(model)
     objects = []
@@ -117,7 +128,8 @@ def _parser() -> argparse.ArgumentParser:
                     help="the detectors to read, side by side")
     ap.add_argument("--cache", default=DEFAULT_CACHE, help=f"a frame cache (default {DEFAULT_CACHE})")
     ap.add_argument("--frames", type=int, default=400, help="keyframes, evenly spread (default 400)")
-    ap.add_argument("--pillar-size", type=float, default=0.25, help="the resolution run (default 0.25)")
+    ap.add_argument("--pillar-size", type=float, default=0.25,
+                    help="the model's slot to run, to the mm (default 0.25)")
     ap.add_argument("--min-score", type=float, default=MatchRule.min_score,
                     help=f"detections counted (default {MatchRule.min_score})")
     ap.add_argument("--out", default=str(RESULTS / "velocity_reading.json"))
@@ -142,7 +154,7 @@ def main() -> None:
     for label, path in map(parse_model, args.models):
         try:
             readings = read_model(path, args.pillar_size, frames, rule)
-        except (OSError, CheckpointError) as err:
+        except (OSError, CheckpointError, ResolutionError) as err:
             sys.exit(f"velocity_reading: error: {label}: {err}")
         models.append({"label": label, "checkpoint": path, "readings": [asdict(r) for r in readings]})
         for r in readings:

@@ -5,9 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from _shared import TINY_MODEL
 
 from mural.eval.velocity import MatchRule, MovingObject, moving_objects, summarize_velocity
+from mural.models.config import ModelConfig
+from mural.models.detector import Detector
 from mural.models.heads import CenterHead, CenterHeadConfig
+from mural.models.multires import ResolutionError
 from mural.types import Boxes, Detections, Frame, PointCloud
 from tests._benchmarks import load_benchmark
 
@@ -97,3 +101,11 @@ def test_the_silent_velocity_is_each_tasks_velocity_bias() -> None:
     torch.nn.init.constant_(head.attribute_heads[1]["vel"][-1].bias, 0.5)
     silent = load_benchmark("velocity_reading").silent_velocities(Model(head))
     assert silent == {"car": (0.0, 0.0), "pedestrian": (0.5, 0.5), "bicycle": (0.5, 0.5)}
+
+
+def test_the_benchmark_runs_a_slot_of_the_model_or_names_them() -> None:
+    bench = load_benchmark("velocity_reading")
+    model = Detector(ModelConfig.model_validate(TINY_MODEL))
+    assert bench.slot_size(model, 0.5) == 0.5
+    with pytest.raises(ResolutionError, match="0.250, 0.500"):
+        bench.slot_size(model, 0.3)
