@@ -28,13 +28,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 from train_baselines import DRIVE7_CACHES, DRIVE7_RECORD
 
-from mural.anytime.timing import time_stages
 from mural.atomic import atomic_write_json
 from mural.data.dataset import DatasetError, cache_key, load_cached
 from mural.eval.deadline import machine_info
+from mural.eval.evaluate import detect_frames
 from mural.eval.velocity import (
     DIRECTIONS,
     MatchRule,
@@ -43,7 +42,7 @@ from mural.eval.velocity import (
     summarize_velocity,
 )
 from mural.models.checkpoint import CheckpointError, build_from_checkpoint
-from mural.models.multires import ResolutionError, resolutions_of, run_at
+from mural.models.multires import ResolutionError, resolutions_of, slot_named
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -73,28 +72,22 @@ def silent_velocities(model: torch.nn.Module) -> dict[str, tuple[float, float]]:
 
 
 def slot_size(model: torch.nn.Module, pillar_size: float) -> float:
-    """The exact pillar size of the model's slot named like ``pillar_size`` (to the mm, as
-    slots are named: 0.333 is the 0.3333 m slot); ResolutionError naming the slots if none."""
-    table = resolutions_of(model)
-    for r in table:
-        if r.name == f"{pillar_size:.3f}":
-            return r.pillar_size
-    raise ResolutionError(f"no slot of {pillar_size:.3f} m; the model holds "
-                          f"{', '.join(r.name for r in table)}")
+    """The exact pillar size of the model's slot named like ``pillar_size`` (0.333 is the
+    0.3333 m slot); ResolutionError naming the slots if none."""
+    slot = slot_named(model, pillar_size)
+    if slot is None:
+        raise ResolutionError(f"no slot of {pillar_size:.3f} m; the model holds "
+                              f"{', '.join(r.name for r in resolutions_of(model))}")
+    return slot.pillar_size
 
 
 def read_model(path: str, pillar_size: float, frames: list, rule: MatchRule,
                progress: bool = True) -> list[VelocityReading]:
     model = build_from_checkpoint(path)
-    run_at(model, slot_size(model, pillar_size))
-    model.eval()
+    detections, _ = detect_frames(model, frames, slot_size(model, pillar_size), progress)
     silent = silent_velocities(model)
-    objects = []
-    with torch.no_grad():
-        for frame in tqdm(frames, desc=f"{Path(path).name} at {pillar_size} m", unit="frame",
-                          disable=not progress):
-            detections, _ = time_stages(model, frame.cloud)
-            objects += moving_objects(frame, detections, rule, silent)
+    objects = [o for frame, dets in zip(frames, detections, strict=True)
+               for o in moving_objects(frame, dets, rule, silent)]
     return summarize_velocity(objects)
 
 

@@ -234,6 +234,13 @@ def test_run_at_uses_the_slot_when_held_and_the_grid_alone_otherwise() -> None:
     assert active_slot(model) == 1 and model.grid.shape == (128, 128, 1)
 
 
+def test_run_at_finds_a_slot_by_its_name_to_the_mm() -> None:
+    third = Resolution(_config().grid_for(16 / 48))  # 0.3333 m, named 0.333
+    model = make_multires(Detector(_config()), [Resolution(_config().grid_for(0.25)), third]).eval()
+    run_at(model, 0.333)
+    assert active_slot(model) == 1 and model.grid.shape == (48, 48, 1)
+
+
 def test_a_shared_bn_detector_switches_only_the_grid() -> None:
     model = make_multires(Detector(_config()), resolution_aware_bn=False)
     assert plain_batch_norms(model) and not resolution_norms(model)

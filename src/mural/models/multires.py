@@ -111,12 +111,18 @@ def set_resolution(detector: nn.Module, resolution: float | Resolution) -> Resol
     return chosen
 
 
+def slot_named(detector: nn.Module, pillar_size: float) -> Resolution | None:
+    """The slot named like ``pillar_size`` (to the mm, as slots are named, so 0.333 finds
+    the 0.3333 m slot), or None."""
+    return next((r for r in resolutions_of(detector) if r.name == f"{pillar_size:.3f}"), None)
+
+
 def run_at(detector: nn.Module, pillar_size: float) -> None:
     """Run at ``pillar_size``: through its slot when the model holds that resolution, else on
     the grid alone, keeping the current BatchNorm slot (a size the model never saw: the
     paper's pillar-size mismatch experiment)."""
-    held = {r.name for r in resolutions_of(detector)}
-    if f"{pillar_size:.3f}" in held:
-        set_resolution(detector, pillar_size)
+    slot = slot_named(detector, pillar_size)
+    if slot is not None:
+        set_resolution(detector, slot)  # the slot's own size: 0.333 would match no slot exactly
     else:
         detector.set_grid(detector.config.grid_for(pillar_size))
