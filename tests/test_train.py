@@ -512,3 +512,27 @@ def test_extra_caches_add_their_frames_after_the_base_data(tmp_path, monkeypatch
     frames = trainer.frames_from_config(run, tmp_path, DistInfo(0, 1, 0, torch.device("cpu"), False))
     assert [f.token for f in (frames[i] for i in range(len(frames)))] == \
         [f.token for f in [*base, *extra]]
+
+
+def test_train_only_trains_the_named_part_and_keeps_the_rest_as_it_was(tmp_path) -> None:
+    start = train(_run(resolutions=[0.5], epochs=1), tmp_path / "start",
+                  frames_train=random_frames(4), progress=False)  # fmt: skip
+    before = safetensors.torch.load_file(str(start.checkpoint))
+    tuned = train(_run(resolutions=[0.5], epochs=1, init_from=str(start.checkpoint),
+                       train_only=["head.attribute_heads"]), tmp_path / "tuned",
+                  frames_train=random_frames(4, seed=5), progress=False)  # fmt: skip
+    after = _params(tuned.model)
+    changed = {k for k in before if not torch.equal(before[k], after[k].cpu())}
+    assert changed and all(k.startswith("head.attribute_heads.") for k in changed)
+    # BatchNorm statistics inside the trained part move; those outside (frozen) do not
+    assert any(k.endswith("running_mean") for k in changed)
+    assert any(k.startswith("bev.") and k.endswith("running_mean") for k in before)
+
+
+def test_train_only_must_name_modules_of_the_model(tmp_path) -> None:
+    with pytest.raises(ValueError, match=r"\['heads'\], not modules of the model; its top-level "
+                                         r"modules: pfe, bev, head"):
+        train(_run(resolutions=[0.5], train_only=["heads"]), tmp_path, frames_train=random_frames(2),
+              progress=False)
+    with pytest.raises(ValueError, match="train_only must name one or more"):
+        _run(train_only=[])

@@ -45,6 +45,12 @@ class TrainConfig(_Strict):
         default=None, description="pillar sizes trained together; default: model.pillar_sizes"
     )
     find_unused_parameters: bool = False
+    train_only: list[str] | None = Field(
+        default=None,
+        description="module paths to train (e.g. [head] or [head.attribute_heads]); every "
+        "other parameter is frozen and its BatchNorm statistics kept, as a fine-tune of one "
+        "part of a model needs; default: train everything",
+    )
     init_from: str | None = Field(
         default=None,
         description="a checkpoint of the same architecture and class list whose weights start "
@@ -52,6 +58,13 @@ class TrainConfig(_Strict):
         "slot of a multi-resolution run; a resolution-aware one must have been trained at "
         "exactly this run's pillar sizes (its synthesized slots are left out)",
     )
+
+    @field_validator("train_only")
+    @classmethod
+    def _parts(cls, parts: list[str] | None) -> list[str] | None:
+        if parts is not None and (not parts or not all(p.strip(".") for p in parts)):
+            raise ValueError(f"train_only must name one or more module paths, got {parts}")
+        return parts
 
     @field_validator("resolutions")
     @classmethod

@@ -70,6 +70,7 @@ from mural.models.multires import make_multires
 from mural.models.norm import is_resolution_aware
 from mural.models.norm import set_resolution as set_norm_slot
 from mural.train.config import RunConfig, load_run_config
+from mural.train.freeze import freeze_except, train_mode
 from mural.train.schedule import OneCycle
 from mural.types import Frame, GridSpec
 
@@ -365,8 +366,9 @@ def _build(run: RunConfig, frames: Sequence[Frame], folder: RunFolder, latest: P
     elif multires:
         # before the optimizer is built: it must hold the per-slot BatchNorm parameters
         make_multires(detector)
+    params = detector.parameters() if t.train_only is None else freeze_except(detector, t.train_only)
     optimizer = torch.optim.AdamW(
-        detector.parameters(), lr=t.lr / t.div_factor, betas=(t.moms[0], t.beta2),
+        params, lr=t.lr / t.div_factor, betas=(t.moms[0], t.beta2),
         weight_decay=t.weight_decay,
     )  # fmt: skip
     dataset = FrameDataset(frames, run.model.class_names, t.augment, t.seed)
@@ -639,7 +641,7 @@ def train(
 
 def _run_epochs(s: _Setup, trainer: _Trainer, progress: bool) -> int:
     step, total = s.step, s.schedule.total_steps
-    s.detector.train()
+    train_mode(s.detector, s.run.train.train_only)
     bar = tqdm(
         total=total, initial=step, desc="train", unit="step", dynamic_ncols=True,
         disable=not (progress and s.info.is_main),
