@@ -48,6 +48,7 @@ class Run:
     record: tuple[str, ...] = ()  # the drive_frames.py arguments that write its extra caches
     rotation: float | None = None  # the augmentation's largest global rotation (rad); None: config's
     attribute_leak: float | None = None  # the head's attribute branches' leak; None: config's
+    train_only: tuple[str, ...] | None = None  # module paths trained, the rest frozen; None: all
 
     @property
     def starts_from_file(self) -> bool:
@@ -86,6 +87,8 @@ class Run:
                                    else runs_dir / self.init_from / "model.safetensors")
         if self.rotation is not None:
             out["augment"] = self.augment_with_rotation()
+        if self.train_only is not None:
+            out["train_only"] = list(self.train_only)
         return out
 
     def augment_with_rotation(self) -> dict[str, object]:
@@ -278,6 +281,16 @@ RUNS: dict[str, Run] = {
     "mural_pp_drive5l": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD, attribute_leak=0.1),
+    # drive5v's head trained again with the backbone frozen (train_only): velocity_probe.py
+    # found a linear probe on drive6's BEV backbone output reading held-out pedestrians
+    # crossing at 0.87 of their speed where its head read 0.04, and the head reading only
+    # 0.15 of pedestrians' motion on the frames it trained on: the features hold the motion,
+    # the head has not learned to read it. drive5v's data and code weights, from its final
+    # weights; twice its peak LR, since only the head moves. Judged by the rule set before
+    # its training (eight sizes, drive5v's profile).
+    "mural_pp_drive5h": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5v", lr=0.001,
+                            extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
+                            record=DRIVE5_RECORD, train_only=("head",)),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.

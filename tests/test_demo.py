@@ -198,6 +198,12 @@ def test_a_run_setting_the_leak_overrides_the_head_beside_its_code_weights() -> 
     assert ship_models.Run("c.yaml", [0.25]).head_overrides() == {}
 
 
+def test_a_run_training_one_part_passes_it_to_the_trainer(tmp_path: Path) -> None:
+    run = ship_models.Run("c.yaml", [0.25], train_only=("head",))
+    assert run.train_overrides(tmp_path) == {"train_only": ["head"]}
+    assert "train_only" not in ship_models.Run("c.yaml", [0.25]).train_overrides(tmp_path)
+
+
 def test_refresh_commands_rewrites_only_the_retrain_lines(shipped: tuple[Path, dict],
                                                           tmp_path: Path) -> None:
     ref, _ = shipped
