@@ -611,6 +611,36 @@ def velocity_reading_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
+def _share_cells(reading: dict) -> list[str]:
+    """Held-out read shares (all, along, across) of a head or probe reading, as table cells."""
+    by = {r["direction"]: r for r in reading["held_out"]}
+    return [f"{_f(by[d]['read_share'], '.2f')} ({by[d]['moving']})" for d in ("all", "along", "across")]
+
+
+def velocity_probe_section(d: dict) -> list[str]:
+    """The head's velocity reading against linear probes on each layer, on held-out frames."""
+    lines = ["## Does the head or the features limit the motion read? (`benchmarks/velocity_probe.py`)",
+             "", f"_Measured {d['created']} at {d['pillar_size']} m. Each model's maps sampled "
+             "at the centre cells of the annotated objects (5 or more points) of "
+             f"{d['frames']} keyframes of `{d['fit_cache']}`, where a ridge probe per layer "
+             "(penalty by leave-one-out there) is fitted to the true velocity, then read on "
+             f"{d['frames']} keyframes of `{d['test_cache']}`. head: the model's own velocity at "
+             "the same cells; encoder: a 5x5 patch of the encoder's BEV map; backbone: the BEV "
+             "backbone's output, the head's input; shared: the head's shared conv, every "
+             "branch's input. Cells: median read share on the held-out frames (1: right, 0: "
+             "still), moving objects in brackets._", "",
+             "| model | class | reading | all | along | across |", "|---|---|---|---:|---:|---:|"]
+    for m in d["models"]:
+        for c in m["classes"]:
+            readings = [("head", c["head"])] + [(f"probe: {p['layer']}", p) for p in c["probes"]]
+            for name, r in readings:
+                lines.append(f"| {m['label']} | {c['class']} | {name} | " + " | ".join(_share_cells(r)) + " |")
+    if (RESULTS / "velocity_probe.png").exists():
+        lines += ["", "![held-out read share: the head's own and each layer's probe]"
+                  "(../benchmarks/results/velocity_probe.png)"]
+    return [*lines, ""]
+
+
 def _rate_with_interval(k: int, n: int) -> str:
     """``k/n (rate %, low-high %)``: the 95% Wilson score interval, which stays inside 0-100%
     and is not degenerate at 0 collisions, as the normal approximation is."""
@@ -1268,6 +1298,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("velocity_reading", "benchmarks/velocity_reading.py shipped=reference/mural_pp_drive.safetensors "
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
      "drive5r=runs/mural_pp_drive5r/synth8.safetensors", velocity_reading_section),
+    ("velocity_probe", "benchmarks/velocity_probe.py (the models in the section)",
+     velocity_probe_section),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
     ("stage_mix_whatif/eval", "benchmarks/closed_loop.py --latency "

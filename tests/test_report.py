@@ -208,3 +208,15 @@ def test_fisher_sentence_says_when_no_total_differs_from_the_reference() -> None
     assert close.endswith("None differs at the 5% level.")
     far = report._fisher_against({"b": (0, 150), "shipped": (30, 150)}, "shipped")
     assert "b p = 0.00" in far and "None differs" not in far
+
+
+def test_velocity_probe_section_gives_the_head_and_each_probe_per_direction() -> None:
+    shares = {"held_out": [{"direction": "all", "moving": 3, "read_share": 0.5},
+                           {"direction": "along", "moving": 2, "read_share": 0.25},
+                           {"direction": "across", "moving": 1, "read_share": None}]}
+    d = {"created": "t", "pillar_size": 0.25, "frames": 10, "fit_cache": "a", "test_cache": "b",
+         "models": [{"label": "m", "classes": [{"class": "pedestrian", "head": shares,
+                                                "probes": [{"layer": "backbone", **shares}]}]}]}
+    rows = [line for line in report.velocity_probe_section(d) if line.startswith("| m |")]
+    assert rows == ["| m | pedestrian | head | 0.50 (3) | 0.25 (2) | n/a (1) |",
+                    "| m | pedestrian | probe: backbone | 0.50 (3) | 0.25 (2) | n/a (1) |"]
