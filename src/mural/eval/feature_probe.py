@@ -92,16 +92,17 @@ def centre_samples(model: Detector, frame: Frame, classes: Sequence[str], min_po
         mask = targets.mask[0]
         cells = targets.indices[0][mask]
         ys, xs = cells // width, cells % width
-
-        def at_centres(maps: torch.Tensor, ys=ys, xs=xs) -> np.ndarray:  # (C, H, W) -> (n, C)
-            return maps[:, ys, xs].T.numpy().astype(np.float64)
-
         result[c] = CentreSamples(
             targets.regression[0][mask][:, -2:].numpy().astype(np.float64),
-            at_centres(out.tasks[task].regression[0][-2:]),
+            _at(out.tasks[task].regression[0][-2:], ys, xs),
             {"encoder": _patches(encoded[0], ys, xs, encoded.shape[-1] / width, patch),
-             "backbone": at_centres(backbone[0]), "shared": at_centres(out.shared[0])})
+             "backbone": _at(backbone[0], ys, xs), "shared": _at(out.shared[0], ys, xs)})
     return result
+
+
+def _at(maps: torch.Tensor, ys: torch.Tensor, xs: torch.Tensor) -> np.ndarray:
+    """(n, C) values of the (C, H, W) maps at the cells (ys, xs)."""
+    return maps[:, ys, xs].T.numpy().astype(np.float64)
 
 
 def _patches(encoded: torch.Tensor, ys: torch.Tensor, xs: torch.Tensor, ratio: float,
