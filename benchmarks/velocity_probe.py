@@ -88,28 +88,36 @@ def _held_out_share(reading: dict, direction: str) -> float:
 
 
 def plot(models: list[dict], path: Path) -> Path:
-    """Held-out read share per direction: the head's own, then each layer's probe; one panel
-    per model and class."""
+    """Held-out read share per direction: the head's own, then each layer's probe; a row of
+    panels per model, a column per class, the moving objects' count under each direction."""
     from matplotlib.figure import Figure
 
-    panels = [(m["label"], c) for m in models for c in m["classes"]]
-    fig = Figure(figsize=(4.2 * len(panels), 3.4))
+    classes = list(dict.fromkeys(c["class"] for m in models for c in m["classes"]))
+    fig = Figure(figsize=(4.4 * len(classes), 2.6 * len(models) + 0.4))
+    axes = fig.subplots(len(models), len(classes), squeeze=False, sharey=True)
     directions = ("all", "along", "across")
-    for k, (label, c) in enumerate(panels):
-        ax = fig.add_subplot(1, len(panels), k + 1)
-        bars = [("head", c["head"])] + [(f"probe: {p['layer']}", p) for p in c["probes"]]
-        width = 0.8 / len(bars)
-        for i, (name, reading) in enumerate(bars):
-            xs = [j + (i - (len(bars) - 1) / 2) * width for j in range(len(directions))]
-            ax.bar(xs, [_held_out_share(reading, d) for d in directions], width, label=name)
-        ax.axhline(1.0, color="k", lw=0.8, ls="--")
-        ax.set_xticks(range(len(directions)), directions, fontsize=8)
-        ax.set_title(f"{label}: {c['class']}", fontsize=9)
-        if k == 0:
-            ax.set_ylabel("held-out read / true (median)")
-            ax.legend(fontsize=7)
+    for row, m in enumerate(models):
+        for col, name in enumerate(classes):
+            ax = axes[row][col]
+            c = next((c for c in m["classes"] if c["class"] == name), None)
+            if c is None:
+                ax.set_axis_off()
+                continue
+            bars = [("head", c["head"])] + [(f"probe: {p['layer']}", p) for p in c["probes"]]
+            width = 0.8 / len(bars)
+            for i, (label, reading) in enumerate(bars):
+                xs = [j + (i - (len(bars) - 1) / 2) * width for j in range(len(directions))]
+                ax.bar(xs, [_held_out_share(reading, d) for d in directions], width, label=label)
+            moving = {r["direction"]: r["moving"] for r in c["head"]["held_out"]}
+            ax.axhline(1.0, color="k", lw=0.8, ls="--")
+            ax.set_xticks(range(len(directions)),
+                          [f"{d}\n({moving.get(d, 0)})" for d in directions], fontsize=8)
+            ax.set_title(f"{m['label']}: {name}", fontsize=9)
+            if col == 0:
+                ax.set_ylabel("held-out read / true", fontsize=8)
+    axes[0][0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     return path
 
 

@@ -103,7 +103,7 @@ def test_a_probe_needs_samples_to_fit_and_to_test() -> None:
 
 def test_the_benchmark_draws_a_panel_per_model_and_class(tmp_path) -> None:  # noqa: ANN001
     bench = load_benchmark("velocity_probe")
-    shares = {"held_out": [{"direction": d, "read_share": s}
+    shares = {"held_out": [{"direction": d, "moving": 4, "read_share": s}
                            for d, s in (("all", 0.2), ("along", 0.3), ("across", None))]}
     cls = {"class": "pedestrian", "head": shares, "probes": [{"layer": "shared", **shares}]}
     models = [{"label": "a", "classes": [cls, {**cls, "class": "car"}]}, {"label": "b", "classes": [cls]}]
