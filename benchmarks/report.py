@@ -1297,8 +1297,11 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      partial(hazard_evidence_section, name="hazard_evidence_fixed_0.25")),
     ("velocity_reading", "benchmarks/velocity_reading.py shipped=reference/mural_pp_drive.safetensors "
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
-     "drive5r=runs/mural_pp_drive5r/synth8.safetensors", velocity_reading_section),
-    ("velocity_probe", "benchmarks/velocity_probe.py (the models in the section)",
+     "drive5r=runs/mural_pp_drive5r/synth8.safetensors drive5h=runs/mural_pp_drive5h/synth8.safetensors",
+     velocity_reading_section),
+    ("velocity_probe", "benchmarks/velocity_probe.py shipped=reference/mural_pp_drive.safetensors "
+     "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
+     "drive5h=runs/mural_pp_drive5h/synth8.safetensors",
      velocity_probe_section),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
