@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 from train_baselines import DRIVE5_CACHES, DRIVE7_CACHES
-from velocity_reading import parse_model, slot_size
+from velocity_reading import parse_model, slot_size, spread
 
 from mural.atomic import atomic_write_json
 from mural.data.dataset import DatasetError, cache_key, load_cached
@@ -47,12 +47,6 @@ from mural.types import Frame
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-
-
-def spread(cache: str, count: int) -> list[Frame]:
-    frames = load_cached(cache)
-    picks = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).astype(int))
-    return [frames[int(i)] for i in picks]
 
 
 def samples(model: torch.nn.Module, frames: list[Frame], classes: list[str],
@@ -145,7 +139,8 @@ def main() -> None:
         ap.error(f"--frames must be at least 1, got {args.frames}")
     classes = [c for c in args.classes.split(",") if c]
     try:
-        fit_frames, test_frames = spread(args.fit_cache, args.frames), spread(args.test_cache, args.frames)
+        fit_frames = spread(load_cached(args.fit_cache), args.frames)
+        test_frames = spread(load_cached(args.test_cache), args.frames)
     except (OSError, DatasetError) as err:
         sys.exit(f"velocity_probe: error: cannot read a frame cache: {err}; "
                  "benchmarks/drive_frames.py makes them (see train_baselines.py's records)")
@@ -158,7 +153,7 @@ def main() -> None:
             sys.exit(f"velocity_probe: error: {label}: {err}")
         models.append({"label": label, "checkpoint": path, "classes": per_class})
         for c in per_class:
-            print(label, c["class"], "head", _held_out_share(c["head"], "all"),
+            print(label, c["class"], f"head {_held_out_share(c['head'], 'all'):.2f}",
                   *(f"{p['layer']} {_held_out_share(p, 'all'):.2f}" for p in c["probes"]))
     out = Path(args.out)
     atomic_write_json(out, {

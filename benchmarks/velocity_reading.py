@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
@@ -43,6 +44,7 @@ from mural.eval.velocity import (
 )
 from mural.models.checkpoint import CheckpointError, build_from_checkpoint
 from mural.models.multires import ResolutionError, resolutions_of, slot_named
+from mural.types import Frame
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -57,6 +59,12 @@ def parse_model(spec: str) -> tuple[str, str]:
         return label, path
     p = Path(spec)
     return (p.parent.name if p.stem in ("model", "synth8") else p.stem), spec
+
+
+def spread(frames: Sequence[Frame], count: int) -> list[Frame]:
+    """``count`` of ``frames`` (all if fewer), evenly spread."""
+    picks = np.unique(np.linspace(0, len(frames) - 1, min(count, len(frames))).astype(int))
+    return [frames[int(i)] for i in picks]
 
 
 def silent_velocities(model: torch.nn.Module) -> dict[str, tuple[float, float]]:
@@ -139,8 +147,7 @@ def main() -> None:
     except (OSError, DatasetError) as err:
         hint = f"; make it with: {MAKE_DEFAULT_CACHE}" if args.cache == DEFAULT_CACHE else ""
         sys.exit(f"velocity_reading: error: cannot read the frame cache {args.cache}: {err}{hint}")
-    picks = np.unique(np.linspace(0, len(cache) - 1, min(args.frames, len(cache))).astype(int))
-    frames = [cache[int(i)] for i in picks]
+    frames = spread(cache, args.frames)
     torch.set_num_threads(1)  # the same reading on any count; this leaves a core to others
     rule = MatchRule(min_score=args.min_score)
     models = []
