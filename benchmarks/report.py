@@ -793,6 +793,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/mural_pp_drive5r/synth8.safetensors`, `profile_b_eight_slots.json`: "
      "drive5v with the training's global rotation drawn over the full circle (`train_baselines.py "
      "--runs mural_pp_drive5r`), the eight sizes of drive5's row"),
+    ("drive5h_eight_selection/haz", "drive5h_eight_selection/dense",
+     "`--checkpoint runs/mural_pp_drive5h/synth8.safetensors`, `profile_b_eight_slots.json`: "
+     "drive5v's head trained one more epoch with the encoder and backbone frozen "
+     "(`train_baselines.py --runs mural_pp_drive5h`), the eight sizes of drive5's row"),
     ("along_velocity_selection/haz", "along_velocity_selection/dense",
      "`--velocity-along-only`: the tracker measures only the detector velocity's component "
      "along the ego's heading, the motion across it comes from the positions (the model "
@@ -949,6 +953,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "`profile_b_eight_slots.json`)", "drive5v_eight_selection"),
     ("mural_pp_drive5r (drive5v, rotations over the full circle), eight sizes (`synth8`, "
      "`profile_b_eight_slots.json`)", "drive5r_eight_selection"),
+    ("mural_pp_drive5h (drive5v, its head trained again with the backbone frozen), eight sizes "
+     "(`synth8`, `profile_b_eight_slots.json`)", "drive5h_eight_selection"),
 )
 
 

@@ -287,10 +287,21 @@ RUNS: dict[str, Run] = {
     # 0.15 of pedestrians' motion on the frames it trained on: the features hold the motion,
     # the head has not learned to read it. drive5v's data and code weights, from its final
     # weights; twice its peak LR, since only the head moves. Judged by the rule set before
-    # its training (eight sizes, drive5v's profile).
+    # its training (eight sizes, drive5v's profile); 40 min here beside another training.
+    # Not shipped (2026-12-25, benchmarks/results/drive5h_eight_selection): selection hazards
+    # 1/60, dense urban 33.74 s; on seeds 0-9 2/30 (jaywalker 1, truck 1), dense urban 1.09x
+    # fixed 0.25 m; 4/150 in all, the fewest yet. Its head reads held-out pedestrians at 0.40
+    # at their centres (drive5v 0.25; velocity_probe.py), its boxes at 0.20 along and 0.07
+    # across (0.07, 0.01; velocity_reading.py); the truck still at 0.
     "mural_pp_drive5h": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5v", lr=0.001,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD, train_only=("head",)),
+    # drive5h's recipe for two more epochs from its weights: its one epoch moved the head's
+    # reading of pedestrians halfway to the backbone probe's, and left it far under that
+    # probe across (0.15 against 1.04). Judged by the rule set before its training.
+    "mural_pp_drive5h2": Run(PP, ALL, epochs=2, init_from="mural_pp_drive5h", lr=0.001,
+                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
+                             record=DRIVE5_RECORD, train_only=("head",)),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
