@@ -138,6 +138,8 @@ def main() -> None:
     if args.frames < 1:
         ap.error(f"--frames must be at least 1, got {args.frames}")
     classes = [c for c in args.classes.split(",") if c]
+    if not classes:
+        ap.error("--classes names no class")
     try:
         fit_frames = spread(load_cached(args.fit_cache), args.frames)
         test_frames = spread(load_cached(args.test_cache), args.frames)
