@@ -25,7 +25,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mural.eval.velocity import DIRECTIONS
+from mural.eval.velocity import DIRECTIONS, read_share
 from mural.models.detector import Detector
 from mural.types import Frame
 
@@ -138,9 +138,8 @@ def read_shares(predicted: np.ndarray, truth: np.ndarray, min_speed: float = 0.5
     out = []
     for direction, sel in (("all", moving), (DIRECTIONS[0], moving & along),
                            (DIRECTIONS[1], moving & ~along)):
-        share = np.einsum("ij,ij->i", predicted[sel], truth[sel]) / speed[sel] ** 2
-        out.append(ShareReading(direction, int(sel.sum()),
-                                float(np.median(share)) if sel.any() else None))
+        share = float(np.median(read_share(predicted[sel], truth[sel]))) if sel.any() else None
+        out.append(ShareReading(direction, int(sel.sum()), share))
     return out
 
 

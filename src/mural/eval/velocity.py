@@ -105,6 +105,12 @@ def summarize_velocity(objects: Sequence[MovingObject]) -> list[VelocityReading]
     return out
 
 
+def read_share(predicted: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Per object, the (n, 2) predicted velocity's component along the true one over the true
+    speed: 1 read right, 0 read as still, negative read backwards."""
+    return np.einsum("ij,ij->i", predicted, truth) / np.einsum("ij,ij->i", truth, truth)
+
+
 def _reading(name: str, direction: str, group: list[MovingObject]) -> VelocityReading:
     found = [o for o in group if o.predicted is not None]
     if not found:
@@ -112,7 +118,6 @@ def _reading(name: str, direction: str, group: list[MovingObject]) -> VelocityRe
     truth = np.array([o.truth for o in found])
     pred = np.array([o.predicted for o in found])
     speed = np.hypot(truth[:, 0], truth[:, 1])
-    share = np.einsum("ij,ij->i", pred, truth) / speed**2
     return VelocityReading(name, direction, len(group), len(found), sum(o.silent for o in found),
-                           float(np.median(speed)), float(np.median(share)),
+                           float(np.median(speed)), float(np.median(read_share(pred, truth))),
                            float(np.median(np.hypot(*(pred - truth).T))))
