@@ -585,10 +585,11 @@ def hazard_evidence_section(d: dict, name: str) -> list[str]:
     return [*lines, ""]
 
 
-def velocity_reading_section(d: dict) -> list[str]:
+def velocity_reading_section(d: dict, name: str = "velocity_reading",
+                             title: str = "How the detector reads motion along the road and "
+                             "across it") -> list[str]:
     """How each model reads moving objects' velocity, along the sensor's x and across it."""
-    lines = ["## How the detector reads motion along the road and across it "
-             "(`benchmarks/velocity_reading.py`)", "",
+    lines = [f"## {title} (`benchmarks/velocity_reading.py`)", "",
              f"_Measured {d['created']} on {d['frames']} keyframes of `{d['cache']}` at "
              f"{d['pillar_size']} m. Every moving object (at least "
              f"{d['rule']['min_speed']} m/s, {d['rule']['min_points']} points) with the nearest "
@@ -605,9 +606,9 @@ def velocity_reading_section(d: dict) -> list[str]:
             lines.append(f"| {m['label']} | {r['name']} | {r['direction']} | {r['moving']} | "
                          f"{r['found']} | {r['silent']} | {_f(r['true_speed'], '.2f')} | "
                          f"{_f(r['read_share'], '.2f')} | {_f(r['error'], '.2f')} |")
-    if (RESULTS / "velocity_reading.png").exists():
+    if (RESULTS / f"{name}.png").exists():
         lines += ["", "![read share per class and direction, one bar per model]"
-                  "(../benchmarks/results/velocity_reading.png)"]
+                  f"(../benchmarks/results/{name}.png)"]
     return [*lines, ""]
 
 
@@ -1305,6 +1306,11 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
      "drive5r=runs/mural_pp_drive5r/synth8.safetensors drive5h=runs/mural_pp_drive5h/synth8.safetensors",
      velocity_reading_section),
+    ("velocity_reading_drive5l", "benchmarks/velocity_reading.py "
+     "drive6=runs/mural_pp_drive6/synth8.safetensors drive5l=runs/mural_pp_drive5l/synth8.safetensors "
+     "--out benchmarks/results/velocity_reading_drive5l.json",
+     partial(velocity_reading_section, name="velocity_reading_drive5l",
+             title="The attribute leak's candidate (drive5l) beside drive6")),
     ("velocity_probe", "benchmarks/velocity_probe.py shipped=reference/mural_pp_drive.safetensors "
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
      "drive5h=runs/mural_pp_drive5h/synth8.safetensors",

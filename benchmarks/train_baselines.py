@@ -277,7 +277,9 @@ RUNS: dict[str, Run] = {
     # found the truck task's velocity branch silent (every hidden unit off, the output its
     # bias alone) on 10 of drive6's and drive5v's 18 detections of the crossing truck, so
     # those send the branch no gradient; a leak lets them. The same start (drive5's ReLU
-    # weights load unchanged), data and schedule as drive5v. Not trained yet.
+    # weights load unchanged), data and schedule as drive5v. Trained 2026-12-25: no reading
+    # of the crossing truck is silent any more (0/18), but it still reads 0.00 of its speed
+    # (benchmarks/results/velocity_reading_drive5l.json); not judged yet.
     "mural_pp_drive5l": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD, attribute_leak=0.1),
