@@ -618,9 +618,11 @@ def _share_cells(reading: dict) -> list[str]:
     return [f"{_f(by[d]['read_share'], '.2f')} ({by[d]['moving']})" for d in ("all", "along", "across")]
 
 
-def velocity_probe_section(d: dict) -> list[str]:
+def velocity_probe_section(d: dict, name: str = "velocity_probe",
+                           title: str = "Does the head or the features limit the motion read?"
+                           ) -> list[str]:
     """The head's velocity reading against linear probes on each layer, on held-out frames."""
-    lines = ["## Does the head or the features limit the motion read? (`benchmarks/velocity_probe.py`)",
+    lines = [f"## {title} (`benchmarks/velocity_probe.py`)",
              "", f"_Measured {d['created']} at {d['pillar_size']} m. Each model's maps sampled "
              "at the centre cells of the annotated objects (5 or more points) of "
              f"{d['frames']} keyframes of `{d['fit_cache']}`, where a ridge probe per layer "
@@ -634,11 +636,12 @@ def velocity_probe_section(d: dict) -> list[str]:
     for m in d["models"]:
         for c in m["classes"]:
             readings = [("head", c["head"])] + [(f"probe: {p['layer']}", p) for p in c["probes"]]
-            for name, r in readings:
-                lines.append(f"| {m['label']} | {c['class']} | {name} | " + " | ".join(_share_cells(r)) + " |")
-    if (RESULTS / "velocity_probe.png").exists():
+            for reading, r in readings:
+                lines.append(f"| {m['label']} | {c['class']} | {reading} | "
+                             + " | ".join(_share_cells(r)) + " |")
+    if (RESULTS / f"{name}.png").exists():
         lines += ["", "![held-out read share: the head's own and each layer's probe]"
-                  "(../benchmarks/results/velocity_probe.png)"]
+                  f"(../benchmarks/results/{name}.png)"]
     return [*lines, ""]
 
 
@@ -798,6 +801,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/mural_pp_drive5h/synth8.safetensors`, `profile_b_eight_slots.json`: "
      "drive5v's head trained one more epoch with the encoder and backbone frozen "
      "(`train_baselines.py --runs mural_pp_drive5h`), the eight sizes of drive5's row"),
+    ("drive5l_eight_selection/haz", "drive5l_eight_selection/dense",
+     "`--checkpoint runs/mural_pp_drive5l/synth8.safetensors`, `profile_b_eight_slots.json`: "
+     "drive5v with a 0.1 LeakyReLU slope in the head's attribute branches "
+     "(`train_baselines.py --runs mural_pp_drive5l`), the eight sizes of drive5's row"),
     ("along_velocity_selection/haz", "along_velocity_selection/dense",
      "`--velocity-along-only`: the tracker measures only the detector velocity's component "
      "along the ego's heading, the motion across it comes from the positions (the model "
@@ -956,6 +963,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "`profile_b_eight_slots.json`)", "drive5r_eight_selection"),
     ("mural_pp_drive5h (drive5v, its head trained again with the backbone frozen), eight sizes "
      "(`synth8`, `profile_b_eight_slots.json`)", "drive5h_eight_selection"),
+    ("mural_pp_drive5l (drive5v, a leak in the head's attribute branches), eight sizes "
+     "(`synth8`, `profile_b_eight_slots.json`)", "drive5l_eight_selection"),
 )
 
 

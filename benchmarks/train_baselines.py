@@ -279,7 +279,10 @@ RUNS: dict[str, Run] = {
     # those send the branch no gradient; a leak lets them. The same start (drive5's ReLU
     # weights load unchanged), data and schedule as drive5v. Trained 2026-12-25: no reading
     # of the crossing truck is silent any more (0/18), but it still reads 0.00 of its speed
-    # (benchmarks/results/velocity_reading_drive5l.json); not judged yet.
+    # (benchmarks/results/velocity_reading_drive5l.json). Not shipped (2026-12-25,
+    # benchmarks/results/drive5l_eight_selection): selection hazards 3/60, dense urban
+    # 33.64 s; on seeds 0-9 2/30 (jaywalker 1, truck 1), dense urban 1.09x fixed 0.25 m;
+    # 0/60 on seeds 10-29, 5/150 in all.
     "mural_pp_drive5l": Run(PP, ALL, epochs=1, init_from="mural_pp_drive5", lr=0.0005,
                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                             record=DRIVE5_RECORD, attribute_leak=0.1),
