@@ -805,6 +805,10 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/mural_pp_drive5l/synth8.safetensors`, `profile_b_eight_slots.json`: "
      "drive5v with a 0.1 LeakyReLU slope in the head's attribute branches "
      "(`train_baselines.py --runs mural_pp_drive5l`), the eight sizes of drive5's row"),
+    ("drive5h2_eight_selection/haz", "drive5h2_eight_selection/dense",
+     "`--checkpoint runs/mural_pp_drive5h2/synth8.safetensors`, `profile_b_eight_slots.json`: "
+     "drive5h's head trained two more epochs with the encoder and backbone frozen "
+     "(`train_baselines.py --runs mural_pp_drive5h2`), the eight sizes of drive5's row"),
     ("along_velocity_selection/haz", "along_velocity_selection/dense",
      "`--velocity-along-only`: the tracker measures only the detector velocity's component "
      "along the ego's heading, the motion across it comes from the positions (the model "
@@ -965,6 +969,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "(`synth8`, `profile_b_eight_slots.json`)", "drive5h_eight_selection"),
     ("mural_pp_drive5l (drive5v, a leak in the head's attribute branches), eight sizes "
      "(`synth8`, `profile_b_eight_slots.json`)", "drive5l_eight_selection"),
+    ("mural_pp_drive5h2 (drive5h, its head trained two more epochs), eight sizes "
+     "(`synth8`, `profile_b_eight_slots.json`)", "drive5h2_eight_selection"),
 )
 
 
@@ -1320,6 +1326,11 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "--out benchmarks/results/velocity_reading_drive5l.json",
      partial(velocity_reading_section, name="velocity_reading_drive5l",
              title="The attribute leak's candidate (drive5l) beside drive6")),
+    ("velocity_reading_drive5h2", "benchmarks/velocity_reading.py "
+     "drive5h=runs/mural_pp_drive5h/synth8.safetensors drive5h2=runs/mural_pp_drive5h2/synth8.safetensors "
+     "--out benchmarks/results/velocity_reading_drive5h2.json",
+     partial(velocity_reading_section, name="velocity_reading_drive5h2",
+             title="Two more head-only epochs (drive5h2) beside drive5h")),
     ("velocity_probe", "benchmarks/velocity_probe.py shipped=reference/mural_pp_drive.safetensors "
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
      "drive5h=runs/mural_pp_drive5h/synth8.safetensors",

@@ -303,10 +303,20 @@ RUNS: dict[str, Run] = {
                             record=DRIVE5_RECORD, train_only=("head",)),
     # drive5h's recipe for two more epochs from its weights: its one epoch moved the head's
     # reading of pedestrians halfway to the backbone probe's, and left it far under that
-    # probe across (0.15 against 1.04). Judged by the rule set before its training.
+    # probe across (0.15 against 1.04). Judged by the rule set before its training. Not
+    # shipped (2026-12-25, benchmarks/results/drive5h2_eight_selection): selection hazards
+    # 4/60 (merge 4), dense urban 36.44 s; on seeds 0-9 1/30 (truck), dense urban 1.11x fixed
+    # 0.25 m; 1/60 (truck) on seeds 10-29, 6/150 in all, none a jaywalker. Its boxes read
+    # pedestrians at 0.45 along (drive5h 0.20), the truck still at 0.
     "mural_pp_drive5h2": Run(PP, ALL, epochs=2, init_from="mural_pp_drive5h", lr=0.001,
                              extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                              record=DRIVE5_RECORD, train_only=("head",)),
+    # drive5h2 with drive5l's leak, its head trained two more epochs: two head-only epochs left
+    # the truck unread and its velocity branch silent on 11 of its 16 detections, where the
+    # leak (drive5l) ended the silence. Judged by the rule set before its training.
+    "mural_pp_drive5hl": Run(PP, ALL, epochs=2, init_from="mural_pp_drive5h2", lr=0.001,
+                             extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
+                             record=DRIVE5_RECORD, train_only=("head",), attribute_leak=0.1),
     # A short PillarNet MURAL run: latency (active-cell counts, stage times) does not depend
     # on how well a model is trained, so the latency benchmark can use it before the full
     # PillarNet runs below exist; its accuracy is not a result.
