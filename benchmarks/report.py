@@ -1335,6 +1335,11 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
      "drive5h=runs/mural_pp_drive5h/synth8.safetensors",
      velocity_probe_section),
+    ("velocity_probe_drive5h2", "benchmarks/velocity_probe.py "
+     "drive5h=runs/mural_pp_drive5h/synth8.safetensors drive5h2=runs/mural_pp_drive5h2/synth8.safetensors "
+     "--out benchmarks/results/velocity_probe_drive5h2.json",
+     partial(velocity_probe_section, name="velocity_probe_drive5h2",
+             title="Two more head-only epochs (drive5h2) against the probes")),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
     ("stage_mix_whatif/eval", "benchmarks/closed_loop.py --latency "
