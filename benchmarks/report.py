@@ -809,6 +809,11 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
      "`--checkpoint runs/mural_pp_drive5h2/synth8.safetensors`, `profile_b_eight_slots.json`: "
      "drive5h's head trained two more epochs with the encoder and backbone frozen "
      "(`train_baselines.py --runs mural_pp_drive5h2`), the eight sizes of drive5's row"),
+    ("drive5hl_eight_selection/haz", "drive5hl_eight_selection/dense",
+     "`--checkpoint runs/mural_pp_drive5hl/synth8.safetensors`, `profile_b_eight_slots.json`: "
+     "drive5h2 with drive5l's leak, its head trained two more epochs with the encoder and "
+     "backbone frozen (`train_baselines.py --runs mural_pp_drive5hl`), the eight sizes of "
+     "drive5's row"),
     ("along_velocity_selection/haz", "along_velocity_selection/dense",
      "`--velocity-along-only`: the tracker measures only the detector velocity's component "
      "along the ego's heading, the motion across it comes from the positions (the model "
@@ -971,6 +976,8 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "(`synth8`, `profile_b_eight_slots.json`)", "drive5l_eight_selection"),
     ("mural_pp_drive5h2 (drive5h, its head trained two more epochs), eight sizes "
      "(`synth8`, `profile_b_eight_slots.json`)", "drive5h2_eight_selection"),
+    ("mural_pp_drive5hl (drive5h2 with the leak, its head trained two more epochs), eight "
+     "sizes (`synth8`, `profile_b_eight_slots.json`)", "drive5hl_eight_selection"),
 )
 
 
@@ -1331,6 +1338,11 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "--out benchmarks/results/velocity_reading_drive5h2.json",
      partial(velocity_reading_section, name="velocity_reading_drive5h2",
              title="Two more head-only epochs (drive5h2) beside drive5h")),
+    ("velocity_reading_drive5hl", "benchmarks/velocity_reading.py "
+     "drive5h2=runs/mural_pp_drive5h2/synth8.safetensors drive5hl=runs/mural_pp_drive5hl/synth8.safetensors "
+     "--out benchmarks/results/velocity_reading_drive5hl.json",
+     partial(velocity_reading_section, name="velocity_reading_drive5hl",
+             title="The leak on drive5h2's head (drive5hl) beside drive5h2")),
     ("velocity_probe", "benchmarks/velocity_probe.py shipped=reference/mural_pp_drive.safetensors "
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
      "drive5h=runs/mural_pp_drive5h/synth8.safetensors",

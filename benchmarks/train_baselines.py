@@ -313,7 +313,9 @@ RUNS: dict[str, Run] = {
                              record=DRIVE5_RECORD, train_only=("head",)),
     # drive5h2 with drive5l's leak, its head trained two more epochs: two head-only epochs left
     # the truck unread and its velocity branch silent on 11 of its 16 detections, where the
-    # leak (drive5l) ended the silence. Judged by the rule set before its training.
+    # leak (drive5l) ended the silence. Judged by the rule set before its training. Trained
+    # 2026-12-25: no reading of the truck silent (0/17), still read at 0.00; pedestrians at
+    # 0.57 along (benchmarks/results/velocity_reading_drive5hl.json).
     "mural_pp_drive5hl": Run(PP, ALL, epochs=2, init_from="mural_pp_drive5h2", lr=0.001,
                              extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                              record=DRIVE5_RECORD, train_only=("head",), attribute_leak=0.1),
