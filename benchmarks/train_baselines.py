@@ -315,7 +315,10 @@ RUNS: dict[str, Run] = {
     # the truck unread and its velocity branch silent on 11 of its 16 detections, where the
     # leak (drive5l) ended the silence. Judged by the rule set before its training. Trained
     # 2026-12-25: no reading of the truck silent (0/17), still read at 0.00; pedestrians at
-    # 0.57 along (benchmarks/results/velocity_reading_drive5hl.json).
+    # 0.57 along (benchmarks/results/velocity_reading_drive5hl.json). Meets the ship bar
+    # (2026-12-25, benchmarks/results/drive5hl_eight_selection): selection hazards 4/60; on
+    # seeds 0-9 0/30, dense urban 1.07x fixed 0.25 m; 1/60 (truck) on seeds 10-29, 5/150.
+    # Not shipped yet (the reference model and main tables are the shipped model's).
     "mural_pp_drive5hl": Run(PP, ALL, epochs=2, init_from="mural_pp_drive5h2", lr=0.001,
                              extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                              record=DRIVE5_RECORD, train_only=("head",), attribute_leak=0.1),
