@@ -1282,6 +1282,15 @@ def _recalibrations(committed: dict) -> list[str]:
             "depends on which calibration the emulated device comes from.", ""]
 
 
+def _side_by_side(script: str, section: Callable[..., list[str]], name: str, title: str,
+                  *runs: str) -> tuple[str, str, Callable[[dict], list[str]]]:
+    """A SECTIONS entry for one more run of a per-model benchmark (velocity_reading,
+    velocity_probe) on training runs' eight-size checkpoints, written to its own file."""
+    models = " ".join(f"{run}=runs/mural_pp_{run}/synth8.safetensors" for run in runs)
+    command = f"benchmarks/{script}.py {models} --out benchmarks/results/{name}.json"
+    return name, command, partial(section, name=name, title=title)
+
+
 SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("baselines", "benchmarks/baselines.py", baselines_section),
     ("sim_speed", "benchmarks/sim_speed.py", sim_section),
@@ -1328,30 +1337,18 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
      "drive5r=runs/mural_pp_drive5r/synth8.safetensors drive5h=runs/mural_pp_drive5h/synth8.safetensors",
      velocity_reading_section),
-    ("velocity_reading_drive5l", "benchmarks/velocity_reading.py "
-     "drive6=runs/mural_pp_drive6/synth8.safetensors drive5l=runs/mural_pp_drive5l/synth8.safetensors "
-     "--out benchmarks/results/velocity_reading_drive5l.json",
-     partial(velocity_reading_section, name="velocity_reading_drive5l",
-             title="The attribute leak's candidate (drive5l) beside drive6")),
-    ("velocity_reading_drive5h2", "benchmarks/velocity_reading.py "
-     "drive5h=runs/mural_pp_drive5h/synth8.safetensors drive5h2=runs/mural_pp_drive5h2/synth8.safetensors "
-     "--out benchmarks/results/velocity_reading_drive5h2.json",
-     partial(velocity_reading_section, name="velocity_reading_drive5h2",
-             title="Two more head-only epochs (drive5h2) beside drive5h")),
-    ("velocity_reading_drive5hl", "benchmarks/velocity_reading.py "
-     "drive5h2=runs/mural_pp_drive5h2/synth8.safetensors drive5hl=runs/mural_pp_drive5hl/synth8.safetensors "
-     "--out benchmarks/results/velocity_reading_drive5hl.json",
-     partial(velocity_reading_section, name="velocity_reading_drive5hl",
-             title="The leak on drive5h2's head (drive5hl) beside drive5h2")),
+    _side_by_side("velocity_reading", velocity_reading_section, "velocity_reading_drive5l",
+                  "The attribute leak's candidate (drive5l) beside drive6", "drive6", "drive5l"),
+    _side_by_side("velocity_reading", velocity_reading_section, "velocity_reading_drive5h2",
+                  "Two more head-only epochs (drive5h2) beside drive5h", "drive5h", "drive5h2"),
+    _side_by_side("velocity_reading", velocity_reading_section, "velocity_reading_drive5hl",
+                  "The leak on drive5h2's head (drive5hl) beside drive5h2", "drive5h2", "drive5hl"),
     ("velocity_probe", "benchmarks/velocity_probe.py shipped=reference/mural_pp_drive.safetensors "
      "drive6=runs/mural_pp_drive6/synth8.safetensors drive5v=runs/mural_pp_drive5v/synth8.safetensors "
      "drive5h=runs/mural_pp_drive5h/synth8.safetensors",
      velocity_probe_section),
-    ("velocity_probe_drive5h2", "benchmarks/velocity_probe.py "
-     "drive5h=runs/mural_pp_drive5h/synth8.safetensors drive5h2=runs/mural_pp_drive5h2/synth8.safetensors "
-     "--out benchmarks/results/velocity_probe_drive5h2.json",
-     partial(velocity_probe_section, name="velocity_probe_drive5h2",
-             title="Two more head-only epochs (drive5h2) against the probes")),
+    _side_by_side("velocity_probe", velocity_probe_section, "velocity_probe_drive5h2",
+                  "Two more head-only epochs (drive5h2) against the probes", "drive5h", "drive5h2"),
     ("stage_mix", "benchmarks/stage_mix.py", stage_mix_section),
     ("closed_loop_aps_ab/six_eval", "benchmarks/closed_loop.py (see the section)", aps_ab_section),
     ("stage_mix_whatif/eval", "benchmarks/closed_loop.py --latency "
