@@ -8,7 +8,7 @@ kept under ``OUT/work``, so a stopped judgement resumes):
    2000-2009, seeds that neither the evaluation nor the training drives use. It passes when
    every dense-urban run completed, their median is within 10% of the shipped setup's and
    the hazards collide fewer times than the shipped setup's; both bars come from the
-   shipped setup's committed runs on these seeds (``association_selection/base_*.json``).
+   shipped setup's committed runs on these seeds (:data:`SHIPPED_ON_SELECTION`).
 2. **evaluation**, only after a pass: the hazards on seeds 0-9, and dense urban on seeds 0-9
    for MURAL and the finest fixed size of the same checkpoint and profile. The candidate
    ships when it collides in none of the 30 hazard runs and its dense-urban median is within
@@ -49,7 +49,9 @@ from mural.closedloop.scenarios import FIRST_SELECTION_SEED
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 HAZARDS = "truck,merge,jaywalker"
-SHIPPED_ON_SELECTION = ("association_selection/base_haz", "association_selection/base_dense")
+# The shipped setup's own selection runs: drive5hl's since it shipped (2026-12-25); every
+# candidate before it was judged against association_selection/base_*, the previous model's.
+SHIPPED_ON_SELECTION = ("drive5hl_eight_selection/haz", "drive5hl_eight_selection/dense")
 DENSE_MARGIN = 1.10  # the selection's dense-urban bar over the shipped setup's median
 SHIP_RATIO = 1.15  # issue 7: MURAL's dense-urban median over the finest fixed size's
 

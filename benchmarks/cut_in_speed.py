@@ -10,6 +10,8 @@ at the cut's start and whether the run collided.
 ``benchmarks/results/cut_in_speed.json``:
 
     .venv/bin/python benchmarks/cut_in_speed.py --checkpoint reference/mural_pp_drive.safetensors
+
+(the committed JSON: the model shipped before drive5hl, on ``closed_loop_latency_profile.json``).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from provenance import git_commit, repo_path  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-PROFILE = RESULTS / "closed_loop_latency_profile.json"
+PROFILE = RESULTS / "stage_mix_recal" / "profile_b_eight_slots.json"  # the closed loop's
 # the shipped model's measured mAVE, as in the committed closed-loop tables
 SHIPPED_VEL_SIGMA = 2.567545307631307
 
@@ -69,9 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--methods", default="mural,fixed:0.25,fixed:0.32,fixed:0.5",
                    help="comma-separated closed-loop methods (default: MURAL and three fixed sizes)")
     p.add_argument("--seeds", type=int, default=10, help="merge seeds from 0 (default 10)")
+    p.add_argument("--latency", default=str(PROFILE),
+                   help="latency profile of the checkpoint's sizes (default: the closed loop's; "
+                   "used whatever weights it was measured on)")
     p.add_argument("--out", default=str(RESULTS / "cut_in_speed.json"))
     args = p.parse_args(argv)
-    setup = load_sim_setup(args.checkpoint, PROFILE, force_latency=True,
+    setup = load_sim_setup(args.checkpoint, args.latency, force_latency=True,
                            vel_sigma=SHIPPED_VEL_SIGMA)
     methods = [m for m in args.methods.split(",") if m]
     built = {m: setup.method(m) for m in methods}  # one per method, as closed_loop.py builds

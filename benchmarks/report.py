@@ -24,6 +24,19 @@ REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
 DOC = REPO / "docs" / "RESULTS.md"
 
+# The closed-loop tables of the model shipped before drive5hl (reference/mural_pp_drive.safetensors
+# as committed at 69a68e1): every tracker, planner and model candidate was judged against them.
+PREVIOUS = "closed_loop_69a68e1"
+PREVIOUS_MODEL = "`reference/mural_pp_drive.safetensors@69a68e1`, shipped before drive5hl"
+MODEL_CHANGE = (
+    "The closed-loop model `reference/mural_pp_drive.safetensors` is drive5hl since 2026-12-25 "
+    "(sha256 b0332cc1...; `reference/README.md`). The sections headed \"Closed-loop driving\", "
+    "\"Closed-loop hazards on seeds 10-29\" and \"Hazard collisions link by link\" without a "
+    "model named were run with it. Every other closed-loop section measured before that date "
+    "means the model shipped before it wherever it says `reference/mural_pp_drive.safetensors` "
+    "or \"the shipped model\" (sha256 fc8b1fdb...: `git show 69a68e1:reference/mural_pp_drive."
+    "safetensors`); each results JSON records its checkpoint's sha256.")
+
 # The paper's "impact of pillar size mismatch" row (normalized mAP of the finest-trained model).
 PAPER_MISMATCH = (100.0, 78.8, 41.0, 18.0)
 
@@ -443,14 +456,14 @@ def late_frames_table(late: dict) -> list[str]:
     return lines
 
 
-def closed_loop_section(d: dict) -> list[str]:
+def closed_loop_section(d: dict, folder: str = "", title: str = "") -> list[str]:
     # The tables are rendered by the benchmark itself (mural.closedloop.report) from the same
     # records as closed_loop.json; repeated here so RESULTS.md is the one page to read.
-    tables = (RESULTS / "closed_loop.md").read_text().strip().splitlines()
+    tables = (RESULTS / folder / "closed_loop.md").read_text().strip().splitlines()
     setup = d.get("setup", {})
     body = [line for line in tables if not line.startswith("# ")]
     body = [("###" + line[2:]) if line.startswith("## ") else line for line in body]
-    return ["## Closed-loop driving (`benchmarks/closed_loop.py`)", "",
+    return [f"## Closed-loop driving{title} (`benchmarks/closed_loop.py`)", "",
             f"_Measured {d['created']}; {d['seeds']} seed(s) per hazard scenario, "
             f"{d.get('dense_seeds', d['seeds'])} in dense urban, methods "
             f"{', '.join(d['methods_run'])}; emulated detection latency._", "",
@@ -460,11 +473,12 @@ def closed_loop_section(d: dict) -> list[str]:
             "m/s (the model's measured mAVE; `n/a`: the tracker's own 1 m/s). Simulated worlds, "
             "detectors trained on simulated data; a real vehicle or AWSIM/Autoware as in the "
             "paper would need those.", "", *body, "",
-            "Picture strip of one run: `benchmarks/results/closed_loop_strip.png`; latency per "
+            f"Picture strip of one run: `{(RESULTS / folder / 'closed_loop_strip.png').relative_to(REPO)}`; latency per "
             "method: `closed_loop_latency.png`.", ""]
 
 
-def closed_loop_more_section(d: dict, folder: str) -> list[str]:
+def closed_loop_more_section(d: dict, folder: str, main_name: str = "closed_loop",
+                             title: str = "") -> list[str]:
     """The closed loop's hazards on more seeds than the evaluation's ten, same setup."""
     tables = (RESULTS / folder / "closed_loop.md").read_text().strip().splitlines()
     body = [line for line in tables if not line.startswith(("# ", "## ", "- ", "Targets:"))]
@@ -472,14 +486,14 @@ def closed_loop_more_section(d: dict, folder: str) -> list[str]:
     while body and not body[-1]:
         body.pop()
     last = d["first_seed"] + d["seeds"] - 1
-    lines = [f"## Closed-loop hazards on seeds {d['first_seed']}-{last} "
+    lines = [f"## Closed-loop hazards on seeds {d['first_seed']}-{last}{title} "
              "(`benchmarks/closed_loop.py`)", "",
              f"_Measured {d['created']}; the evaluation's setup (model "
              f"`{d['setup'].get('checkpoint')}`, profile `{d['setup'].get('latency_file')}`, "
              f"emulated latency) on the {d['seeds']} seeds after its ten, for how often each "
              "method collides: hazard scenarios only, so the dense-urban columns are empty._",
              "", *body]
-    main = _load("closed_loop")
+    main = _load(main_name)
     if main and main.get("first_seed") == 0 and main.get("seeds") == d["first_seed"]:
         both = {m: (main["methods"][m]["hazard"]["collisions"] + x["hazard"]["collisions"],
                     main["methods"][m]["hazard"]["runs"] + x["hazard"]["runs"])
@@ -498,14 +512,14 @@ def closed_loop_more_section(d: dict, folder: str) -> list[str]:
     return [*lines, ""]
 
 
-def collision_anatomy_section(d: dict) -> list[str]:
+def collision_anatomy_section(d: dict, title: str = "") -> list[str]:
     """Each hazard collision's chain (mural.closedloop.anatomy), counted by verdict per
     method, and MURAL's listed one by one."""
     from mural.closedloop.anatomy import STOPPED_LATE, VERDICTS, verdict_counts
     from mural.closedloop.report import collision_rows
 
     last = d["first_seed"] + d["seeds"] - 1
-    lines = [f"## Hazard collisions link by link, seeds {d['first_seed']}-{last} "
+    lines = [f"## Hazard collisions link by link, seeds {d['first_seed']}-{last}{title} "
              "(`benchmarks/closed_loop.py`, `mural.closedloop.anatomy`)", "",
              f"_Measured {d['created']}; the evaluation's setup (model "
              f"`{d['setup'].get('checkpoint')}`, profile `{d['setup'].get('latency_file')}`, "
@@ -677,7 +691,7 @@ def aps_ab_section(d: dict) -> list[str]:
              "", "_MURAL only, hazards, emulated latency. `eight`: `mural synthesize "
              "reference/mural_pp_drive.safetensors --grids 192,184` (0.333 and 0.348 m added), "
              "calibrated with `mural calibrate --samples 100 --passes 3` "
-             "(`stage_mix_recal/profile_b_eight_slots.json`); `six`: the shipped model on the "
+             "(`stage_mix_recal/profile_b_eight_slots.json`); `six`: the previous model on the "
              "same profile restricted to its six sizes (`stage_mix_recal/profile_b.json`, "
              "`--force-latency`). Seeds 0-9 (`eval`) and 10-29 (`more`)._", "",
              "| model | seeds | jaywalker | merge | truck | all | hazard latency (ms) | "
@@ -695,10 +709,10 @@ def aps_ab_section(d: dict) -> list[str]:
 
 
 ASSOCIATION_CANDIDATES = (
-    ("base", "shipped six sizes, committed profile", "none"),
-    ("assoc", "shipped six sizes, committed profile", "0.1"),
+    ("base", "the previous model's six sizes, committed profile", "none"),
+    ("assoc", "the previous model's six sizes, committed profile", "0.1"),
     ("eight_assoc", "eight sizes (`--grids 192,184`), `profile_b_eight_slots.json`", "0.1"),
-    ("confirm", "shipped six sizes, committed profile",
+    ("confirm", "the previous model's six sizes, committed profile",
      "0.1, confirming only (`--tentative-confirms-only`)"),
 )
 
@@ -711,7 +725,7 @@ def association_section(d: dict) -> list[str]:
              "_MURAL only, emulated latency, score threshold 0.3. Boxes scoring under it but at "
              "least the association score update tracks left unmatched (ByteTrack's second "
              "stage) and never start one. Hazards on seeds 2010-2029 (2000-2009 had been spent "
-             "choosing the planner: the shipped setup collides in none of their 30 runs), "
+             "choosing the planner: the previous setup collides in none of their 30 runs), "
              "dense urban on 2000-2009; neither the evaluation's seeds nor the training "
              "drives'. Each row is `closed_loop.py --methods mural --association-score S` "
              "with the model and profile named._", "",
@@ -733,7 +747,7 @@ def association_section(d: dict) -> list[str]:
 
 
 SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
-    ("association_selection/base_haz", "association_selection/base_dense", "the shipped setup"),
+    ("association_selection/base_haz", "association_selection/base_dense", "the previous shipped setup"),
     ("young_hits_selection/haz", "young_hits_selection/dense",
      "`--young-hits 4`: young vehicle tracks not held still by their speed noise"),
     ("detector_velocity_selection/haz", "detector_velocity_selection/dense",
@@ -757,14 +771,14 @@ SETTING_PROBES = (  # (hazard runs, dense runs, the setting)
     ("drive5_selection/haz", "drive5_selection/dense",
      "`--checkpoint runs/mural_pp_drive5/synth.safetensors --force-latency`: the model "
      "retrained (`train_baselines.py --runs mural_pp_drive5`, then `mural synthesize --grids "
-     "224,160,104` as the shipped one), the shipped setup otherwise"),
+     "224,160,104` as the previous one), the previous setup otherwise"),
     ("drive54_selection/haz", "drive54_selection/dense",
      "`--checkpoint runs/mural_pp_drive54/synth.safetensors --force-latency`: drive5 with "
      "0.4 m trained as well (`train_baselines.py --runs mural_pp_drive54`, then `mural "
-     "synthesize --grids 224,104`), the shipped setup otherwise"),
+     "synthesize --grids 224,104`), the previous setup otherwise"),
     ("drive5_eight_selection/haz", "drive5_eight_selection/dense",
      "`--checkpoint runs/mural_pp_drive5/synth8.safetensors --latency "
-     "stage_mix_recal/profile_b_eight_slots.json --force-latency`: drive5 with the shipped "
+     "stage_mix_recal/profile_b_eight_slots.json --force-latency`: drive5 with the previous model's "
      "eight sizes' slots (`mural synthesize --grids 224,160,104,192,184`) on their profile"),
     ("drive6_eight_selection/haz", "drive6_eight_selection/dense",
      "`--checkpoint runs/mural_pp_drive6/synth8.safetensors`, `profile_b_eight_slots.json`: "
@@ -828,10 +842,10 @@ def _mural_of(run: dict) -> dict:
 
 
 def setting_probes_section(d: dict) -> list[str]:
-    """Tracker and planner settings tried on the selection seeds, beside the shipped setup."""
+    """Tracker and planner settings tried on the selection seeds, beside the setup shipped then."""
     lines = ["## Closed loop: tracker, planner and threshold settings tried on the selection seeds "
              "(`benchmarks/closed_loop.py`)", "",
-             "_MURAL only, the shipped model (unless a row names another) and committed "
+             "_MURAL only, the previous model (unless a row names another) and committed "
              "profile, emulated latency; hazards "
              "on seeds 2010-2029, dense urban on 2000-2009, as in the association's selection. "
              "None of them is on by default._", "",
@@ -851,9 +865,9 @@ def setting_probes_section(d: dict) -> list[str]:
 
 
 def _probe_verdict(rows: list[tuple[str, dict, dict]]) -> list[str]:
-    """Which settings pass the selection rule (the first row is the shipped setup): every
-    dense-urban run completed, its median within 10% of the shipped setup's, and fewer hazard
-    collisions than the shipped setup."""
+    """Which settings pass the selection rule (the first row is the previous shipped setup): every
+    dense-urban run completed, its median within 10% of that setup's, and fewer hazard
+    collisions than it."""
     if not rows:
         return []
     _, h0, d0 = rows[0]
@@ -861,14 +875,14 @@ def _probe_verdict(rows: list[tuple[str, dict, dict]]) -> list[str]:
               if dn["completed"] == dn["runs"] and dn["median_time_s"] <= 1.1 * d0["median_time_s"]
               and h["collisions"] < h0["collisions"]]
     return ["The rule for a setting to go on to the evaluation's seeds: every dense-urban run "
-            "completed, the median within 10% of the shipped setup's, then fewer hazard "
+            "completed, the median within 10% of the previous shipped setup's, then fewer hazard "
             f"collisions than its {h0['collisions']}/{h0['runs']}. Passed: "
             f"{'; '.join(passed) if passed else 'none'}.", ""]
 
 
 def _score_noise_eval_lines() -> list[str]:
     """Dense urban on the evaluation's seeds with ``--score-noise``, beside the main table."""
-    nsa, base = _load("score_noise_selection/nsa_eval_dense"), _load("closed_loop")
+    nsa, base = _load("score_noise_selection/nsa_eval_dense"), _load(f"{PREVIOUS}/closed_loop")
     if not nsa or not base:
         return []
 
@@ -892,7 +906,7 @@ def _ratio(row: dict, key: str) -> str:
 def association_eval_section(d: dict) -> list[str]:
     """The evaluation's seeds with the second association on, beside the table without it."""
     folder = RESULTS / "association_selection"
-    without = _load("closed_loop") or {"methods": {}}
+    without = _load(f"{PREVIOUS}/closed_loop") or {"methods": {}}
     dense_path = folder / "eval_dense.json"
     dense = json.loads(dense_path.read_text())["methods"] if dense_path.exists() else {}
     lines = ["## Closed loop: the evaluation's seeds with the second association "
@@ -909,7 +923,7 @@ def association_eval_section(d: dict) -> list[str]:
         lines.append(f"| {m} | {h['collisions']}/{h['runs']} | {_ratio(oh, 'collisions')} | "
                      f"{_ratio(nd, 'completed')} | {_f(nd.get('median_time_s'), '.2f')} | "
                      f"{_ratio(od, 'completed')} | {_f(od.get('median_time_s'), '.2f')} |")
-    more, before = _load("association_selection/eval_more_haz"), _load("closed_loop_seeds10_29/closed_loop")
+    more, before = _load("association_selection/eval_more_haz"), _load(f"{PREVIOUS}/seeds10_29/closed_loop")
     if more and before:
         h, b = more["methods"]["mural"]["hazard"], before["methods"]["mural"]["hazard"]
         cells, _ = _hazard_cells(h)
@@ -925,7 +939,7 @@ def pedestrian_threshold_eval_section(d: dict) -> list[str]:
     haz = d["methods"]
     dense_run = _load("pedestrian_threshold_selection/eval_dense") or {"methods": {}, "checks": {}}
     dense = dense_run["methods"]
-    main = (_load("closed_loop") or {"methods": {}})["methods"]
+    main = (_load(f"{PREVIOUS}/closed_loop") or {"methods": {}})["methods"]
     lines = [f"## Closed loop: the evaluation's seeds with `--score-threshold {d['setup']['score_threshold']}`"
              " (`benchmarks/closed_loop.py`)", "",
              f"_Measured {d['created']}; seeds 0-9, the evaluation's setup otherwise, after the "
@@ -962,9 +976,9 @@ RETRAINED = (  # (the model as the table names it, its results folder)
      "soup67_eight_selection"),
     ("soup of drive5, drive6 and drive7, eight sizes (`synth8`, `profile_b_eight_slots.json`)",
      "soup567_eight_selection"),
-    ("the shipped model, the tracker's process noise doubled (`--accel-sigma 6`)",
+    ("the previous model, the tracker's process noise doubled (`--accel-sigma 6`)",
      "accel6_selection"),
-    ("the shipped model, the detector's velocity measured along the ego's heading only "
+    ("the previous model, the detector's velocity measured along the ego's heading only "
      "(`--velocity-along-only`)", "along_velocity_selection"),
     ("mural_pp_drive5v (drive6, velocity weighted as the box), eight sizes (`synth8`, "
      "`profile_b_eight_slots.json`)", "drive5v_eight_selection"),
@@ -983,31 +997,33 @@ RETRAINED = (  # (the model as the table names it, its results folder)
 
 def retrained_eval_section(d: dict) -> list[str]:
     """The retrained drive models that passed the selection rule, on the evaluation's seeds,
-    beside the shipped one (the main table for seeds 0-9, the seeds 10-29 table for the rest)."""
+    beside the one shipped before drive5hl (the main table for seeds 0-9, the seeds 10-29 table for the rest)."""
     parts = ("haz", "eval_haz", "more_haz", "eval_dense")
     loaded = [(name, [_load(f"{folder}/{part}") for part in parts]) for name, folder in RETRAINED]
     runs = [(name, sel, haz, more, dense or {"methods": {}, "checks": {}})
             for name, (sel, haz, more, dense) in loaded if haz]
-    shipped = _load("closed_loop") or {"methods": {}, "checks": {}}
+    previous = _load(f"{PREVIOUS}/closed_loop") or {"methods": {}, "checks": {}}
     selection = _load("association_selection/base_haz")
-    shipped_more = _load("closed_loop_seeds10_29/closed_loop")
+    previous_more = _load(f"{PREVIOUS}/seeds10_29/closed_loop")
     when = ", ".join(f"{name} {haz['created']}" for name, _, haz, _, _ in runs)
     lines = ["## Closed loop: the retrained drive models (and other candidates) on the "
              "evaluation's seeds (`benchmarks/closed_loop.py --checkpoint "
              "runs/RUN/synth*.safetensors --force-latency`, `benchmarks/closed_loop_candidate.py`)",
              "",
              f"_Measured {when}; MURAL (and, in dense urban, fixed 0.25 m of the same "
-             "checkpoint and profile), the shipped setup otherwise (the committed profile "
-             "unless the row names another), each after passing the selection rule "
-             "(the section of settings tried). None shipped: the rule set before these runs "
-             "was to ship one only with no hazard collision on seeds 0-9. Total: the hazard "
-             "collisions over the selection seeds and both evaluation sets._", "",
+             "checkpoint and profile), the setup shipped then otherwise (the previous model's "
+             "committed profile unless the row names another), each after passing the "
+             "selection rule (the section of settings tried). The rule set before these runs "
+             "was to ship one only with no hazard collision on seeds 0-9 and dense urban "
+             "within 1.15x: drive5hl was the first to meet it and is the shipped model since "
+             f"2026-12-25; `previous`: {PREVIOUS_MODEL}. Total: the hazard collisions over the "
+             "selection seeds and both evaluation sets._", "",
              "| model | hazards 0-9 | jaywalker / merge / truck | hazards 10-29 | total | dense "
              "completed | dense median (s) | dense FP (%) | fixed 0.25 m dense median (s) | "
              "ratio |", "|---" * 10 + "|"]
     totals: dict[str, tuple[int, int]] = {}
-    for name, sel, haz, haz_more, dn in [*runs, ("shipped", selection, shipped, shipped_more,
-                                                 shipped)]:
+    for name, sel, haz, haz_more, dn in [*runs, ("previous", selection, previous, previous_more,
+                                                 previous)]:
         h = _mural_of(haz)["hazard"]
         hm = _mural_of(haz_more)["hazard"] if haz_more else {}
         total = _hazard_total([sel, haz, haz_more]) if sel and haz_more else "n/a"
@@ -1020,8 +1036,8 @@ def retrained_eval_section(d: dict) -> list[str]:
                      f"{_ratio(hm, 'collisions')} | {total} | "
                      f"{_dense_cells(md) if md else 'not run | - | -'} | "
                      f"{_f(fd.get('median_time_s'), '.2f')} | {_f(ratio, '.2f')} |")
-    if "shipped" in totals and len(totals) > 1:
-        lines += ["", _fisher_against(totals, "shipped")]
+    if "previous" in totals and len(totals) > 1:
+        lines += ["", _fisher_against(totals, "previous")]
     return [*lines, ""]
 
 
@@ -1054,7 +1070,7 @@ def mural_trained_eval_section(d: dict) -> list[str]:
     sizes (the same checkpoint and setup)."""
     dense = _load("mural_trained_selection/eval_dense") or {"methods": {}}
     more = _load("mural_trained_selection/more_haz")
-    main = (_load("closed_loop") or {"methods": {}})["methods"]
+    main = (_load(f"{PREVIOUS}/closed_loop") or {"methods": {}})["methods"]
     lines = ["## Closed loop: the evaluation's seeds with the synthesized sizes left out "
              "(`benchmarks/closed_loop.py --methods mural:trained`)", "",
              f"_Measured {d['created']}; seeds 0-9, the evaluation's setup, after the choice on "
@@ -1072,7 +1088,7 @@ def mural_trained_eval_section(d: dict) -> list[str]:
         ratio = dn["median_time_s"] / finest if dn.get("median_time_s") and finest else None
         lines.append(f"| {m} | {_ratio(h, 'collisions')} | {' / '.join(_hazard_cells(h)[0])} | "
                      f"{_dense_cells(dn) if dn else 'not run | - | -'} | {_f(ratio, '.3f')} |")
-    before = _load("closed_loop_seeds10_29/closed_loop")
+    before = _load(f"{PREVIOUS}/seeds10_29/closed_loop")
     if more and before:
         h, b = more["methods"]["mural:trained"]["hazard"], before["methods"]["mural"]["hazard"]
         lines += ["", f"Seeds {more['first_seed']}-{more['first_seed'] + more['seeds'] - 1}: "
@@ -1223,7 +1239,7 @@ def what_if_section(d: dict) -> list[str]:
     mix = json.loads((folder / "stage_mix_pfe_post_0.25.json").read_text())
     rows = [StageRow(**r) for r in mix["rows"] if r["scenario"] == "dense_urban"]
     named = ", ".join(f"{k} x{v:g}" for k, v in mix["stage_factors"].items() if v != 1)
-    calibrated = _load("closed_loop") or {"methods": {}}
+    calibrated = _load(f"{PREVIOUS}/closed_loop") or {"methods": {}}
     lines = ["## Closed loop on a what-if device: PFE and post at a quarter "
              "(`benchmarks/stage_mix.py --stage-factors`, `benchmarks/closed_loop.py`)", "",
              f"_Measured {d['created']}; an assumption, not a measurement: the committed "
@@ -1326,6 +1342,13 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("collision_anatomy/closed_loop", "benchmarks/closed_loop.py --scenarios truck,merge,jaywalker "
      "--methods mural,fixed:0.25,fixed:0.32,fixed:0.5 --seeds 30 --work W --out "
      "benchmarks/results/collision_anatomy", collision_anatomy_section),
+    (f"{PREVIOUS}/closed_loop", f"(the same, with {PREVIOUS_MODEL})",
+     partial(closed_loop_section, folder=PREVIOUS, title=f" with {PREVIOUS_MODEL}")),
+    (f"{PREVIOUS}/seeds10_29/closed_loop", f"(the same, with {PREVIOUS_MODEL})",
+     partial(closed_loop_more_section, folder=f"{PREVIOUS}/seeds10_29",
+             main_name=f"{PREVIOUS}/closed_loop", title=f" with {PREVIOUS_MODEL}")),
+    (f"{PREVIOUS}/collision_anatomy/closed_loop", f"(the same, with {PREVIOUS_MODEL})",
+     partial(collision_anatomy_section, title=f" with {PREVIOUS_MODEL}")),
     ("hazard_evidence", "benchmarks/hazard_evidence.py --checkpoint "
      "reference/mural_pp_drive.safetensors --latency "
      "benchmarks/results/closed_loop_latency_profile.json --vel-sigma 2.567545307631307",
@@ -1401,7 +1424,7 @@ def main() -> int:
     out = ["# Results", "",
            "Generated by `benchmarks/report.py` from `benchmarks/results/*.json`; do not edit by "
            "hand. Timings are ratios measured side by side in one run unless stated; the "
-           "machines are shared 2-core CPUs.", ""]
+           "machines are shared 2-core CPUs.", "", MODEL_CHANGE, ""]
     for name, script, render in SECTIONS:
         d = _load(name)
         out += render(d) if d else [f"## {name}", "", f"Not measured yet: run `{script}`.", ""]

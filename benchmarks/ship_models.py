@@ -6,7 +6,8 @@ made by ``benchmarks/train_baselines.py``) is copied, with BatchNorm slots synth
 three or more trained pillar sizes, one between each pair of neighbouring trained sizes
 (their geometric mean) and one coarser than the coarsest (x 1.28), each snapped to a grid that
 is a whole multiple of the network stride. PointPillars 0.25 / 0.32 / 0.5 m gets 0.286, 0.400
-and 0.615 m (grids 224, 160, 104).
+and 0.615 m (grids 224, 160, 104). A model may name more sizes: the closed-loop one adds
+0.333 and 0.348 m (grids 192, 184), the sizes its latency profile and results were measured at.
 
 Writes ``OUT/NAME.{safetensors,json}`` per model (at most 10 MB each, else it stops and says
 so), ``OUT/MANIFEST.json`` (files, hashes, sizes, resolutions, the training recipe and its
@@ -59,22 +60,28 @@ class ShipError(RuntimeError):
 
 @dataclass(frozen=True)
 class Shipped:
-    """One shipped model: its file stem, the runs it may come from (first found wins)."""
+    """One shipped model: its file stem, the runs it may come from (first found wins), and
+    pillar sizes synthesized beyond the usual ones (those its latency profile and shipped
+    results were measured at)."""
 
     name: str
     runs: tuple[str, ...]
     required: bool = False
     description: str = ""
+    extra_sizes: tuple[float, ...] = ()
 
 
 SHIPPED: tuple[Shipped, ...] = (
     Shipped("mural_pp_synth", ("mural_pp", "mural_pp_ft2", "mural_pp_ft"), True,
             "MURAL PointPillars: one set of weights for 0.25 / 0.32 / 0.5 m pillars "
             "(resolution-aware BatchNorm), plus synthesized resolutions"),
-    Shipped("mural_pp_drive", ("mural_pp_drive",), False,
-            "MURAL PointPillars for the closed loop: mural_pp_ft after one more cycle on the "
-            "train recipe plus keyframes of oracle drives through the closed-loop scenarios at "
-            "seeds 1000-1005 (evaluation uses 0-9)"),
+    Shipped("mural_pp_drive", ("mural_pp_drive5hl",), False,
+            "MURAL PointPillars for the closed loop: the train recipe plus keyframes of oracle "
+            "drives through the closed-loop scenarios (seeds 1000-1023; evaluation uses 0-29), "
+            "its head then trained alone with a leak in its attribute branches "
+            "(train_baselines.py: mural_pp_drive5hl and the runs it starts from); eight sizes, "
+            "0.333 and 0.348 m synthesized beyond the usual three",
+            extra_sizes=(0.333, 0.348)),
     Shipped("pillarnet_synth", ("mural_pn", "mural_pn_ft2", "mural_pn_ft", "pn_0.250"), False,
             "PillarNet (sparse 2-D pillar backbone): MURAL multi-resolution from the first of "
             "mural_pn, mural_pn_ft2, mural_pn_ft that is trained, else the fixed 0.25 m baseline"),
@@ -98,9 +105,10 @@ def _snap(config: ModelConfig, target: float, allowed: range, held: set[int]) ->
 
 
 def synthesis_grids(config: ModelConfig, trained: list[ResolutionMeta],
-                    held: list[ResolutionMeta]) -> list[int]:  # fmt: skip
-    """Grid sides to synthesize: between each pair of neighbouring trained sizes and one
-    coarser than the coarsest (see the module doc)."""
+                    held: list[ResolutionMeta], extra: tuple[float, ...] = ()) -> list[int]:  # fmt: skip
+    """Grid sides to synthesize: between each pair of neighbouring trained sizes, one
+    coarser than the coarsest (see the module doc), then the free grid nearest each of the
+    ``extra`` pillar sizes."""
     by_size = sorted(trained, key=lambda r: r.pillar_size)  # finest first
     sizes = [r.pillar_size for r in by_size]
     grids = [int(r.grid[0]) for r in by_size]
@@ -115,6 +123,11 @@ def synthesis_grids(config: ModelConfig, trained: list[ResolutionMeta],
     g = _snap(config, sizes[-1] * COARSE_FACTOR, range(1, grids[-1]), taken)
     if g is not None:
         out.append(g)
+        taken.add(g)
+    for size in extra:
+        if (g := _snap(config, size, range(1, grids[0] + 1), taken)) is not None:
+            out.append(g)
+            taken.add(g)
     return out
 
 
@@ -176,7 +189,9 @@ def retrain_command(run: str, recipes: dict[str, Run]) -> str:
     """The shell line that rebuilds ``run``: the recordings of its chain's frame caches, then
     the chain's training runs."""
     chain = run_chain(run, recipes)
-    records = [c for name in chain if name in recipes for c in recipes[name].record_commands()]
+    # runs of one chain often share their recordings: each is made once
+    records = dict.fromkeys(c for name in chain if name in recipes
+                            for c in recipes[name].record_commands())
     return " && ".join([*records, "python benchmarks/train_baselines.py --runs " + " ".join(chain)])
 
 
@@ -256,7 +271,8 @@ def build_one(spec: Shipped, run: str, run_dir: Path, out: Path,
     config, _, meta = load_checkpoint(src)
     why_not = can_synthesize(meta)
     grids = [] if why_not else synthesis_grids(
-        config, [r for r in meta.resolutions if not r.synthesized], meta.resolutions)
+        config, [r for r in meta.resolutions if not r.synthesized], meta.resolutions,
+        spec.extra_sizes)
     if spec.required and (why_not or len(grids) < 3):
         raise ShipError(f"{src}: {spec.name} needs at least 3 synthesized resolutions; "
                         f"{why_not or f'only {len(grids)} valid grids found'}")

@@ -17,7 +17,9 @@ post as a share of each total. Run it on a profile calibrated on a GPU (`mural c
     .venv/bin/python benchmarks/stage_mix.py --checkpoint reference/mural_pp_drive.safetensors \\
         --latency benchmarks/results/closed_loop_latency_profile.json
 
-writes ``benchmarks/results/stage_mix.json`` (``--out``).
+writes ``benchmarks/results/stage_mix.json`` (``--out``; the committed one is of the model
+shipped before drive5hl, ``git show 69a68e1:reference/mural_pp_drive.safetensors``; the
+default profile now is the closed loop's eight-size one, which needs ``--force-latency``).
 
 Until such a calibration exists, ``--stage-factors`` writes a what-if device down: the
 profile with each named stage's times multiplied (``pfe=0.25,post=0.25``: voxelization, PFN
@@ -125,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, default=ROOT / "reference" / "mural_pp_drive.safetensors")
     p.add_argument("--latency", type=Path,
-                   default=RESULTS / "closed_loop_latency_profile.json",
+                   default=RESULTS / "stage_mix_recal" / "profile_b_eight_slots.json",
                    help="latency profile of the checkpoint's architecture (`mural calibrate`)")
     p.add_argument("--force-latency", action="store_true",
                    help="accept a profile measured on other weights of the same model")

@@ -169,8 +169,9 @@ RUNS: dict[str, Run] = {
     # truck / pedestrian, not from latency. Sixteen truck and jaywalker drives (seeds
     # 1000-1015) kept every 0.2 s while the hazard is near (merge left out: its car is seen
     # from the start, and its 1283 keyframes would have made the cycle 2 h here), and dense
-    # urban every second (8 drives). It starts from the shipped model where that run is gone:
-    # copy reference/mural_pp_drive.{safetensors,json} to runs/mural_pp_drive/model.*.
+    # urban every second (8 drives). It starts from mural_pp_drive; where that run is gone,
+    # the model it shipped as: git show 69a68e1:reference/mural_pp_drive.{safetensors,json}
+    # into runs/mural_pp_drive/model.*.
     # Not shipped (2026-12-17): in the closed loop MURAL collided as often (13/30: truck 8,
     # merge 4, jaywalker 1) and stalled once in dense urban, while the fixed sizes gained.
     # With the moved truck and the planner fix (record version 5) its hazards are 5/30 (truck
@@ -218,8 +219,10 @@ RUNS: dict[str, Run] = {
     # and seeds 0-29, 9/150 hazard collisions against the shipped model's 13/150 (jaywalker
     # 0/50 against 5/50, merge 8/50 against 7/50), dense urban faster with half the false
     # positives, but 2/30 on seeds 0-9 (merge 1 and 5) and 1.17x fixed 0.25 m there.
-    "mural_pp_drive5": Run(PP, ALL, epochs=1, init_from="reference/mural_pp_drive.safetensors",
-                           lr=0.001, extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
+    # (@69a68e1: the shipped closed-loop model it started from, since replaced by drive5hl)
+    "mural_pp_drive5": Run(PP, ALL, epochs=1,
+                           init_from="reference/mural_pp_drive.safetensors@69a68e1", lr=0.001,
+                           extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
     # drive5 with 0.4 m trained as well, the size MURAL runs on most hazard frames at 8 m/s
     # (drive04's idea on drive5's recordings); 75 min here, plus drive5's recordings.
     # Not shipped (2026-12-24, benchmarks/results/drive54_selection, synthesized at grids
@@ -227,7 +230,7 @@ RUNS: dict[str, Run] = {
     # but on seeds 0-9 it collided with the merge car of seed 5 as the shipped model does:
     # the trained 0.4 m slot still boxes the car in its lane for the cut's first two frames.
     "mural_pp_drive54": Run(PP, [0.25, 0.32, 0.4, 0.5], epochs=1,
-                            init_from="reference/mural_pp_drive.safetensors", lr=0.001,
+                            init_from="reference/mural_pp_drive.safetensors@69a68e1", lr=0.001,
                             extra_caches=DRIVE5_CACHES, record=DRIVE5_RECORD),
     # drive5, a second cycle on the same recordings at half the peak LR: drive5's one cycle
     # made the closed loop's detector better over 150 hazard runs (9 against 13; with the
@@ -318,7 +321,8 @@ RUNS: dict[str, Run] = {
     # 0.57 along (benchmarks/results/velocity_reading_drive5hl.json). Meets the ship bar
     # (2026-12-25, benchmarks/results/drive5hl_eight_selection): selection hazards 4/60; on
     # seeds 0-9 0/30, dense urban 1.07x fixed 0.25 m; 1/60 (truck) on seeds 10-29, 5/150.
-    # Not shipped yet (the reference model and main tables are the shipped model's).
+    # Shipped as reference/mural_pp_drive (2026-12-25, benchmarks/ship_models.py, with the
+    # eight sizes it was judged at).
     "mural_pp_drive5hl": Run(PP, ALL, epochs=2, init_from="mural_pp_drive5h2", lr=0.001,
                              extra_caches=DRIVE5_CACHES, code_weights=(1.0,) * 10,
                              record=DRIVE5_RECORD, train_only=("head",), attribute_leak=0.1),

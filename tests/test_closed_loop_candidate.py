@@ -30,9 +30,9 @@ def test_seed_chunks_cover_the_stage_once() -> None:
 
 
 def test_the_bars_come_from_the_shipped_setups_committed_runs() -> None:
-    rule = cand.shipped_rule()
-    assert rule.dense_median_s == pytest.approx(1.1 * 38.505, abs=1e-6)
-    assert rule.hazard_collisions == 6 and rule.ship_ratio == 1.15
+    rule = cand.shipped_rule()  # drive5hl's selection runs since it shipped
+    assert rule.dense_median_s == pytest.approx(1.1 * 32.85, abs=1e-6)
+    assert rule.hazard_collisions == 4 and rule.ship_ratio == 1.15
 
 
 def test_selection_and_ship_rules() -> None:

@@ -116,16 +116,19 @@ def test_only_rebuilds_the_named_models_and_keeps_the_others(shipped: tuple[Path
     out = tmp_path / "ref"
     shutil.copytree(ref, out)
     runs = ref.parent / "runs"
-    _fake_run(runs / "mural_pp_drive", THREE)
+    _fake_run(runs / "mural_pp_drive5hl", THREE)
     try:
         again = ship_models.ship(runs, out, only={"mural_pp_drive"})
     finally:
-        shutil.rmtree(runs / "mural_pp_drive")
+        shutil.rmtree(runs / "mural_pp_drive5hl")
     by_name = {m["name"]: m for m in again["models"]}
     assert list(by_name) == ["mural_pp_synth", "mural_pp_drive", "pillarnet_synth"]
     old = {m["name"]: m for m in man["models"]}
     assert by_name["mural_pp_synth"] == old["mural_pp_synth"]  # kept, not rebuilt
     assert by_name["mural_pp_drive"]["sha256"] == sha256_file(out / "mural_pp_drive.safetensors")
+    # the closed-loop model's extra sizes (0.333, 0.348 m) snap to this range's free grids
+    drive_grids = [r["grid"][0] for r in by_name["mural_pp_drive"]["resolutions"]]
+    assert drive_grids == [80, 64, 32, *SYNTH_GRIDS, 56, 40]
     with pytest.raises(ship_models.ShipError, match="unknown model"):
         ship_models.ship(runs, out, only={"nope"})
 
@@ -151,6 +154,9 @@ def test_retrain_command_records_the_chains_caches_before_training() -> None:
         "python benchmarks/drive_frames.py --out cache/b --seeds 3 && "
         "python benchmarks/train_baselines.py --runs base drive more")
     assert ship_models.retrain_command("base", runs) == "python benchmarks/train_baselines.py --runs base"
+    runs["again"] = ship_models.Run("c.yaml", [0.25], init_from="more", extra_caches=("cache/b",),
+                                    record=("--out cache/b --seeds 3",))
+    assert ship_models.retrain_command("again", runs).count("--out cache/b") == 1  # made once
 
 
 def test_a_run_started_from_a_shipped_model_is_its_own_chain(tmp_path: Path) -> None:

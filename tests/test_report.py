@@ -106,7 +106,7 @@ def test_association_section_skips_candidates_without_both_runs(tmp_path, monkey
     (folder / "base_haz.json").write_text(json.dumps({"methods": {"mural": {"hazard": _hazard(3)}}}))
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     rows = [line for line in report.association_section({}) if line.startswith("| ")][1:]
-    assert rows == ["| assoc | shipped six sizes, committed profile | 0.1 | 9/10 | 41.25 | 15.0 | "
+    assert rows == ["| assoc | the previous model's six sizes, committed profile | 0.1 | 9/10 | 41.25 | 15.0 | "
                     "2/30 | 2/10 | 0/10 | 0/10 | 0.400 m (60%) |"]
 
 
@@ -114,7 +114,8 @@ def test_association_eval_section_sets_each_method_beside_the_main_table(tmp_pat
                                                                          monkeypatch) -> None:
     main = {"methods": {"mural": {"hazard": _hazard(1),
                                   "dense": {"runs": 10, "completed": 10, "median_time_s": 42.0}}}}
-    (tmp_path / "closed_loop.json").write_text(json.dumps(main))
+    (tmp_path / report.PREVIOUS).mkdir()
+    (tmp_path / report.PREVIOUS / "closed_loop.json").write_text(json.dumps(main))
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     d = {"created": "now", "methods": {"mural": {"hazard": _hazard(2)},
                                        "fixed:0.5": {"hazard": _hazard(0)}}}
@@ -126,11 +127,11 @@ def test_association_eval_section_sets_each_method_beside_the_main_table(tmp_pat
 def test_association_eval_section_adds_the_more_seeds_line_when_both_runs_exist(
         tmp_path, monkeypatch) -> None:
     (tmp_path / "association_selection").mkdir()
-    (tmp_path / "closed_loop_seeds10_29").mkdir()
+    (tmp_path / report.PREVIOUS / "seeds10_29").mkdir(parents=True)
     more = {"first_seed": 10, "seeds": 20, "methods": {"mural": {"hazard": _hazard(1)}}}
     (tmp_path / "association_selection" / "eval_more_haz.json").write_text(json.dumps(more))
     before = {"methods": {"mural": {"hazard": _hazard(3)}}}
-    (tmp_path / "closed_loop_seeds10_29" / "closed_loop.json").write_text(json.dumps(before))
+    (tmp_path / report.PREVIOUS / "seeds10_29" / "closed_loop.json").write_text(json.dumps(before))
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     lines = report.association_eval_section({"created": "now", "methods": {}})
     assert ("MURAL on seeds 10-29 with 0.1: 1/30 (jaywalker, merge, truck: 1/10, 0/10, 0/10); "
@@ -150,7 +151,8 @@ def test_what_if_section_sets_each_method_beside_the_calibrated_table(tmp_path,
         "stage_factors": {"pfe": 0.25, "sparse": 1.0, "dense": 1.0, "post": 0.25}}))
     main = {"methods": {"mural": {"hazard": _hazard(1),
                                   "dense": {"runs": 10, "completed": 10, "median_time_s": 42.0}}}}
-    (tmp_path / "closed_loop.json").write_text(json.dumps(main))
+    (tmp_path / report.PREVIOUS).mkdir()
+    (tmp_path / report.PREVIOUS / "closed_loop.json").write_text(json.dumps(main))
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     checks = {"mural_no_hazard_collision": False, "mural_over_finest_median_time": 1.2345,
               "mural_within_15pct_of_finest": False,
@@ -199,7 +201,7 @@ def test_setting_probes_section_lists_the_settings_whose_runs_both_exist(tmp_pat
         json.dumps({"methods": {"mural": {"hazard": _hazard(1)}}}))  # its dense run is missing
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     rows = [line for line in report.setting_probes_section({}) if line.startswith("| ")][1:]
-    assert rows == ["| the shipped setup | 3/30 | 3/10 | 0/10 | 0/10 | 10/10 | 39.50 | 14.0 |"]
+    assert rows == ["| the previous shipped setup | 3/30 | 3/10 | 0/10 | 0/10 | 10/10 | 39.50 | 14.0 |"]
 
 
 def test_fisher_sentence_says_when_no_total_differs_from_the_reference() -> None:

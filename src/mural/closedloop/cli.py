@@ -159,7 +159,8 @@ def cmd_sim(args: argparse.Namespace) -> None:
     if args.checkpoint is None and uses_model:
         raise ValueError("--checkpoint is needed for methods other than oracle (the shipped "
                          "closed-loop model: --checkpoint reference/mural_pp_drive.safetensors "
-                         "--latency benchmarks/results/closed_loop_latency_profile.json)")
+                         "--latency benchmarks/results/stage_mix_recal/"
+                         "profile_b_eight_slots.json --force-latency)")
     setup = load_sim_setup(args.checkpoint, args.latency, args.timing, args.device_factor,
                            args.finest_latency_ms, args.score_threshold, args.force_latency,
                            args.vel_sigma if uses_model else None, args.association_score)
