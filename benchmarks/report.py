@@ -502,14 +502,30 @@ def closed_loop_more_section(d: dict, folder: str, main_name: str = "closed_loop
                   f"hazard collisions over seeds 0-{last}, with 95% Wilson intervals of the rate: "
                   f"{', '.join(f'{m} {_rate_with_interval(*kn)}' for m, kn in both.items())}."]
         if "mural" in both:
+            if any(m.startswith("fixed:") for m in both):
+                lines += ["", _fisher_line(both)]
             (k, n), target_runs = both["mural"], main["methods"]["mural"]["hazard"]["runs"]
             clear = (1 - k / n) ** target_runs
+            verdict = ("meeting it with confidence needs a rate several times lower, not one "
+                       "lucky set of seeds" if clear < 0.5 else
+                       "at this rate the target is met more often than not, and missed often "
+                       "enough that one set of seeds shows little either way")
             lines += ["", f"At MURAL's rate over these {n} runs, {k}/{n}, a set of "
                       f"{target_runs} runs with no collision (the "
                       f"target, on seeds 0-{d['first_seed'] - 1}) comes about {clear:.0%} of the "
-                      "time: meeting it with confidence needs a rate several times lower, not "
-                      "one lucky set of seeds."]
+                      f"time: {verdict}."]
     return [*lines, ""]
+
+
+def _fisher_line(totals: dict[str, tuple[int, int]]) -> str:
+    """MURAL's collisions against each fixed size's by Fisher's exact test, as one sentence."""
+    from scipy.stats import fisher_exact
+
+    k0, n0 = totals["mural"]
+    ps = {m: fisher_exact([[k, n - k], [k0, n0 - k0]]).pvalue
+          for m, (k, n) in totals.items() if m.startswith("fixed:")}
+    return (f"MURAL's {k0}/{n0} against each fixed size's by Fisher's exact test (two-sided): "
+            + "; ".join(f"{m} p = {p:.3f}" for m, p in ps.items()) + ".")
 
 
 def collision_anatomy_section(d: dict, title: str = "") -> list[str]:

@@ -73,8 +73,20 @@ def test_more_seeds_section_adds_its_collisions_to_the_evaluations(tmp_path, mon
     # only methods the evaluation ran too are summed
     # the 95% Wilson interval of 3/36 is 2.9%-21.8%, worked by hand
     assert "over seeds 0-11, with 95% Wilson intervals of the rate: mural 3/36 (8%, 3%-22%).\n" in text
+    # fixed:9 ran only here, so it has no 0-11 total to test against
+    assert "Fisher" not in text
     # 30 clear runs at 3/36: (33/36) ** 30 = 0.074
     assert "a set of 30 runs with no collision" in text and "comes about 7% of the time" in text
+    assert "several times lower" in text
+    # with no collision at all a clear set is certain, and the verdict says so
+    d["methods"]["mural"]["hazard"]["collisions"] = 0
+    (tmp_path / "closed_loop.json").write_text(json.dumps({
+        "first_seed": 0, "seeds": 10,
+        "methods": {"mural": {"hazard": {"collisions": 0, "runs": 30}},
+                    "fixed:9": {"hazard": {"collisions": 0, "runs": 30}}}}))
+    text = "\n".join(report.closed_loop_more_section(d, "more"))
+    assert "comes about 100% of the time: at this rate the target is met more often" in text
+    assert "MURAL's 0/36 against each fixed size's by Fisher's exact test (two-sided): fixed:9 p = 1.000." in text
 
 
 def test_aps_section_gives_each_runs_collisions_and_most_used_size(tmp_path, monkeypatch) -> None:
