@@ -725,10 +725,10 @@ def aps_ab_section(d: dict) -> list[str]:
 
 
 ASSOCIATION_CANDIDATES = (
-    ("base", "the previous model's six sizes, committed profile", "none"),
-    ("assoc", "the previous model's six sizes, committed profile", "0.1"),
+    ("base", "the previous model's six sizes, its profile", "none"),
+    ("assoc", "the previous model's six sizes, its profile", "0.1"),
     ("eight_assoc", "eight sizes (`--grids 192,184`), `profile_b_eight_slots.json`", "0.1"),
-    ("confirm", "the previous model's six sizes, committed profile",
+    ("confirm", "the previous model's six sizes, its profile",
      "0.1, confirming only (`--tentative-confirms-only`)"),
 )
 
@@ -861,8 +861,8 @@ def setting_probes_section(d: dict) -> list[str]:
     """Tracker and planner settings tried on the selection seeds, beside the setup shipped then."""
     lines = ["## Closed loop: tracker, planner and threshold settings tried on the selection seeds "
              "(`benchmarks/closed_loop.py`)", "",
-             "_MURAL only, the previous model (unless a row names another) and committed "
-             "profile, emulated latency; hazards "
+             "_MURAL only, the previous model (unless a row names another) and its profile "
+             "(`closed_loop_latency_profile.json`), emulated latency; hazards "
              "on seeds 2010-2029, dense urban on 2000-2009, as in the association's selection. "
              "None of them is on by default._", "",
              "| setting | hazards | jaywalker | merge | truck | dense completed | dense median "
@@ -1028,7 +1028,7 @@ def retrained_eval_section(d: dict) -> list[str]:
              "",
              f"_Measured {when}; MURAL (and, in dense urban, fixed 0.25 m of the same "
              "checkpoint and profile), the setup shipped then otherwise (the previous model's "
-             "committed profile unless the row names another), each after passing the "
+             "profile, `closed_loop_latency_profile.json`, unless the row names another), each after passing the "
              "selection rule (the section of settings tried). The rule set before these runs "
              "was to ship one only with no hazard collision on seeds 0-9 and dense urban "
              "within 1.15x: drive5hl was the first to meet it and is the shipped model since "
@@ -1202,7 +1202,7 @@ def cut_in_speed_section(d: dict) -> list[str]:
     """The ego's speed when the merge car starts to cut in, per closed-loop method."""
     lines = ["## Speed at the cut-in: `merge` (`benchmarks/cut_in_speed.py`)", "",
              f"_Commit {d['commit']}; `{d['checkpoint']}`, the closed loop's setup (emulated "
-             f"latency, the committed profile), seeds 0-{max(r['seed'] for r in d['runs'])}. "
+             f"latency, `closed_loop_latency_profile.json`), seeds 0-{max(r['seed'] for r in d['runs'])}. "
              "The car cuts in once the ego is a set "
              "gap behind it, so a method that has already slowed (for anything) meets it with "
              "more room, whatever its reading of the cut itself._", "",

@@ -118,7 +118,7 @@ def test_association_section_skips_candidates_without_both_runs(tmp_path, monkey
     (folder / "base_haz.json").write_text(json.dumps({"methods": {"mural": {"hazard": _hazard(3)}}}))
     monkeypatch.setattr(report, "RESULTS", tmp_path)
     rows = [line for line in report.association_section({}) if line.startswith("| ")][1:]
-    assert rows == ["| assoc | the previous model's six sizes, committed profile | 0.1 | 9/10 | 41.25 | 15.0 | "
+    assert rows == ["| assoc | the previous model's six sizes, its profile | 0.1 | 9/10 | 41.25 | 15.0 | "
                     "2/30 | 2/10 | 0/10 | 0/10 | 0.400 m (60%) |"]
 
 
