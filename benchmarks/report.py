@@ -502,8 +502,9 @@ def closed_loop_more_section(d: dict, folder: str, main_name: str = "closed_loop
                   f"hazard collisions over seeds 0-{last}, with 95% Wilson intervals of the rate: "
                   f"{', '.join(f'{m} {_rate_with_interval(*kn)}' for m, kn in both.items())}."]
         if "mural" in both:
-            if any(m.startswith("fixed:") for m in both):
-                lines += ["", _fisher_line(both)]
+            if fixed := {m: kn for m, kn in both.items() if m.startswith("fixed:")}:
+                lines += ["", _fisher_against({**fixed, "mural": both["mural"]}, "mural",
+                                              "MURAL's")]
             (k, n), target_runs = both["mural"], main["methods"]["mural"]["hazard"]["runs"]
             clear = (1 - k / n) ** target_runs
             verdict = ("meeting it with confidence needs a rate several times lower, not one "
@@ -515,17 +516,6 @@ def closed_loop_more_section(d: dict, folder: str, main_name: str = "closed_loop
                       f"target, on seeds 0-{d['first_seed'] - 1}) comes about {clear:.0%} of the "
                       f"time: {verdict}."]
     return [*lines, ""]
-
-
-def _fisher_line(totals: dict[str, tuple[int, int]]) -> str:
-    """MURAL's collisions against each fixed size's by Fisher's exact test, as one sentence."""
-    from scipy.stats import fisher_exact
-
-    k0, n0 = totals["mural"]
-    ps = {m: fisher_exact([[k, n - k], [k0, n0 - k0]]).pvalue
-          for m, (k, n) in totals.items() if m.startswith("fixed:")}
-    return (f"MURAL's {k0}/{n0} against each fixed size's by Fisher's exact test (two-sided): "
-            + "; ".join(f"{m} p = {p:.3f}" for m, p in ps.items()) + ".")
 
 
 def collision_anatomy_section(d: dict, title: str = "") -> list[str]:
@@ -1068,14 +1058,17 @@ def _hazard_total(runs: list[dict]) -> str:
     return "{}/{}".format(*_hazard_counts(runs))
 
 
-def _fisher_against(totals: dict[str, tuple[int, int]], reference: str) -> str:
-    """Each total's two-sided Fisher exact p against ``reference``'s, as one sentence."""
+def _fisher_against(totals: dict[str, tuple[int, int]], reference: str,
+                    label: str | None = None) -> str:
+    """Each total's two-sided Fisher exact p against ``reference``'s (called ``label``,
+    default "the REFERENCE model's"), as one sentence."""
     from scipy.stats import fisher_exact
 
     k0, n0 = totals[reference]
+    label = label or f"the {reference} model's"
     ps = {name: fisher_exact([[k, n - k], [k0, n0 - k0]]).pvalue
           for name, (k, n) in totals.items() if name != reference}
-    return (f"Each total against the {reference} model's {k0}/{n0} by Fisher's exact test "
+    return (f"Each total against {label} {k0}/{n0} by Fisher's exact test "
             "(two-sided): " + "; ".join(f"{name} p = {p:.2f}" for name, p in ps.items())
             + (". None differs at the 5% level." if all(p >= 0.05 for p in ps.values())
                else "."))

@@ -86,7 +86,8 @@ def test_more_seeds_section_adds_its_collisions_to_the_evaluations(tmp_path, mon
                     "fixed:9": {"hazard": {"collisions": 0, "runs": 30}}}}))
     text = "\n".join(report.closed_loop_more_section(d, "more"))
     assert "comes about 100% of the time: at this rate the target is met more often" in text
-    assert "MURAL's 0/36 against each fixed size's by Fisher's exact test (two-sided): fixed:9 p = 1.000." in text
+    assert ("Each total against MURAL's 0/36 by Fisher's exact test (two-sided): fixed:9 p = 1.00. "
+            "None differs at the 5% level.") in text
 
 
 def test_aps_section_gives_each_runs_collisions_and_most_used_size(tmp_path, monkeypatch) -> None:
