@@ -690,6 +690,26 @@ def _dense_cells(dense: dict) -> str:
             f"{_f(None if fp is None else 100 * fp, '.1f')}")
 
 
+def own_vel_sigma_section(d: dict) -> list[str]:
+    """The shipped model on the evaluation's seeds with its own measured velocity noise (the
+    CLI's default), beside the main table's judged setting."""
+    dense = _load("drive5hl_measured_sigma/eval_dense") or {"methods": {}, "checks": {}}
+    main = _load("closed_loop") or {"setup": {}}
+    h, dn = d["methods"]["mural"]["hazard"], dense["methods"].get("mural", {}).get("dense", {})
+    return ["## Closed loop: the shipped model with its own measured velocity noise "
+            "(`benchmarks/closed_loop.py --vel-sigma measured`)", "",
+            f"_Measured {d['created']}; seeds 0-9, MURAL (and fixed 0.25 m in dense urban), the "
+            f"main table's setup but the tracker's detector-velocity noise at the model's own "
+            f"mAVE, {_f(d['setup'].get('detector_vel_sigma'), '.2f')} m/s (the main table: "
+            f"{_f(main['setup'].get('detector_vel_sigma'), '.2f')}, the value every candidate was "
+            "judged with)._", "",
+            "| hazards | jaywalker / merge / truck | dense completed | dense median (s) | "
+            "dense FP (%) | over fixed 0.25 m |", "|---" * 6 + "|",
+            f"| {h['collisions']}/{h['runs']} | {' / '.join(_hazard_cells(h)[0])} | "
+            f"{_dense_cells(dn) if dn else 'not run | - | -'} | "
+            f"{_f(dense['checks'].get('mural_over_finest_median_time'), '.2f')} |", ""]
+
+
 def aps_ab_section(d: dict) -> list[str]:
     """MURAL's hazards under one profile, with and without two more synthesized sizes."""
     folder = RESULTS / "closed_loop_aps_ab"
@@ -1351,6 +1371,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("collision_anatomy/closed_loop", "benchmarks/closed_loop.py --scenarios truck,merge,jaywalker "
      "--methods mural,fixed:0.25,fixed:0.32,fixed:0.5 --seeds 30 --work W --out "
      "benchmarks/results/collision_anatomy", collision_anatomy_section),
+    ("drive5hl_measured_sigma/eval_haz", "benchmarks/closed_loop.py (the main table's "
+     "setup, --vel-sigma measured, --methods mural; dense urban with fixed:0.25 too)",
+     own_vel_sigma_section),
     (f"{PREVIOUS}/closed_loop", f"(the same, with {PREVIOUS_MODEL})",
      partial(closed_loop_section, folder=PREVIOUS, title=f" with {PREVIOUS_MODEL}")),
     (f"{PREVIOUS}/seeds10_29/closed_loop", f"(the same, with {PREVIOUS_MODEL})",

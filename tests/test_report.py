@@ -235,3 +235,18 @@ def test_velocity_probe_section_gives_the_head_and_each_probe_per_direction() ->
     rows = [line for line in report.velocity_probe_section(d) if line.startswith("| m |")]
     assert rows == ["| m | pedestrian | head | 0.50 (3) | 0.25 (2) | n/a (1) |",
                     "| m | pedestrian | probe: backbone | 0.50 (3) | 0.25 (2) | n/a (1) |"]
+
+
+def test_own_vel_sigma_section_sets_the_run_beside_the_judged_noise(tmp_path, monkeypatch) -> None:
+    (tmp_path / "drive5hl_measured_sigma").mkdir()
+    dense = {"methods": {"mural": {"dense": {"runs": 10, "completed": 9, "median_time_s": 33.5,
+                                             "fp_rate": 0.087}}},
+             "checks": {"mural_over_finest_median_time": 1.0712}}
+    (tmp_path / "drive5hl_measured_sigma" / "eval_dense.json").write_text(json.dumps(dense))
+    (tmp_path / "closed_loop.json").write_text(json.dumps({"setup": {"detector_vel_sigma": 2.5}}))
+    monkeypatch.setattr(report, "RESULTS", tmp_path)
+    d = {"created": "now", "setup": {"detector_vel_sigma": 1.766},
+         "methods": {"mural": {"hazard": _hazard(2)}}}
+    text = "\n".join(report.own_vel_sigma_section(d))
+    assert "own mAVE, 1.77 m/s (the main table: 2.50," in text
+    assert "| 2/30 | 2/10 / 0/10 / 0/10 | 9/10 | 33.50 | 8.7 | 1.07 |" in text
