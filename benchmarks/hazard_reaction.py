@@ -11,7 +11,10 @@ model, ``mural_pp_drive``, first finds the emerging truck at 300 to 1,600 points
 ``hazard_visibility_drive.json``).
 
 ``--trigger-shift M`` moves every hazard's trigger line M metres farther from the ego (the
-hazard starts earlier): the knob for tuning a scenario, reported with the table.
+hazard starts earlier): the knob for tuning a scenario, reported with the table. For scoping
+a harder variant, ``--ego-speed V`` drives the ego at V m/s instead of the scenario's 8 (the
+triggers stay where they are, so the time to react shrinks with the speed), and
+``--first-seed`` moves the seeds off the evaluation's 0..N-1 (choose on other seeds).
 
     .venv/bin/python benchmarks/hazard_reaction.py   # benchmarks/results/hazard_reaction.{json,md}
 """
@@ -19,6 +22,7 @@ hazard starts earlier): the knob for tuning a scenario, reported with the table.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from functools import partial
@@ -30,7 +34,7 @@ from tqdm import tqdm
 from mural.atomic import atomic_write_json, atomic_write_text
 from mural.closedloop.loop import DEFAULT_LOOP, run_closed_loop
 from mural.closedloop.methods import Oracle
-from mural.closedloop.scenarios import HAZARD_SCENARIOS, build_scenario, scenario_sha256
+from mural.closedloop.scenarios import HAZARD_SCENARIOS, Scenario, build_scenario, scenario_sha256
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -44,14 +48,26 @@ class Cell:
     collisions: list[int]  # seeds that collided with the hazard
 
 
-def run_cell(spec: tuple[str, float, int], seeds: range, shift: float) -> Cell:
+def tuned_scenario(name: str, seed: int, shift: float = 0.0,
+                   ego_speed: float | None = None) -> Scenario:
+    """The hazard scenario with its triggers moved by ``shift`` m and, given ``ego_speed``,
+    the ego started at and driven to that speed (m/s)."""
+    sc = build_scenario(name, seed)
+    for m in sc.scripted:
+        m.trigger_gap += shift
+    if ego_speed is not None:
+        sc = dataclasses.replace(sc, target_speed=ego_speed,
+                                 start=dataclasses.replace(sc.start, v=ego_speed))
+    return sc
+
+
+def run_cell(spec: tuple[str, float, int], seeds: range, shift: float,
+             ego_speed: float | None = None) -> Cell:
     """One hazard at one (latency ms, min points) over ``seeds``."""
     scenario, latency_ms, min_points = spec
     hit = []
     for seed in seeds:
-        sc = build_scenario(scenario, seed)
-        for m in sc.scripted:
-            m.trigger_gap += shift
+        sc = tuned_scenario(scenario, seed, shift, ego_speed)
         metrics, _ = run_closed_loop(sc, Oracle(latency_ms / 1e3, min_points=min_points), DEFAULT_LOOP)
         if metrics.hazard_collision:
             hit.append(seed)
@@ -74,7 +90,12 @@ def main() -> None:
     ap.add_argument("--latencies-ms", default="150,250", help="oracle latencies, comma-separated")
     ap.add_argument("--min-points", default="5,200",
                     help="points of the newest sweep an object needs to be seen, comma-separated")
-    ap.add_argument("--seeds", type=int, default=10, help="seeds 0..N-1, as the closed loop's")
+    ap.add_argument("--seeds", type=int, default=10, help="N seeds (default 10)")
+    ap.add_argument("--first-seed", type=int, default=0,
+                    help="seeds run from here (default 0, the closed loop's evaluation seeds)")
+    ap.add_argument("--ego-speed", type=float, default=None,
+                    help="m/s the ego starts at and keeps (scoping only; default: the "
+                    "scenario's own, 8)")
     ap.add_argument("--trigger-shift", type=float, default=0.0,
                     help="m added to every hazard's trigger gap (tuning only; 0: as defined)")
     ap.add_argument("--jobs", type=int, default=2, help="processes (one cell each at a time)")
@@ -88,17 +109,22 @@ def main() -> None:
                 for mp in args.min_points.split(",")]  # fmt: skip
     except ValueError as err:  # ScenarioError, or a number that does not parse
         ap.error(str(err))
-    seeds = range(args.seeds)
-    work = partial(run_cell, seeds=seeds, shift=args.trigger_shift)
+    if args.ego_speed is not None and args.ego_speed <= 0:
+        ap.error(f"--ego-speed must be positive, got {args.ego_speed}")
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    work = partial(run_cell, seeds=seeds, shift=args.trigger_shift, ego_speed=args.ego_speed)
     with ProcessPoolExecutor(args.jobs) as pool:  # cells are independent; order is kept
         cells = list(tqdm(pool.map(work, grid), total=len(grid), desc="oracle cells", unit="cell"))
     out = Path(args.out)
     atomic_write_json(out.with_suffix(".json"), {
-        "commit": git_commit(), "seeds": args.seeds, "trigger_shift_m": args.trigger_shift,
+        "commit": git_commit(), "seeds": args.seeds, "first_seed": args.first_seed,
+        "trigger_shift_m": args.trigger_shift, "ego_speed_mps": args.ego_speed,
         "scenario_sha256": {s: [scenario_sha256(s, i) for i in seeds] for s in scenarios},
         "cells": [asdict(c) for c in cells]})
+    speed = "" if args.ego_speed is None else f", ego at {args.ego_speed:g} m/s"
     text = (f"Oracle collisions with the hazard out of {args.seeds} seeds "
-            f"(trigger shift {args.trigger_shift:g} m), by latency and points needed to see it:\n\n"
+            f"({seeds.start}-{seeds.stop - 1}; trigger shift {args.trigger_shift:g} m{speed}), "
+            "by latency and points needed to see it:\n\n"
             + table(cells, args.seeds) + "\n")
     atomic_write_text(out.with_suffix(".md"), text)
     print(text)
