@@ -46,6 +46,9 @@ from pathlib import Path
 from mural.atomic import atomic_write_bytes, atomic_write_json
 from mural.closedloop.scenarios import FIRST_SELECTION_SEED
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from shipped_setup import VEL_SIGMA  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 HAZARDS = "truck,merge,jaywalker"
@@ -194,7 +197,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--latency", required=True, help="its latency profile")
     ap.add_argument("--force-latency", action="store_true",
                     help="the profile was measured on other weights of the same model")
-    ap.add_argument("--vel-sigma", default="2.567545307631307",
+    ap.add_argument("--vel-sigma", default=repr(VEL_SIGMA),
                     help="the tracker's velocity noise, m/s (default: the shipped model's "
                     "measured 2.57, so that a candidate is judged by its detector alone)")
     ap.add_argument("--finest", default="0.25", help="the fixed size of the evaluation's dense "

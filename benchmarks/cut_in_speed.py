@@ -35,12 +35,10 @@ from mural.eval.deadline import machine_info
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from provenance import git_commit, repo_path  # noqa: E402
+from shipped_setup import PROFILE, VEL_SIGMA  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-PROFILE = RESULTS / "stage_mix_recal" / "profile_b_eight_slots.json"  # the closed loop's
-# the shipped model's measured mAVE, as in the committed closed-loop tables
-SHIPPED_VEL_SIGMA = 2.567545307631307
 
 
 def speed_at(trace: RunTrace, t: float) -> float | None:
@@ -77,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(RESULTS / "cut_in_speed.json"))
     args = p.parse_args(argv)
     setup = load_sim_setup(args.checkpoint, args.latency, force_latency=True,
-                           vel_sigma=SHIPPED_VEL_SIGMA)
+                           vel_sigma=VEL_SIGMA)
     methods = [m for m in args.methods.split(",") if m]
     built = {m: setup.method(m) for m in methods}  # one per method, as closed_loop.py builds
     runs = []

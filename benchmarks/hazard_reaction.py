@@ -22,9 +22,8 @@ triggers stay where they are, so the time to react shrinks with the speed), and
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
 
@@ -56,8 +55,7 @@ def tuned_scenario(name: str, seed: int, shift: float = 0.0,
     for m in sc.scripted:
         m.trigger_gap += shift
     if ego_speed is not None:
-        sc = dataclasses.replace(sc, target_speed=ego_speed,
-                                 start=dataclasses.replace(sc.start, v=ego_speed))
+        sc = replace(sc, target_speed=ego_speed, start=replace(sc.start, v=ego_speed))
     return sc
 
 

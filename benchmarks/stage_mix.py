@@ -46,6 +46,7 @@ from mural.types import STAGES, StageTimes
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from provenance import git_commit, repo_path  # noqa: E402
+from shipped_setup import PROFILE  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -127,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", type=Path, default=ROOT / "reference" / "mural_pp_drive.safetensors")
     p.add_argument("--latency", type=Path,
-                   default=RESULTS / "stage_mix_recal" / "profile_b_eight_slots.json",
+                   default=PROFILE,
                    help="latency profile of the checkpoint's architecture (`mural calibrate`)")
     p.add_argument("--force-latency", action="store_true",
                    help="accept a profile measured on other weights of the same model")
