@@ -1,0 +1,184 @@
+"""Can a hazard's timing separate two latencies? The critical trigger shift per seed, by oracle.
+
+For one hazard, seed and oracle latency, the critical shift is the trigger shift (metres added
+to the trigger gap, as ``hazard_reaction.py --trigger-shift``) below which the oracle collides
+and above which it stops; found by bisection. A single scenario design (one shift for every
+seed) has a latency A stop in every seed and a latency B collide in a seed exactly when the
+shift lies at or above A's largest critical shift and below that seed's B critical shift. So
+the per-seed gap between the two latencies' critical shifts (the band) is the margin a redesign
+could work with, and the spread of the critical shifts across seeds is what it has to beat.
+
+Oracles only, no model; by default on seeds 2020-2039 (neither the evaluation's nor the
+training drives'), at the 8 m/s deadline (150 ms) and fixed 0.32 m's emulated latency on the
+hazards (185 ms). The points an oracle needs are the hazards' tuning's: 200 for the truck, 5
+for the others (docs/hazard_redesign.md says why).
+
+    .venv/bin/python benchmarks/hazard_margin.py   # benchmarks/results/hazard_margin.{json,md}
+"""
+
+from __future__ import annotations
+
+import argparse
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from functools import partial
+from pathlib import Path
+from statistics import median
+
+from hazard_reaction import tuned_scenario
+from provenance import git_commit
+from tqdm import tqdm
+
+from mural.atomic import atomic_write_json, atomic_write_text
+from mural.closedloop.loop import DEFAULT_LOOP, run_closed_loop
+from mural.closedloop.methods import Oracle
+from mural.closedloop.scenarios import (
+    FIRST_SELECTION_SEED,
+    HAZARD_SCENARIOS,
+    build_scenario,
+    scenario_sha256,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+MIN_POINTS = {"truck": 200, "merge": 5, "jaywalker": 5}
+
+
+@dataclass(frozen=True)
+class Critical:
+    scenario: str
+    seed: int
+    latency_ms: float
+    shift_m: float | None  # None: no crossing inside [lo, hi]
+    note: str = ""  # why shift_m is None
+
+
+@dataclass(frozen=True)
+class Search:
+    lo: float = -6.0
+    hi: float = 3.0
+    steps: int = 6
+
+    @property
+    def resolution(self) -> float:
+        return (self.hi - self.lo) / 2**self.steps
+
+
+def collides(scenario: str, seed: int, latency_ms: float, shift: float) -> bool:
+    sc = tuned_scenario(scenario, seed, shift)
+    oracle = Oracle(latency_ms / 1e3, min_points=MIN_POINTS.get(scenario, 5))
+    return run_closed_loop(sc, oracle, DEFAULT_LOOP)[0].hazard_collision
+
+
+def bisect_shift(hit: object, search: Search) -> tuple[float | None, str]:
+    """The shift where ``hit(shift)`` turns from True (below) to False (above)."""
+    lo, hi = search.lo, search.hi
+    if hit(hi):  # type: ignore[operator]
+        return None, f"collides even at {hi:+g} m"
+    if not hit(lo):  # type: ignore[operator]
+        return None, f"stops even at {lo:+g} m"
+    for _ in range(search.steps):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if hit(mid) else (lo, mid)  # type: ignore[operator]
+    return (lo + hi) / 2, ""
+
+
+def critical(task: tuple[str, int, float], search: Search) -> Critical:
+    scenario, seed, latency_ms = task
+    shift, note = bisect_shift(partial(collides, scenario, seed, latency_ms), search)
+    return Critical(scenario, seed, latency_ms, shift, note)
+
+
+@dataclass(frozen=True)
+class Summary:
+    scenario: str
+    fast_ms: float
+    slow_ms: float
+    seeds: int
+    spread_m: float  # max - min of the fast latency's critical shifts
+    median_band_m: float  # median over seeds of slow - fast critical shift
+    no_band: int  # seeds whose band is below the search's resolution
+    best_slow_collisions: int  # slow collisions at the least shift where fast never collides
+
+
+def summarize(cells: list[Critical], scenario: str, fast: float, slow: float,
+              resolution: float) -> Summary | None:
+    by = {(c.seed, c.latency_ms): c.shift_m for c in cells if c.scenario == scenario}
+    seeds = sorted({s for s, _ in by})
+    pairs = [(by[s, fast], by[s, slow]) for s in seeds]
+    if not pairs or any(f is None or w is None for f, w in pairs):
+        return None  # a seed without a crossing: the search range is too narrow
+    top = max(f for f, _ in pairs)
+    bands = [w - f for f, w in pairs]
+    return Summary(scenario, fast, slow, len(seeds), top - min(f for f, _ in pairs),
+                   median(bands), sum(b < resolution for b in bands),
+                   sum(w > top for _, w in pairs))
+
+
+def markdown(cells: list[Critical], summaries: list[Summary], search: Search,
+             seeds: range) -> str:
+    lat = sorted({c.latency_ms for c in cells})
+    lines = [f"Critical trigger shift (m) per seed, oracles (seeds {seeds.start}-{seeds.stop - 1}, "
+             f"bisection in [{search.lo:g}, {search.hi:g}] m to {search.resolution:.2f} m): "
+             "the oracle collides below it and stops above it.", ""]
+    for s in dict.fromkeys(c.scenario for c in cells):
+        lines += [f"**{s}** (oracle needs {MIN_POINTS.get(s, 5)} points)", "",
+                  "| seed | " + " | ".join(f"{ms:g} ms" for ms in lat) + " |",
+                  "|---:|" + "---:|" * len(lat)]
+        for seed in seeds:
+            row = {c.latency_ms: c for c in cells if c.scenario == s and c.seed == seed}
+            lines.append(f"| {seed} | " + " | ".join(
+                f"{row[ms].shift_m:+.2f}" if row[ms].shift_m is not None else row[ms].note
+                for ms in lat) + " |")
+        lines.append("")
+    lines += ["| hazard | seeds | spread of the fast critical shift (m) | median band (m) | "
+              "seeds without a band | slow collisions where fast never collides |",
+              "|---|---:|---:|---:|---:|---:|"]
+    lines += [f"| {m.scenario} ({m.fast_ms:g} vs {m.slow_ms:g} ms) | {m.seeds} | {m.spread_m:.2f} | "
+              f"{m.median_band_m:.2f} | {m.no_band} | {m.best_slow_collisions}/{m.seeds} |"
+              for m in summaries]
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", default=",".join(HAZARD_SCENARIOS), help="comma-separated hazards")
+    ap.add_argument("--latencies-ms", default="150,185",
+                    help="two oracle latencies, the fast one first (default 150,185)")
+    ap.add_argument("--seeds", type=int, default=20, help="N seeds (default 20)")
+    ap.add_argument("--first-seed", type=int, default=FIRST_SELECTION_SEED + 20,
+                    help="seeds run from here (default 2020: off the evaluation and the training)")
+    ap.add_argument("--lo", type=float, default=Search.lo, help="least shift searched, m")
+    ap.add_argument("--hi", type=float, default=Search.hi, help="largest shift searched, m")
+    ap.add_argument("--steps", type=int, default=Search.steps, help="bisection steps")
+    ap.add_argument("--jobs", type=int, default=2, help="processes")
+    ap.add_argument("--out", default=str(RESULTS / "hazard_margin"), help="writes OUT.json, OUT.md")
+    args = ap.parse_args()
+    try:
+        scenarios = args.scenarios.split(",")
+        for s in scenarios:
+            build_scenario(s, 0)  # a bad name fails before any work
+        fast, slow = (float(v) for v in args.latencies_ms.split(","))
+    except ValueError as err:  # ScenarioError, a number that does not parse, not two of them
+        ap.error(f"{err} (--latencies-ms takes two numbers, e.g. 150,185)")
+    if not (args.lo < args.hi and args.steps >= 1 and 0 < fast < slow):
+        ap.error("need --lo < --hi, --steps >= 1 and 0 < fast latency < slow latency")
+    search, seeds = Search(args.lo, args.hi, args.steps), range(args.first_seed, args.first_seed + args.seeds)
+    tasks = [(s, seed, ms) for s in scenarios for seed in seeds for ms in (fast, slow)]
+    with ProcessPoolExecutor(args.jobs) as pool:
+        cells = list(tqdm(pool.map(partial(critical, search=search), tasks), total=len(tasks),
+                          desc="bisections", unit="cell"))
+    summaries = [m for s in scenarios if (m := summarize(cells, s, fast, slow, search.resolution))]
+    out = Path(args.out)
+    atomic_write_json(out.with_suffix(".json"), {
+        "commit": git_commit(), "search": asdict(search), "resolution_m": search.resolution,
+        "min_points": {s: MIN_POINTS.get(s, 5) for s in scenarios},
+        "scenario_sha256": {s: [scenario_sha256(s, i) for i in seeds] for s in scenarios},
+        "cells": [asdict(c) for c in cells], "summaries": [asdict(m) for m in summaries]})
+    text = markdown(cells, summaries, search, seeds)
+    atomic_write_text(out.with_suffix(".md"), text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
