@@ -9,8 +9,8 @@ the per-seed gap between the two latencies' critical shifts (the band) is the ma
 could work with, and the spread of the critical shifts across seeds is what it has to beat.
 
 Oracles only, no model; by default on seeds 2020-2039 (neither the evaluation's nor the
-training drives'), at the 8 m/s deadline (150 ms) and fixed 0.32 m's emulated latency on the
-hazards (185 ms). The points an oracle needs are the hazards' tuning's: 200 for the truck, 5
+training drives'), at the 8 m/s deadline (150 ms), fixed 0.32 m's emulated latency on the
+hazards (185 ms) and the finest fixed size's (250 ms). The points an oracle needs are the hazards' tuning's: 200 for the truck, 5
 for the others (docs/hazard_redesign.md says why).
 
     .venv/bin/python benchmarks/hazard_margin.py   # benchmarks/results/hazard_margin.{json,md}
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import argparse
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from functools import partial
 from pathlib import Path
 from statistics import median
@@ -51,6 +51,11 @@ class Critical:
     latency_ms: float
     shift_m: float | None  # None: no crossing inside [lo, hi]
     note: str = ""  # why shift_m is None
+    gap_m: float = 0.0  # the seed's own trigger gap; gap_m + shift_m is the critical gap
+
+    @property
+    def critical_gap_m(self) -> float | None:
+        return None if self.shift_m is None else self.gap_m + self.shift_m
 
 
 @dataclass(frozen=True)
@@ -64,8 +69,13 @@ class Search:
         return (self.hi - self.lo) / 2**self.steps
 
 
+# s of sim time per run: every hazard is over by then (they start at 3-5 s and clear the
+# ego's lane within 5 s), and the run costs half of the scenario's 30 s limit
+TIME_LIMIT = 11.0
+
+
 def collides(scenario: str, seed: int, latency_ms: float, shift: float) -> bool:
-    sc = tuned_scenario(scenario, seed, shift)
+    sc = replace(tuned_scenario(scenario, seed, shift), time_limit=TIME_LIMIT)
     oracle = Oracle(latency_ms / 1e3, min_points=MIN_POINTS.get(scenario, 5))
     return run_closed_loop(sc, oracle, DEFAULT_LOOP)[0].hazard_collision
 
@@ -86,7 +96,8 @@ def bisect_shift(hit: object, search: Search) -> tuple[float | None, str]:
 def critical(task: tuple[str, int, float], search: Search) -> Critical:
     scenario, seed, latency_ms = task
     shift, note = bisect_shift(partial(collides, scenario, seed, latency_ms), search)
-    return Critical(scenario, seed, latency_ms, shift, note)
+    gap = build_scenario(scenario, seed).scripted[0].trigger_gap
+    return Critical(scenario, seed, latency_ms, shift, note, gap)
 
 
 @dataclass(frozen=True)
@@ -99,20 +110,31 @@ class Summary:
     median_band_m: float  # median over seeds of slow - fast critical shift
     no_band: int  # seeds whose band is below the search's resolution
     best_slow_collisions: int  # slow collisions at the least shift where fast never collides
+    # the same for one trigger gap in every seed (the seeds' jitter of it taken away)
+    gap_spread_m: float
+    best_slow_collisions_one_gap: int
 
 
 def summarize(cells: list[Critical], scenario: str, fast: float, slow: float,
               resolution: float) -> Summary | None:
-    by = {(c.seed, c.latency_ms): c.shift_m for c in cells if c.scenario == scenario}
+    by = {(c.seed, c.latency_ms): c for c in cells if c.scenario == scenario}
     seeds = sorted({s for s, _ in by})
-    pairs = [(by[s, fast], by[s, slow]) for s in seeds]
-    if not pairs or any(f is None or w is None for f, w in pairs):
+    if not seeds or any((s, ms) not in by or by[s, ms].shift_m is None
+                        for s in seeds for ms in (fast, slow)):
         return None  # a seed without a crossing: the search range is too narrow
-    top = max(f for f, _ in pairs)
-    bands = [w - f for f, w in pairs]
-    return Summary(scenario, fast, slow, len(seeds), top - min(f for f, _ in pairs),
-                   median(bands), sum(b < resolution for b in bands),
-                   sum(w > top for _, w in pairs))
+    shifts = [(by[s, fast].shift_m, by[s, slow].shift_m) for s in seeds]
+    gaps = [(by[s, fast].critical_gap_m, by[s, slow].critical_gap_m) for s in seeds]
+    bands = [w - f for f, w in shifts]
+    spread, best = _spread_and_best(shifts)
+    return Summary(scenario, fast, slow, len(seeds), spread, median(bands),
+                   sum(b < resolution for b in bands), best, *_spread_and_best(gaps))
+
+
+def _spread_and_best(pairs: list[tuple[float, float]]) -> tuple[float, int]:
+    """The spread of the fast critical values, and how many slow ones lie above the largest
+    fast one (where one value for every seed keeps the fast oracle clear)."""
+    fast = [f for f, _ in pairs]
+    return max(fast) - min(fast), sum(w > max(fast) for _, w in pairs)
 
 
 def markdown(cells: list[Critical], summaries: list[Summary], search: Search,
@@ -131,11 +153,17 @@ def markdown(cells: list[Critical], summaries: list[Summary], search: Search,
                 f"{row[ms].shift_m:+.2f}" if row[ms].shift_m is not None else row[ms].note
                 for ms in lat) + " |")
         lines.append("")
-    lines += ["| hazard | seeds | spread of the fast critical shift (m) | median band (m) | "
-              "seeds without a band | slow collisions where fast never collides |",
-              "|---|---:|---:|---:|---:|---:|"]
+    lines += ["Per hazard, the fast latency against each slower one: the spread of the fast "
+              "critical shift over the seeds, the median band (slow minus fast critical shift), "
+              "the seeds without one, and how many seeds the slow oracle collides in at the "
+              "least shift that keeps the fast one clear in all; then the same for one trigger "
+              "gap in every seed (the seeds' jitter of it removed):", "",
+              "| hazard | seeds | spread (m) | median band (m) | no band | slow collisions | "
+              "spread, one gap (m) | slow collisions, one gap |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     lines += [f"| {m.scenario} ({m.fast_ms:g} vs {m.slow_ms:g} ms) | {m.seeds} | {m.spread_m:.2f} | "
-              f"{m.median_band_m:.2f} | {m.no_band} | {m.best_slow_collisions}/{m.seeds} |"
+              f"{m.median_band_m:.2f} | {m.no_band} | {m.best_slow_collisions}/{m.seeds} | "
+              f"{m.gap_spread_m:.2f} | {m.best_slow_collisions_one_gap}/{m.seeds} |"
               for m in summaries]
     return "\n".join(lines) + "\n"
 
@@ -143,8 +171,9 @@ def markdown(cells: list[Critical], summaries: list[Summary], search: Search,
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", default=",".join(HAZARD_SCENARIOS), help="comma-separated hazards")
-    ap.add_argument("--latencies-ms", default="150,185",
-                    help="two oracle latencies, the fast one first (default 150,185)")
+    ap.add_argument("--latencies-ms", default="150,185,250",
+                    help="oracle latencies, the fast one first; each other is summarized "
+                    "against it (default 150,185,250)")
     ap.add_argument("--seeds", type=int, default=20, help="N seeds (default 20)")
     ap.add_argument("--first-seed", type=int, default=FIRST_SELECTION_SEED + 20,
                     help="seeds run from here (default 2020: off the evaluation and the training)")
@@ -158,17 +187,19 @@ def main() -> None:
         scenarios = args.scenarios.split(",")
         for s in scenarios:
             build_scenario(s, 0)  # a bad name fails before any work
-        fast, slow = (float(v) for v in args.latencies_ms.split(","))
-    except ValueError as err:  # ScenarioError, a number that does not parse, not two of them
-        ap.error(f"{err} (--latencies-ms takes two numbers, e.g. 150,185)")
-    if not (args.lo < args.hi and args.steps >= 1 and 0 < fast < slow):
-        ap.error("need --lo < --hi, --steps >= 1 and 0 < fast latency < slow latency")
+        fast, *slower = (float(v) for v in args.latencies_ms.split(","))
+    except ValueError as err:  # ScenarioError, a number that does not parse
+        ap.error(f"{err} (--latencies-ms takes numbers, e.g. 150,185,250)")
+    if not (args.lo < args.hi and args.steps >= 1 and slower and 0 < fast < min(slower)):
+        ap.error("need --lo < --hi, --steps >= 1 and at least two latencies, the first the "
+                 "smallest")
     search, seeds = Search(args.lo, args.hi, args.steps), range(args.first_seed, args.first_seed + args.seeds)
-    tasks = [(s, seed, ms) for s in scenarios for seed in seeds for ms in (fast, slow)]
+    tasks = [(s, seed, ms) for s in scenarios for seed in seeds for ms in (fast, *slower)]
     with ProcessPoolExecutor(args.jobs) as pool:
         cells = list(tqdm(pool.map(partial(critical, search=search), tasks), total=len(tasks),
                           desc="bisections", unit="cell"))
-    summaries = [m for s in scenarios if (m := summarize(cells, s, fast, slow, search.resolution))]
+    summaries = [m for s in scenarios for slow in slower
+                 if (m := summarize(cells, s, fast, slow, search.resolution))]
     out = Path(args.out)
     atomic_write_json(out.with_suffix(".json"), {
         "commit": git_commit(), "search": asdict(search), "resolution_m": search.resolution,

@@ -481,9 +481,25 @@ def closed_loop_section(d: dict, folder: str = "", title: str = "") -> list[str]
             f"detector's velocities with a noise of {_f(setup.get('detector_vel_sigma'), '.2f')} "
             "m/s (the model's measured mAVE; `n/a`: the tracker's own 1 m/s). Simulated worlds, "
             "detectors trained on simulated data; a real vehicle or AWSIM/Autoware as in the "
-            "paper would need those.", "", *body, "",
+            "paper would need those.", "", *body, "", *_spelled_out_targets(d), "",
             f"Picture strip of one run: `{(RESULTS / folder / 'closed_loop_strip.png').relative_to(REPO)}`; latency per "
             "method: `closed_loop_latency.png`.", ""]
+
+
+def _spelled_out_targets(d: dict) -> list[str]:
+    """The issue's own form of "no fixed size is good at both", recomputed from the table's
+    rows, so that tables written before the check existed show it too."""
+    from mural.closedloop.report import target_checks
+
+    c = target_checks(d["methods"])
+    if "finest_fixed_collides" not in c or "coarsest_fixed_stalls_or_slow" not in c:
+        return []
+    return [f"The issue spells the fixed sizes' target out as: the finest collides in the "
+            f"hazards ({c['finest_fixed_collides']}) and the coarsest stalls or is slow in dense "
+            f"urban, over 1.15x the finest ({c['coarsest_fixed_stalls_or_slow']}). "
+            f"`no_fixed_good_at_both` asks the same of every fixed size "
+            f"({c['no_fixed_good_at_both']}; good at both: "
+            f"{', '.join(c['fixed_good_at_both']) or 'none'})."]
 
 
 def closed_loop_more_section(d: dict, folder: str, main_name: str = "closed_loop",
@@ -1246,6 +1262,22 @@ def hazard_reaction_section(d: dict) -> list[str]:
             table, ""]
 
 
+def hazard_margin_section(d: dict) -> list[str]:
+    """Critical trigger shifts by oracle: whether any timing of the hazards separates two
+    latencies (docs/hazard_redesign.md's bar)."""
+    table = (RESULTS / "hazard_margin.md").read_text().strip()
+    lines = ["## Can harder hazards separate 150 ms from 185 ms? (`benchmarks/hazard_margin.py`)",
+             "", f"_Commit {_commit(d.get('commit'))}; no model. The rule, written before this ran: "
+             "`docs/hazard_redesign.md`. Its bar, per hazard: one timing at which the 150 ms "
+             "oracle collides in none of the seeds and the 185 ms one in at least half._", "",
+             table, ""]
+    verdicts = [f"{m['scenario']} {m['best_slow_collisions']}/{m['seeds']} "
+                f"({'meets' if 2 * m['best_slow_collisions'] >= m['seeds'] else 'misses'})"
+                for m in d["summaries"]]
+    return [*lines, "At the least trigger shift that keeps the 150 ms oracle clear in every "
+            "seed, the 185 ms oracle collides in: " + "; ".join(verdicts) + ".", ""]
+
+
 def stage_mix_section(d: dict) -> list[str]:
     """Per-stage predictions of the closed loop's emulated device at every resolution."""
     from stage_mix import StageRow, table  # a sibling script (benchmarks/ is on the path)
@@ -1445,6 +1477,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      score_threshold_section),
     ("cut_in_speed", "benchmarks/cut_in_speed.py", cut_in_speed_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
+    ("hazard_margin", "benchmarks/hazard_margin.py --steps 7", hazard_margin_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_synth.safetensors", hazard_visibility_section),
     ("hazard_visibility_drive", "benchmarks/hazard_visibility.py --checkpoint "

@@ -643,6 +643,18 @@ def test_result_reaches_the_planner_only_after_its_latency() -> None:
     assert all(b.t_start >= a.t_done - 1e-9 for a, b in zip(slow.frames[:-1], slow.frames[1:], strict=True))
 
 
+def test_a_detector_that_finishes_before_a_sweep_takes_that_sweep() -> None:
+    # sweeps every 50 ms: a 145 ms job is done before the third sweep after its start and
+    # runs on it (every 150 ms); a 150 ms one is due at that sweep and takes it too; a
+    # 155 ms one waits for the fourth
+    def cadence(ms: float) -> set[float]:
+        _, trace = run_closed_loop(blocked_lane(time_limit=2.0), parse_oracle(f"oracle:{ms:g}"))
+        return {round(b.t_start - a.t_start, 3) for a, b in zip(trace.frames[:-1], trace.frames[1:],
+                                                                strict=True)}
+
+    assert cadence(145) == {0.15} and cadence(150) == {0.15} and cadence(155) == {0.2}
+
+
 def test_runs_are_deterministic_for_a_seed() -> None:
     noisy = dataclasses.replace(parse_oracle("oracle:80"), position_sigma=0.3)
     a, ta = run_closed_loop(blocked_lane(seed=4), noisy)
@@ -847,40 +859,40 @@ def test_a_drive_cache_recorded_in_another_world_or_planner_has_another_key(monk
 
 
 def test_completion_check_is_undecided_when_the_finest_baseline_stalls() -> None:
-    from mural.closedloop.report import _checks
+    from mural.closedloop.report import target_checks
 
     def dense(completed: int, median: float) -> dict:
         return {"dense": {"runs": 3, "completed": completed, "median_time_s": median},
                 "hazard": {"runs": 0}}
 
-    stalled = _checks({"mural": dense(0, 70.0), "fixed:0.25": dense(0, 70.0)})
+    stalled = target_checks({"mural": dense(0, 70.0), "fixed:0.25": dense(0, 70.0)})
     assert stalled["mural_within_15pct_of_finest"] is None  # both at the time limit: no verdict
-    done = _checks({"mural": dense(3, 33.0), "fixed:0.25": dense(2, 31.0)})
+    done = target_checks({"mural": dense(3, 33.0), "fixed:0.25": dense(2, 31.0)})
     assert done["mural_within_15pct_of_finest"] is True
-    slow = _checks({"mural": dense(3, 40.0), "fixed:0.25": dense(2, 31.0)})
+    slow = target_checks({"mural": dense(3, 40.0), "fixed:0.25": dense(2, 31.0)})
     assert slow["mural_within_15pct_of_finest"] is False
     # MURAL stalled in most runs: its median is the time limit, not a completion time, even
     # when that limit is within 15% of the finest baseline's median
     safe_but_stalled = {**dense(1, 70.0), "hazard": {"runs": 30, "collisions": 0,
                                                      "hazard_not_met": 0}}
-    mural_stalled = _checks({"mural": dense(1, 70.0), "fixed:0.25": dense(2, 64.0),
+    mural_stalled = target_checks({"mural": dense(1, 70.0), "fixed:0.25": dense(2, 64.0),
                              "fixed:0.5": safe_but_stalled})
     assert mural_stalled["mural_within_15pct_of_finest"] is False
     assert mural_stalled["fixed_good_at_both"] == []  # its median is a stall, not quick
 
 
 def test_a_fixed_size_no_worse_than_mural_anywhere_is_named() -> None:
-    from mural.closedloop.report import _checks
+    from mural.closedloop.report import target_checks
 
     def row(collisions: int, completed: int, median: float) -> dict:
         return {"dense": {"runs": 10, "completed": completed, "median_time_s": median},
                 "hazard": {"runs": 30, "collisions": collisions, "hazard_not_met": 0}}
 
-    checks = _checks({"mural": row(13, 9, 33.9), "fixed:0.25": row(17, 10, 32.8),
+    checks = target_checks({"mural": row(13, 9, 33.9), "fixed:0.25": row(17, 10, 32.8),
                       "fixed:0.32": row(13, 9, 33.0), "fixed:0.5": row(10, 6, 43.2)})
     assert checks["no_fixed_good_at_both"] is True  # every one collides
     assert checks["fixed_at_least_as_good_as_mural"] == ["fixed:0.32"]
-    beaten = _checks({"mural": row(13, 10, 38.5), "fixed:0.32": row(12, 3, 70.0)})
+    beaten = target_checks({"mural": row(13, 10, 38.5), "fixed:0.32": row(12, 3, 70.0)})
     assert beaten["fixed_at_least_as_good_as_mural"] == []
 
 
@@ -968,3 +980,22 @@ def test_runs_on_the_training_drives_seeds_are_warned_of() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         _warn_on_training_seeds(list(range(30)) + list(range(2000, 2030)))
+
+
+def test_the_finest_and_coarsest_checks_follow_the_issues_spelled_out_target() -> None:
+    from mural.closedloop.report import target_checks
+
+    def row(collisions: int, completed: int, median: float) -> dict:
+        return {"dense": {"runs": 10, "completed": completed, "median_time_s": median},
+                "hazard": {"runs": 30, "collisions": collisions, "hazard_not_met": 0}}
+
+    # the middle size is good at both: the strict check fails, the spelled-out form holds
+    checks = target_checks({"mural": row(0, 10, 33.8), "fixed:0.25": row(17, 10, 31.6),
+                      "fixed:0.32": row(0, 10, 34.2), "fixed:0.5": row(1, 10, 43.6)})
+    assert checks["no_fixed_good_at_both"] is False and checks["fixed_good_at_both"] == ["fixed:0.32"]
+    assert checks["finest_fixed_collides"] is True and checks["coarsest_fixed_stalls_or_slow"] is True
+    quick = target_checks({"fixed:0.25": row(0, 10, 31.6), "fixed:0.5": row(0, 10, 36.0)})
+    assert quick["finest_fixed_collides"] is False and quick["coarsest_fixed_stalls_or_slow"] is False
+    stalled = target_checks({"fixed:0.25": row(3, 10, 31.6), "fixed:0.5": row(0, 4, 70.0)})
+    assert stalled["coarsest_fixed_stalls_or_slow"] is True
+    assert "finest_fixed_collides" not in target_checks({"fixed:0.25": row(3, 10, 31.6)})

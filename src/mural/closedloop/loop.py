@@ -320,11 +320,14 @@ class ClosedLoop:
             t = k * cfg.dt
             cx, _ = centre(self.ego, cfg.vehicle)
             sc.update(t, cx)
+            # a result due by now is delivered first, so that a detector that finished
+            # between two sweeps takes the one of this step (delivered after the check, it
+            # waited a whole sweep period: 145 ms jobs ran every 200 ms, not every 150)
+            self._deliver(t)
             if k % sweep_every == 0:
                 self.sensing.sweep(t, sensor_pose(self.ego, cfg.vehicle))
                 if self.pending is None and t >= self.busy_until - 1e-9:
                     self._start_job(t)
-            self._deliver(t)
             if k % plan_every == 0:
                 self._plan(t)
                 speeds.append(self.ego.v)

@@ -72,7 +72,7 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         hazard = [r for r in runs if r["metrics"]["kind"] == "hazard"]
         rows[m] = {"dense": _dense_row(dense), "hazard": _hazard_row(hazard),
                    "mean_latency_ms": _frames_latency(runs)}
-    return {"methods": rows, "checks": _checks(rows),
+    return {"methods": rows, "checks": target_checks(rows),
             "collisions": [a.to_dict() for a in anatomies(list(records))]}
 
 
@@ -126,7 +126,8 @@ def _mostly_completed(dense: dict[str, Any]) -> bool:
     return 2 * dense["completed"] > dense["runs"]
 
 
-def _checks(rows: dict[str, Any]) -> dict[str, Any]:
+def target_checks(rows: dict[str, Any]) -> dict[str, Any]:
+    """The issue's targets, judged from the per-method rows of :func:`summarize`."""
     fixed = sorted((p, m) for m in rows if (p := _pillar(m)) is not None)
     out: dict[str, Any] = {}
     mural = rows.get("mural")
@@ -157,9 +158,28 @@ def _checks(rows: dict[str, Any]) -> dict[str, Any]:
                 good.append(m)
         out["fixed_good_at_both"] = good
         out["no_fixed_good_at_both"] = not good
+        out.update(_finest_and_coarsest(rows, [m for _, m in fixed]))
         if mural and mural["hazard"].get("runs") and mural["dense"].get("runs"):
             out["fixed_at_least_as_good_as_mural"] = [
                 m for _, m in fixed if _at_least_as_good(rows[m], mural)]
+    return out
+
+
+def _finest_and_coarsest(rows: dict[str, Any], fixed: list[str]) -> dict[str, bool]:
+    """The issue's spelled-out form of "no fixed size is good at both": the finest fixed size
+    collides in the hazards, and the coarsest stalls or is more than 15% slower than the
+    finest in dense urban. ``no_fixed_good_at_both`` asks it of every fixed size."""
+    if len(fixed) < 2:
+        return {}
+    out: dict[str, bool] = {}
+    fine, coarse = rows[fixed[0]], rows[fixed[-1]]
+    if fine["hazard"].get("runs"):
+        out["finest_fixed_collides"] = fine["hazard"]["collisions"] > 0
+    fd, cd = fine["dense"], coarse["dense"]
+    if fd.get("runs") and cd.get("runs") and _mostly_completed(fd):
+        out["coarsest_fixed_stalls_or_slow"] = (
+            not _mostly_completed(cd)
+            or cd["median_time_s"] > (1 + FINEST_TOLERANCE) * fd["median_time_s"])
     return out
 
 

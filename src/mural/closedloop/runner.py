@@ -38,9 +38,10 @@ from mural.closedloop.tracker import ClassNoise, VelocityNoise
 # 2: the planner ignores still tracks beside the ego; 3: and holds vehicles whose speed is
 # within their noise; 4: emulated dense and post follow the attribute path that ran, which
 # the runtime takes only where its calibration says it pays; 5: a still track centred in the
-# corridor stops the ego even where its box reaches behind the bumper (older records are run
+# corridor stops the ego even where its box reaches behind the bumper; 6: a result due by a
+# sweep is delivered before the detector's next job is started on it (older records are run
 # again)
-RECORD_VERSION = 5
+RECORD_VERSION = 6
 
 
 @dataclass

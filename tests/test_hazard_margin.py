@@ -1,0 +1,61 @@
+"""benchmarks/hazard_margin.py: the bisection for a critical trigger shift and its summary."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests._benchmarks import load_benchmark
+
+hazard_margin = load_benchmark("hazard_margin")
+Critical, Search = hazard_margin.Critical, hazard_margin.Search
+
+
+def test_bisection_finds_the_crossing_to_its_resolution() -> None:
+    search = Search(-6.0, 3.0, 7)
+    shift, note = hazard_margin.bisect_shift(lambda s: s < -1.23, search)
+    assert note == "" and abs(shift - -1.23) <= search.resolution
+
+
+def test_bisection_says_when_the_range_holds_no_crossing() -> None:
+    search = Search(-6.0, 3.0, 3)
+    assert hazard_margin.bisect_shift(lambda s: True, search) == (None, "collides even at +3 m")
+    assert hazard_margin.bisect_shift(lambda s: False, search) == (None, "stops even at -6 m")
+
+
+def _cells(pairs: list[tuple[float | None, float | None]], gaps: tuple[float, ...] = ()) -> list:
+    out = []
+    for seed, (fast, slow) in enumerate(pairs):
+        gap = gaps[seed] if gaps else 0.0
+        out += [Critical("merge", seed, 150.0, fast, gap_m=gap),
+                Critical("merge", seed, 185.0, slow, gap_m=gap)]
+    return out
+
+
+def test_summary_counts_what_one_shift_can_separate() -> None:
+    # fast critical shifts -1, 0, -2: a shift of 0 or more keeps the fast oracle clear in all;
+    # at 0 the slow one collides only where its critical shift is above 0 (seed 0)
+    cells = _cells([(-1.0, 0.5), (0.0, 0.0), (-2.0, -0.5)])
+    m = hazard_margin.summarize(cells, "merge", 150.0, 185.0, resolution=0.1)
+    assert m.seeds == 3 and m.spread_m == pytest.approx(2.0)
+    assert m.median_band_m == pytest.approx(1.5) and m.no_band == 1
+    assert m.best_slow_collisions == 1
+
+
+def test_one_gap_for_every_seed_takes_the_trigger_jitter_away() -> None:
+    # each seed's critical shift undoes its own gap (critical gaps 10, 10, 10 when fast):
+    # one gap of 10 keeps the fast oracle clear and the slow one (critical gap 10.5) hits all
+    cells = _cells([(-1.0, -0.5), (0.0, 0.5), (-2.0, -1.5)], gaps=(11.0, 10.0, 12.0))
+    m = hazard_margin.summarize(cells, "merge", 150.0, 185.0, resolution=0.1)
+    assert m.spread_m == pytest.approx(2.0) and m.best_slow_collisions == 1
+    assert m.gap_spread_m == pytest.approx(0.0) and m.best_slow_collisions_one_gap == 3
+
+
+def test_summary_is_withheld_when_a_seed_has_no_crossing() -> None:
+    assert hazard_margin.summarize(_cells([(-1.0, None)]), "merge", 150.0, 185.0, 0.1) is None
+
+
+def test_markdown_names_the_seeds_and_a_missing_crossing() -> None:
+    cells = _cells([(-1.0, 0.5)]) + [Critical("merge", 1, 150.0, None, "stops even at -6 m"),
+                                     Critical("merge", 1, 185.0, -0.25)]
+    text = hazard_margin.markdown(cells, [], Search(), range(0, 2))
+    assert "| 0 | -1.00 | +0.50 |" in text and "| 1 | stops even at -6 m | -0.25 |" in text
