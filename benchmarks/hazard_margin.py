@@ -19,6 +19,7 @@ for the others (docs/hazard_redesign.md says why).
 from __future__ import annotations
 
 import argparse
+import json
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from functools import partial
@@ -113,21 +114,33 @@ class Summary:
     # the same for one trigger gap in every seed (the seeds' jitter of it taken away)
     gap_spread_m: float
     best_slow_collisions_one_gap: int
+    censored: int = 0  # cells without a crossing in the search range, read as its bound
+
+
+def bounded_shift(c: Critical, search: Search) -> float:
+    """A cell's critical shift; one without a crossing reads as the bound it passed ("stops
+    even at lo": at most lo; "collides even at hi": at least hi), which keeps the counts
+    conservative: a fast oracle read higher, a slow one lower, than it may be."""
+    if c.shift_m is not None:
+        return c.shift_m
+    return search.lo if c.note.startswith("stops") else search.hi
 
 
 def summarize(cells: list[Critical], scenario: str, fast: float, slow: float,
-              resolution: float) -> Summary | None:
+              search: Search) -> Summary | None:
     by = {(c.seed, c.latency_ms): c for c in cells if c.scenario == scenario}
     seeds = sorted({s for s, _ in by})
-    if not seeds or any((s, ms) not in by or by[s, ms].shift_m is None
-                        for s in seeds for ms in (fast, slow)):
-        return None  # a seed without a crossing: the search range is too narrow
-    shifts = [(by[s, fast].shift_m, by[s, slow].shift_m) for s in seeds]
-    gaps = [(by[s, fast].critical_gap_m, by[s, slow].critical_gap_m) for s in seeds]
+    if not seeds or any((s, ms) not in by for s in seeds for ms in (fast, slow)):
+        return None  # a latency not run on every seed
+    pairs = [(by[s, fast], by[s, slow]) for s in seeds]
+    shifts = [(bounded_shift(f, search), bounded_shift(w, search)) for f, w in pairs]
+    gaps = [(f.gap_m + fs, w.gap_m + ws) for (f, w), (fs, ws) in zip(pairs, shifts, strict=True)]
     bands = [w - f for f, w in shifts]
     spread, best = _spread_and_best(shifts)
+    censored = sum(c.shift_m is None for pair in pairs for c in pair)
     return Summary(scenario, fast, slow, len(seeds), spread, median(bands),
-                   sum(b < resolution for b in bands), best, *_spread_and_best(gaps))
+                   sum(b < search.resolution for b in bands), best, *_spread_and_best(gaps),
+                   censored)
 
 
 def _spread_and_best(pairs: list[tuple[float, float]]) -> tuple[float, int]:
@@ -157,13 +170,14 @@ def markdown(cells: list[Critical], summaries: list[Summary], search: Search,
               "critical shift over the seeds, the median band (slow minus fast critical shift), "
               "the seeds without one, and how many seeds the slow oracle collides in at the "
               "least shift that keeps the fast one clear in all; then the same for one trigger "
-              "gap in every seed (the seeds' jitter of it removed):", "",
+              "gap in every seed (the seeds' jitter of it removed). A cell without a crossing "
+              "(censored) reads as the search's bound it passed:", "",
               "| hazard | seeds | spread (m) | median band (m) | no band | slow collisions | "
-              "spread, one gap (m) | slow collisions, one gap |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|"]
+              "spread, one gap (m) | slow collisions, one gap | censored cells |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     lines += [f"| {m.scenario} ({m.fast_ms:g} vs {m.slow_ms:g} ms) | {m.seeds} | {m.spread_m:.2f} | "
               f"{m.median_band_m:.2f} | {m.no_band} | {m.best_slow_collisions}/{m.seeds} | "
-              f"{m.gap_spread_m:.2f} | {m.best_slow_collisions_one_gap}/{m.seeds} |"
+              f"{m.gap_spread_m:.2f} | {m.best_slow_collisions_one_gap}/{m.seeds} | {m.censored} |"
               for m in summaries]
     return "\n".join(lines) + "\n"
 
@@ -182,6 +196,9 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=Search.steps, help="bisection steps")
     ap.add_argument("--jobs", type=int, default=2, help="processes")
     ap.add_argument("--out", default=str(RESULTS / "hazard_margin"), help="writes OUT.json, OUT.md")
+    ap.add_argument("--resummarize", action="store_true",
+                    help="run nothing: summarize OUT.json's cells again (after a change to the "
+                    "summary) and rewrite OUT.json and OUT.md")
     args = ap.parse_args()
     try:
         scenarios = args.scenarios.split(",")
@@ -193,23 +210,42 @@ def main() -> None:
     if not (args.lo < args.hi and args.steps >= 1 and slower and 0 < fast < min(slower)):
         ap.error("need --lo < --hi, --steps >= 1 and at least two latencies, the first the "
                  "smallest")
+    out = Path(args.out)
+    if args.resummarize:
+        return resummarize(out, fast, slower)
     search, seeds = Search(args.lo, args.hi, args.steps), range(args.first_seed, args.first_seed + args.seeds)
     tasks = [(s, seed, ms) for s in scenarios for seed in seeds for ms in (fast, *slower)]
     with ProcessPoolExecutor(args.jobs) as pool:
         cells = list(tqdm(pool.map(partial(critical, search=search), tasks), total=len(tasks),
                           desc="bisections", unit="cell"))
+    write(out, {"commit": git_commit(), "search": asdict(search),
+                "min_points": {s: MIN_POINTS.get(s, 5) for s in scenarios},
+                "scenario_sha256": {s: [scenario_sha256(s, i) for i in seeds] for s in scenarios}},
+          cells, search, seeds, fast, slower)
+
+
+def write(out: Path, head: dict, cells: list[Critical], search: Search, seeds: range,
+          fast: float, slower: list[float]) -> None:
+    scenarios = list(dict.fromkeys(c.scenario for c in cells))
     summaries = [m for s in scenarios for slow in slower
-                 if (m := summarize(cells, s, fast, slow, search.resolution))]
-    out = Path(args.out)
+                 if (m := summarize(cells, s, fast, slow, search))]
     atomic_write_json(out.with_suffix(".json"), {
-        "commit": git_commit(), "search": asdict(search), "resolution_m": search.resolution,
-        "min_points": {s: MIN_POINTS.get(s, 5) for s in scenarios},
-        "scenario_sha256": {s: [scenario_sha256(s, i) for i in seeds] for s in scenarios},
+        **head, "resolution_m": search.resolution,
         "cells": [asdict(c) for c in cells], "summaries": [asdict(m) for m in summaries]})
     text = markdown(cells, summaries, search, seeds)
     atomic_write_text(out.with_suffix(".md"), text)
     print(text)
 
+
+def resummarize(out: Path, fast: float, slower: list[float]) -> None:
+    """Summarize an earlier run's cells again (the bisections are the costly part; what
+    they ran on, its commit and scenario digests, stays in the JSON)."""
+    d = json.loads(out.with_suffix(".json").read_text())
+    cells = [Critical(**c) for c in d["cells"]]
+    seeds = sorted({c.seed for c in cells})
+    head = {k: d[k] for k in ("commit", "search", "min_points", "scenario_sha256")}
+    write(out, {**head, "summarized_at": git_commit()}, cells, Search(**d["search"]),
+          range(seeds[0], seeds[-1] + 1), fast, slower)
 
 if __name__ == "__main__":
     main()

@@ -1264,18 +1264,31 @@ def hazard_reaction_section(d: dict) -> list[str]:
 
 def hazard_margin_section(d: dict) -> list[str]:
     """Critical trigger shifts by oracle: whether any timing of the hazards separates two
-    latencies (docs/hazard_redesign.md's bar)."""
+    latencies (docs/hazard_redesign.md's bar), and the check of the timing chosen from them."""
     table = (RESULTS / "hazard_margin.md").read_text().strip()
     lines = ["## Can harder hazards separate 150 ms from 185 ms? (`benchmarks/hazard_margin.py`)",
-             "", f"_Commit {_commit(d.get('commit'))}; no model. The rule, written before this ran: "
-             "`docs/hazard_redesign.md`. Its bar, per hazard: one timing at which the 150 ms "
-             "oracle collides in none of the seeds and the 185 ms one in at least half._", "",
-             table, ""]
-    verdicts = [f"{m['scenario']} {m['best_slow_collisions']}/{m['seeds']} "
-                f"({'meets' if 2 * m['best_slow_collisions'] >= m['seeds'] else 'misses'})"
-                for m in d["summaries"]]
-    return [*lines, "At the least trigger shift that keeps the 150 ms oracle clear in every "
-            "seed, the 185 ms oracle collides in: " + "; ".join(verdicts) + ".", ""]
+             "", f"_Commit {_commit(d.get('commit'))}, on the hazards as they were before the "
+             "redesign; no model. The rule, written before this ran: `docs/hazard_redesign.md`. "
+             "Its bar, per hazard: one timing at which the 150 ms oracle collides in none of the "
+             "seeds and the 185 ms one in at least half._", "", table, ""]
+    verdicts = [f"{m['scenario']} {m['best_slow_collisions_one_gap']}/{m['seeds']} "
+                f"({'meets' if 2 * m['best_slow_collisions_one_gap'] >= m['seeds'] else 'misses'})"
+                for m in d["summaries"] if m["slow_ms"] == 185.0]
+    return [*lines, "With one trigger gap for every seed, at the least gap that keeps the 150 ms "
+            "oracle clear in every seed, the 185 ms oracle collides in: " + "; ".join(verdicts)
+            + ". The truck and the jaywalker now start at such a gap (`scenarios.TRUCK_GAP`, "
+            "`JAYWALKER_GAP`); the merge keeps its seed-drawn one. The chosen gaps run by "
+            "`benchmarks/hazard_reaction.py --first-seed 2020 --seeds 20 --latencies-ms "
+            "150,185,250` (the merge's row there is for one gap of 7.98 m for every seed, which was not kept: its 150 ms oracle collided):", "",
+            *_redesign_check(), ""]
+
+
+def _redesign_check() -> list[str]:
+    out: list[str] = []
+    for name in ("truck", "merge_one_gap_jaywalker"):
+        text = (RESULTS / "hazard_redesign_check" / f"{name}.md").read_text()
+        out += [line for line in text.splitlines() if line.startswith("|")] + [""]
+    return out[:-1]
 
 
 def stage_mix_section(d: dict) -> list[str]:
@@ -1477,7 +1490,7 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      score_threshold_section),
     ("cut_in_speed", "benchmarks/cut_in_speed.py", cut_in_speed_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
-    ("hazard_margin", "benchmarks/hazard_margin.py --steps 7", hazard_margin_section),
+    ("hazard_margin", "benchmarks/hazard_margin.py --lo -5.5 --hi 4.5 --steps 6", hazard_margin_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_synth.safetensors", hazard_visibility_section),
     ("hazard_visibility_drive", "benchmarks/hazard_visibility.py --checkpoint "

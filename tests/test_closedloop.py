@@ -739,6 +739,16 @@ def test_jaywalker_needs_a_fast_reaction() -> None:
     assert slow.collided and slow.collision_kind == "pedestrian" and slow.hazard_collision
 
 
+def test_truck_and_jaywalker_start_at_one_trigger_gap_while_the_layout_varies() -> None:
+    # a seed-drawn gap spread the oracles' critical gaps wider than the 150/185 ms band
+    # (benchmarks/hazard_margin.py); the layout still varies, so the phase of the detector's
+    # cadence at the trigger does too
+    for name in ("truck", "jaywalker"):
+        a, b = build_scenario(name, 0), build_scenario(name, 1)
+        assert a.scripted[0].trigger_gap == b.scripted[0].trigger_gap > 0
+        assert a.scripted[0].start != b.scripted[0].start
+
+
 def test_truck_tests_latency_once_a_detector_sees_it() -> None:
     # an oracle that needs 200 points of the truck (an early detector): MURAL's budget at
     # 8 m/s stops, the finest fixed model's time does not (seed 2)

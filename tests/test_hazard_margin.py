@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import json
+from dataclasses import asdict, replace
+
 import pytest
 
 from tests._benchmarks import load_benchmark
 
 hazard_margin = load_benchmark("hazard_margin")
 Critical, Search = hazard_margin.Critical, hazard_margin.Search
+SEARCH = Search(-6.0, 3.0, 7)
 
 
 def test_bisection_finds_the_crossing_to_its_resolution() -> None:
@@ -35,7 +39,7 @@ def test_summary_counts_what_one_shift_can_separate() -> None:
     # fast critical shifts -1, 0, -2: a shift of 0 or more keeps the fast oracle clear in all;
     # at 0 the slow one collides only where its critical shift is above 0 (seed 0)
     cells = _cells([(-1.0, 0.5), (0.0, 0.0), (-2.0, -0.5)])
-    m = hazard_margin.summarize(cells, "merge", 150.0, 185.0, resolution=0.1)
+    m = hazard_margin.summarize(cells, "merge", 150.0, 185.0, SEARCH)
     assert m.seeds == 3 and m.spread_m == pytest.approx(2.0)
     assert m.median_band_m == pytest.approx(1.5) and m.no_band == 1
     assert m.best_slow_collisions == 1
@@ -45,13 +49,42 @@ def test_one_gap_for_every_seed_takes_the_trigger_jitter_away() -> None:
     # each seed's critical shift undoes its own gap (critical gaps 10, 10, 10 when fast):
     # one gap of 10 keeps the fast oracle clear and the slow one (critical gap 10.5) hits all
     cells = _cells([(-1.0, -0.5), (0.0, 0.5), (-2.0, -1.5)], gaps=(11.0, 10.0, 12.0))
-    m = hazard_margin.summarize(cells, "merge", 150.0, 185.0, resolution=0.1)
+    m = hazard_margin.summarize(cells, "merge", 150.0, 185.0, SEARCH)
     assert m.spread_m == pytest.approx(2.0) and m.best_slow_collisions == 1
     assert m.gap_spread_m == pytest.approx(0.0) and m.best_slow_collisions_one_gap == 3
 
 
-def test_summary_is_withheld_when_a_seed_has_no_crossing() -> None:
-    assert hazard_margin.summarize(_cells([(-1.0, None)]), "merge", 150.0, 185.0, 0.1) is None
+def test_a_cell_without_a_crossing_reads_as_the_bound_it_passed() -> None:
+    # seed 1's fast oracle stops even at the least shift searched: its critical shift is at
+    # most -6, so the fast maximum stays seed 0's -1 and the slow oracle's -0.5 is counted
+    cells = _cells([(-1.0, -0.5), (None, -2.0)])
+    cells[2] = replace(cells[2], note="stops even at -6 m")
+    m = hazard_margin.summarize(cells, "merge", 150.0, 185.0, SEARCH)
+    assert m.censored == 1 and m.spread_m == pytest.approx(5.0) and m.best_slow_collisions == 1
+    # a slow oracle that collides even at the largest shift is read as colliding at it
+    cells = _cells([(-1.0, None)])
+    cells[1] = replace(cells[1], note="collides even at +3 m")
+    assert hazard_margin.summarize(cells, "merge", 150.0, 185.0, SEARCH).best_slow_collisions == 1
+
+
+def test_summary_is_withheld_when_a_latency_was_not_run_on_every_seed() -> None:
+    cells = _cells([(-1.0, 0.5), (0.0, 0.0)])[:-1]
+    assert hazard_margin.summarize(cells, "merge", 150.0, 185.0, SEARCH) is None
+
+
+def test_resummarize_rewrites_the_summary_from_the_cells_alone(tmp_path) -> None:
+    cells = _cells([(-1.0, 0.5), (0.0, 0.0)])
+    head = {"commit": "abc", "search": asdict(SEARCH), "min_points": {"merge": 5},
+            "scenario_sha256": {"merge": ["x", "y"]}}
+    hazard_margin.write(tmp_path / "m", head, cells, SEARCH, range(0, 2), 150.0, [185.0])
+    d = json.loads((tmp_path / "m.json").read_text())
+    d["summaries"] = []
+    (tmp_path / "m.json").write_text(json.dumps(d))
+    hazard_margin.resummarize(tmp_path / "m", 150.0, [185.0])
+    d = json.loads((tmp_path / "m.json").read_text())
+    assert d["commit"] == "abc" and d["summarized_at"] and len(d["summaries"]) == 1
+    assert d["summaries"][0]["best_slow_collisions"] == 1
+    assert "| merge (150 vs 185 ms) | 2 |" in (tmp_path / "m.md").read_text()
 
 
 def test_markdown_names_the_seeds_and_a_missing_crossing() -> None:

@@ -1,6 +1,7 @@
 """Closed-loop scenarios: a simulator world, the ego's route and start, and scripted hazards.
 
-Every scenario is a function of its seed (layout jitter, actor speeds, trigger distances).
+Every scenario is a function of its seed (layout jitter, actor speeds, the merge's trigger
+gap); the truck and the jaywalker start at one trigger gap for every seed.
 World frame as in :mod:`mural.data.sim.world`: road surface z = 0, main road along +x centred
 on y = 0, the ego drives in the +x direction's lane 0 (y = -lane_width / 2).
 
@@ -16,8 +17,8 @@ on y = 0, the ego drives in the +x direction's lane 0 (y = -lane_width / 2).
 
 The hazards start when the ego passes a trigger line, so they meet the ego the same way
 whatever it did before; they are tuned so that a detector with a short reaction time stops
-and one with a long reaction time (latency) does not (see tests/test_closedloop.py and
-benchmarks/hazard_reaction.py). :func:`scenario_sha256` is a digest of what a scenario builds
+and one with a long reaction time (latency) does not (see tests/test_closedloop.py,
+benchmarks/hazard_margin.py and benchmarks/hazard_reaction.py). :func:`scenario_sha256` is a digest of what a scenario builds
 for a seed: finished runs record it, so an edited scenario's old runs are not read back.
 """
 
@@ -237,6 +238,17 @@ def dense_urban(seed: int) -> Scenario:
 # ---------------------------------------------------------------- hazards
 
 HAZARD_SPEED = 8.0  # m/s, the paper's "approximately 8 m/s"
+# How far the ego is from a hazard's trigger when the hazard starts, one gap for every seed
+# (docs/hazard_redesign.md, benchmarks/hazard_margin.py on seeds 2020-2039, oracles only): a
+# seed-drawn gap spread the oracles' critical gaps by more than the 150/185 ms band. Each lies
+# between the largest gap at which a 150 ms oracle (the deadline at 8 m/s) still collides and
+# the tenth largest at which a 185 ms one (fixed 0.32 m's latency) does, so that there a 150 ms
+# oracle collides in none of the 20 seeds and a 185 ms one in half (run there: truck 0 and 11
+# of 20, jaywalker 0 and 10; 250 ms: 20 and 20). The truck's oracle needs 200 points of it, the
+# jaywalker's 5. The merge keeps its seed-drawn gap: no one gap kept a 150 ms oracle clear of
+# it (at 7.98, 8.10 and 8.20 m it collided in 1 of 20, while 185 ms did in 5 to 7).
+TRUCK_GAP = 22.75  # m: 150 ms collides below 22.66, 185 ms below 22.83 in 10 seeds
+JAYWALKER_GAP = 18.78  # m: below 18.70 and 18.86 (10 seeds)
 
 
 def _hazard_street(b: _Builder, length: float,
@@ -272,8 +284,9 @@ def jaywalker(seed: int) -> Scenario:
     b.target("truck", x_h - 1.0 - van[0] / 2, LANE1_Y, 0.0, size=van, role="stopped")
     speed = float(rng.uniform(1.6, 2.0))
     y0, y1 = LANE1_Y - 1.1, LANE + 1.0
+    rng.uniform()  # the old trigger jitter's draw, kept so that a seed's layout stays as tuned
     m = Scripted((x_h, y0), math.pi / 2, np.array([0.0, (y1 - y0) / speed]),
-                 np.array([[0.0, 0.0], [0.0, y1 - y0]]), trigger_gap=float(rng.uniform(19.0, 21.5)))
+                 np.array([[0.0, 0.0], [0.0, y1 - y0]]), trigger_gap=JAYWALKER_GAP)
     k = b.target("pedestrian", x_h, y0, math.pi / 2, motion=m, role="crossing")
     return _hazard("jaywalker", b, road, length, m, k, seed)
 
@@ -299,17 +312,15 @@ def truck(seed: int) -> Scenario:
     speed = float(rng.uniform(6.0, 7.0))
     y0 = -(hw + SIDEWALK + 2.0 + size[0] / 2)
     y1 = LANE + 2.0
-    # it stops across lanes 1 and 0 (waiting to turn, say) for 3 s, then drives on. It starts
-    # when the ego is 24.5-27 m from the trigger: an oracle that needs 200 points of the truck
-    # (an early detector; mural_pp_drive finds it at 300-1,600) stops in every seed at
-    # 150 ms and collides in most at 250 ms; at 21.5-24 m it collided in most at 150 ms too,
-    # so the scenario tested how early a detector sees a half-hidden truck, not its latency
-    # (benchmarks/hazard_reaction.py)
+    # it stops across lanes 1 and 0 (waiting to turn, say) for 3 s, then drives on. Its oracle
+    # needs 200 points of it (an early detector; mural_pp_drive finds it at 300-1,600): with 5
+    # the scenario tested how early a detector sees a half-hidden truck, not its latency
     t_in = (EGO_Y - y0) / speed
+    rng.uniform()  # the old trigger jitter's draw, kept so that a seed's layout stays as tuned
     m = Scripted((x_t, y0), math.pi / 2,
                  np.array([0.0, t_in, t_in + 3.0, t_in + 3.0 + (y1 - EGO_Y) / speed]),
                  np.array([[0.0, 0.0], [0.0, EGO_Y - y0], [0.0, EGO_Y - y0], [0.0, y1 - y0]]),
-                 trigger_gap=float(rng.uniform(24.5, 27.0)))
+                 trigger_gap=TRUCK_GAP)
     k = b.target("truck", x_t, y0, math.pi / 2, motion=m, role="moving", size=size)
     return _hazard("truck", b, road, length, m, k, seed)
 
