@@ -44,6 +44,7 @@ from mural.closedloop.loop import DEFAULT_LOOP, LoopConfig  # noqa: E402
 from mural.closedloop.methods import DEFAULT_ASSOCIATION_SCORE, DEFAULT_SCORE  # noqa: E402
 from mural.closedloop.report import method_order, write_report  # noqa: E402
 from mural.closedloop.runner import (  # noqa: E402
+    RECORD_VERSION,
     StaleRunError,
     load_sim_setup,
     loop_dict,
@@ -204,6 +205,7 @@ def main() -> None:
                   and r["metrics"]["kind"] == "hazard"), pictured[0] if pictured else None)
     extra = {"benchmark": "closed_loop", "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
              "loop": loop_dict(loop),  # the tracker and planner settings the runs used
+             "record_version": RECORD_VERSION,  # the loop's version the runs were made with
              "machine": machine_info(),
              "setup": setup.describe() | {"latency_file": args.latency,
                                           "latency_forced": args.force_latency},

@@ -44,6 +44,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from mural.atomic import atomic_write_bytes, atomic_write_json
+from mural.closedloop.runner import RECORD_VERSION
 from mural.closedloop.scenarios import FIRST_SELECTION_SEED
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -96,6 +97,10 @@ class StageError(RuntimeError):
     """A closed_loop.py call that failed (the message names its log)."""
 
 
+class StaleBarsError(RuntimeError):
+    """The committed runs the bars come from were made on an older closed loop."""
+
+
 @dataclass(frozen=True)
 class Rule:
     dense_median_s: float  # selection: every dense run completed with at most this median
@@ -104,9 +109,18 @@ class Rule:
 
 
 def shipped_rule(results: Path = RESULTS) -> Rule:
-    """The selection bars from the shipped setup's committed runs on the selection seeds."""
+    """The selection bars from the shipped setup's committed runs on the selection seeds;
+    runs of an older loop (``RECORD_VERSION``) set no bar for a candidate run on this one."""
     haz, dense = (json.loads((results / f"{name}.json").read_text())
                   for name in SHIPPED_ON_SELECTION)
+    for name, run in zip(SHIPPED_ON_SELECTION, (haz, dense), strict=True):
+        if run.get("record_version") != RECORD_VERSION:
+            raise StaleBarsError(
+                f"the shipped setup's selection runs, benchmarks/results/{name}.json, were "
+                f"made on an older closed loop (record version {run.get('record_version', '5 or older')}, "
+                f"now {RECORD_VERSION}): run them again on this one (closed_loop.py with the "
+                f"shipped setup, --methods mural, seeds {FIRST_SELECTION_SEED}-"
+                f"{FIRST_SELECTION_SEED + 19}) before judging a candidate against them")
     return Rule(DENSE_MARGIN * dense["methods"]["mural"]["dense"]["median_time_s"],
                 int(haz["methods"]["mural"]["hazard"]["collisions"]))
 
@@ -223,7 +237,12 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.work) if args.work else out / "work"
     for folder in (out, work / "logs"):
         folder.mkdir(parents=True, exist_ok=True)
-    rule, plan, got = shipped_rule(), stages(args.finest), {}
+    try:
+        rule = shipped_rule()
+    except StaleBarsError as err:
+        print(f"closed_loop_candidate: error: {err}", file=sys.stderr)
+        return 2
+    plan, got = stages(args.finest), {}
     try:
         got |= run_step(plan["selection"], out, work, common, args.jobs)
         result = verdict(rule, got)

@@ -28,6 +28,10 @@ DOC = REPO / "docs" / "RESULTS.md"
 # as committed at 69a68e1): every tracker, planner and model candidate was judged against them.
 PREVIOUS = "closed_loop_69a68e1"
 PREVIOUS_MODEL = "`reference/mural_pp_drive.safetensors@69a68e1`, shipped before drive5hl"
+# The main closed-loop tables of drive5hl as they were before the loop's delivery fix
+# (RECORD_VERSION 6) and the hazard redesign (docs/hazard_redesign.md), both after 796c89f.
+OLD_LOOP = "closed_loop_796c89f"
+OLD_LOOP_TITLE = " before the loop fix and the hazard redesign (796c89f)"
 
 
 def _model_change() -> str:
@@ -43,7 +47,11 @@ def _model_change() -> str:
             "other closed-loop section measured before that date means the model shipped before "
             "it wherever it says `reference/mural_pp_drive.safetensors` or \"the shipped model\" "
             f"(sha256 {sha(f'{PREVIOUS}/closed_loop')}...: `git show 69a68e1:reference/"
-            "mural_pp_drive.safetensors`); each results JSON records its checkpoint's sha256.")
+            "mural_pp_drive.safetensors`); each results JSON records its checkpoint's sha256. "
+            "Those three sections were also run after the closed loop's delivery fix and the "
+            "hazard redesign (`docs/hazard_redesign.md`), later on 2026-12-25; the sections "
+            f"titled \"{OLD_LOOP_TITLE.strip()}\" hold the same three as they were before, and "
+            "every other closed-loop section ran on the loop before the fix.")
 
 
 # The paper's "impact of pillar size mismatch" row (normalized mAP of the finest-trained model).
@@ -1425,6 +1433,13 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("collision_anatomy/closed_loop", "benchmarks/closed_loop.py --scenarios truck,merge,jaywalker "
      "--methods mural,fixed:0.25,fixed:0.32,fixed:0.5 --seeds 30 --work W --out "
      "benchmarks/results/collision_anatomy", collision_anatomy_section),
+    (f"{OLD_LOOP}/closed_loop", "(the main table before the loop fix)",
+     partial(closed_loop_section, folder=OLD_LOOP, title=OLD_LOOP_TITLE)),
+    (f"{OLD_LOOP}/seeds10_29/closed_loop", "(seeds 10-29 before the loop fix)",
+     partial(closed_loop_more_section, folder=f"{OLD_LOOP}/seeds10_29",
+             main_name=f"{OLD_LOOP}/closed_loop", title=OLD_LOOP_TITLE)),
+    (f"{OLD_LOOP}/collision_anatomy/closed_loop", "(the anatomy before the loop fix)",
+     partial(collision_anatomy_section, title=OLD_LOOP_TITLE)),
     ("drive5hl_measured_sigma/eval_haz", "benchmarks/closed_loop.py (the main table's "
      "setup, --vel-sigma measured, --methods mural; dense urban with fixed:0.25 too)",
      own_vel_sigma_section),

@@ -29,8 +29,15 @@ def test_seed_chunks_cover_the_stage_once() -> None:
     assert cand.Stage("x", "mural", "merge", 0, 1).chunks(4) == [(0, 1)]
 
 
-def test_the_bars_come_from_the_shipped_setups_committed_runs() -> None:
-    rule = cand.shipped_rule()  # drive5hl's selection runs since it shipped
+def test_the_bars_come_from_the_shipped_setups_runs_on_this_loop(tmp_path) -> None:
+    # drive5hl's committed selection runs were made before the loop's delivery fix
+    with pytest.raises(cand.StaleBarsError, match="older closed loop .* run them again"):
+        cand.shipped_rule()
+    for name in cand.SHIPPED_ON_SELECTION:
+        run = json.loads((cand.RESULTS / f"{name}.json").read_text())
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / f"{name}.json").write_text(json.dumps(run | {"record_version": cand.RECORD_VERSION}))
+    rule = cand.shipped_rule(tmp_path)
     assert rule.dense_median_s == pytest.approx(1.1 * 32.85, abs=1e-6)
     assert rule.hazard_collisions == 4 and rule.ship_ratio == 1.15
 
@@ -63,6 +70,7 @@ def test_evaluation_runs_only_after_the_selection_passes(tmp_path: Path, monkeyp
         (folder / "closed_loop.json").write_text(json.dumps(fake[stage.name]))
 
     monkeypatch.setattr(cand, "_call", fake_call)
+    monkeypatch.setattr(cand, "shipped_rule", lambda: cand.Rule(1.1 * 32.85, 4))
     out, work = tmp_path / "cand", tmp_path / "elsewhere"  # the work need not lie in OUT
     assert cand.main(["--checkpoint", "c.safetensors", "--latency", "l.json", "--out", str(out),
                       "--work", str(work), "--", "--score-noise"]) == 0
@@ -86,7 +94,17 @@ def test_a_failed_stage_is_one_line_naming_its_log_and_no_verdict(tmp_path: Path
         raise cand.StageError(f"closed_loop.py for {stage.name} exited with status 1; its log: L")
 
     monkeypatch.setattr(cand, "_call", failing_call)
+    monkeypatch.setattr(cand, "shipped_rule", lambda: cand.Rule(1.1 * 32.85, 4))
     out = tmp_path / "cand"
     assert cand.main(["--checkpoint", "c", "--latency", "l", "--out", str(out)]) == 2
     assert "closed_loop_candidate: error: closed_loop.py for" in capsys.readouterr().err
+    assert not (out / "verdict.json").exists()
+
+
+def test_bars_from_an_older_loop_stop_the_judge_before_any_run(tmp_path: Path, monkeypatch,
+                                                               capsys) -> None:
+    monkeypatch.setattr(cand, "_call", lambda *a: pytest.fail("a stage ran"))
+    out = tmp_path / "cand"
+    assert cand.main(["--checkpoint", "c", "--latency", "l", "--out", str(out)]) == 2
+    assert "older closed loop" in capsys.readouterr().err
     assert not (out / "verdict.json").exists()
