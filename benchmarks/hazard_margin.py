@@ -26,7 +26,7 @@ from functools import partial
 from pathlib import Path
 from statistics import median
 
-from hazard_reaction import tuned_scenario
+from hazard_reaction import out_file, tuned_scenario
 from provenance import git_commit
 from tqdm import tqdm
 
@@ -53,10 +53,6 @@ class Critical:
     shift_m: float | None  # None: no crossing inside [lo, hi]
     note: str = ""  # why shift_m is None
     gap_m: float = 0.0  # the seed's own trigger gap; gap_m + shift_m is the critical gap
-
-    @property
-    def critical_gap_m(self) -> float | None:
-        return None if self.shift_m is None else self.gap_m + self.shift_m
 
 
 @dataclass(frozen=True)
@@ -229,23 +225,24 @@ def write(out: Path, head: dict, cells: list[Critical], search: Search, seeds: r
     scenarios = list(dict.fromkeys(c.scenario for c in cells))
     summaries = [m for s in scenarios for slow in slower
                  if (m := summarize(cells, s, fast, slow, search))]
-    atomic_write_json(out.with_suffix(".json"), {
+    atomic_write_json(out_file(out, ".json"), {
         **head, "resolution_m": search.resolution,
         "cells": [asdict(c) for c in cells], "summaries": [asdict(m) for m in summaries]})
     text = markdown(cells, summaries, search, seeds)
-    atomic_write_text(out.with_suffix(".md"), text)
+    atomic_write_text(out_file(out, ".md"), text)
     print(text)
 
 
 def resummarize(out: Path, fast: float, slower: list[float]) -> None:
     """Summarize an earlier run's cells again (the bisections are the costly part; what
     they ran on, its commit and scenario digests, stays in the JSON)."""
-    d = json.loads(out.with_suffix(".json").read_text())
+    d = json.loads(out_file(out, ".json").read_text())
     cells = [Critical(**c) for c in d["cells"]]
     seeds = sorted({c.seed for c in cells})
     head = {k: d[k] for k in ("commit", "search", "min_points", "scenario_sha256")}
     write(out, {**head, "summarized_at": git_commit()}, cells, Search(**d["search"]),
           range(seeds[0], seeds[-1] + 1), fast, slower)
+
 
 if __name__ == "__main__":
     main()

@@ -59,6 +59,11 @@ def tuned_scenario(name: str, seed: int, shift: float = 0.0,
     return sc
 
 
+def out_file(out: Path, suffix: str) -> Path:
+    """OUT plus a suffix: OUT is a stem, which may hold a dot (``--out runs/shift0.12``)."""
+    return out.with_name(out.name + suffix)
+
+
 def run_cell(spec: tuple[str, float, int], seeds: range, shift: float,
              ego_speed: float | None = None) -> Cell:
     """One hazard at one (latency ms, min points) over ``seeds``."""
@@ -114,7 +119,7 @@ def main() -> None:
     with ProcessPoolExecutor(args.jobs) as pool:  # cells are independent; order is kept
         cells = list(tqdm(pool.map(work, grid), total=len(grid), desc="oracle cells", unit="cell"))
     out = Path(args.out)
-    atomic_write_json(out.with_suffix(".json"), {
+    atomic_write_json(out_file(out, ".json"), {
         "commit": git_commit(), "seeds": args.seeds, "first_seed": args.first_seed,
         "trigger_shift_m": args.trigger_shift, "ego_speed_mps": args.ego_speed,
         "scenario_sha256": {s: [scenario_sha256(s, i) for i in seeds] for s in scenarios},
@@ -124,7 +129,7 @@ def main() -> None:
             f"({seeds.start}-{seeds.stop - 1}; trigger shift {args.trigger_shift:g} m{speed}), "
             "by latency and points needed to see it:\n\n"
             + table(cells, args.seeds) + "\n")
-    atomic_write_text(out.with_suffix(".md"), text)
+    atomic_write_text(out_file(out, ".md"), text)
     print(text)
 
 

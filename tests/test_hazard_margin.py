@@ -76,15 +76,15 @@ def test_resummarize_rewrites_the_summary_from_the_cells_alone(tmp_path) -> None
     cells = _cells([(-1.0, 0.5), (0.0, 0.0)])
     head = {"commit": "abc", "search": asdict(SEARCH), "min_points": {"merge": 5},
             "scenario_sha256": {"merge": ["x", "y"]}}
-    hazard_margin.write(tmp_path / "m", head, cells, SEARCH, range(0, 2), 150.0, [185.0])
-    d = json.loads((tmp_path / "m.json").read_text())
+    hazard_margin.write(tmp_path / "m.1", head, cells, SEARCH, range(0, 2), 150.0, [185.0])
+    d = json.loads((tmp_path / "m.1.json").read_text())  # a stem with a dot keeps it
     d["summaries"] = []
-    (tmp_path / "m.json").write_text(json.dumps(d))
-    hazard_margin.resummarize(tmp_path / "m", 150.0, [185.0])
-    d = json.loads((tmp_path / "m.json").read_text())
+    (tmp_path / "m.1.json").write_text(json.dumps(d))
+    hazard_margin.resummarize(tmp_path / "m.1", 150.0, [185.0])
+    d = json.loads((tmp_path / "m.1.json").read_text())
     assert d["commit"] == "abc" and d["summarized_at"] and len(d["summaries"]) == 1
     assert d["summaries"][0]["best_slow_collisions"] == 1
-    assert "| merge (150 vs 185 ms) | 2 |" in (tmp_path / "m.md").read_text()
+    assert "| merge (150 vs 185 ms) | 2 |" in (tmp_path / "m.1.md").read_text()
 
 
 def test_markdown_names_the_seeds_and_a_missing_crossing() -> None:
