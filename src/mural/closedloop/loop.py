@@ -1,10 +1,11 @@
 """The closed loop: sim time in small steps, sweeps from the world as it is, detection jobs
 whose results arrive only after their latency, a tracker, a planner and the ego's dynamics.
 
-Per step of ``dt`` (10 ms): fire scenario triggers; every sensor period (50 ms, the 20 Hz
-LiDAR) cast a sweep from the ego's pose; when the detector is idle, start a job on the newest
-keyframe (the last ``sweeps`` sweeps merged) with the deadline mapped from the ego's speed; a
-job's result reaches the tracker at ``start + latency``; every ``plan_period`` the planner
+Per step of ``dt`` (10 ms): fire scenario triggers; deliver a job's result to the tracker
+once ``start + latency`` has come; every sensor period (50 ms, the 20 Hz LiDAR) cast a sweep
+from the ego's pose and, when the detector is idle, start a job on the newest keyframe (the
+last ``sweeps`` sweeps merged) with the deadline mapped from the ego's speed, so a detector
+of latency L runs every L rounded up to the sensor period; every ``plan_period`` the planner
 reads the confirmed tracks predicted to now; the ego integrates its commands; a collision is
 any overlap of the ego's footprint with an object's true box (the run ends there). The run
 ends at the route's end (completed) or at the scenario's time limit (a stall).
