@@ -1287,7 +1287,8 @@ def hazard_margin_section(d: dict) -> list[str]:
             + ". The truck and the jaywalker now start at such a gap (`scenarios.TRUCK_GAP`, "
             "`JAYWALKER_GAP`); the merge keeps its seed-drawn one. The chosen gaps run by "
             "`benchmarks/hazard_reaction.py --first-seed 2020 --seeds 20 --latencies-ms "
-            "150,185,250` (the merge's row there is for one gap of 7.98 m for every seed, which was not kept: its 150 ms oracle collided):", "",
+            "150,185,250` (the merge's row there is for one gap of 7.98 m for every seed, "
+            "which was not kept: its 150 ms oracle collided):", "",
             *_redesign_check(), ""]
 
 
@@ -1505,7 +1506,8 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      score_threshold_section),
     ("cut_in_speed", "benchmarks/cut_in_speed.py", cut_in_speed_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
-    ("hazard_margin", "benchmarks/hazard_margin.py --lo -5.5 --hi 4.5 --steps 6", hazard_margin_section),
+    ("hazard_margin", "benchmarks/hazard_margin.py --lo -5.5 --hi 4.5 --steps 6",
+     hazard_margin_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_synth.safetensors", hazard_visibility_section),
     ("hazard_visibility_drive", "benchmarks/hazard_visibility.py --checkpoint "

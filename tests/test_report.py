@@ -250,3 +250,13 @@ def test_own_vel_sigma_section_sets_the_run_beside_the_judged_noise(tmp_path, mo
     text = "\n".join(report.own_vel_sigma_section(d))
     assert "own mAVE, 1.77 m/s (the main table: 2.50," in text
     assert "| 2/30 | 2/10 / 0/10 / 0/10 | 9/10 | 33.50 | 8.7 | 1.07 |" in text
+
+
+def test_hazard_margin_section_judges_the_bar_with_one_gap_against_185_ms_only() -> None:
+    d = json.loads((COMMITTED.parent / "hazard_margin.json").read_text())
+    line = next(x for x in report.hazard_margin_section(d) if x.startswith("With one trigger"))
+    for m in d["summaries"]:
+        if m["slow_ms"] == 185.0:
+            verdict = "meets" if 2 * m["best_slow_collisions_one_gap"] >= m["seeds"] else "misses"
+            assert f"{m['scenario']} {m['best_slow_collisions_one_gap']}/{m['seeds']} ({verdict})" in line
+    assert line.count("/20 (") == 3  # the 250 ms rows are not judged against the bar

@@ -18,8 +18,9 @@ on y = 0, the ego drives in the +x direction's lane 0 (y = -lane_width / 2).
 The hazards start when the ego passes a trigger line, so they meet the ego the same way
 whatever it did before; they are tuned so that a detector with a short reaction time stops
 and one with a long reaction time (latency) does not (see tests/test_closedloop.py,
-benchmarks/hazard_margin.py and benchmarks/hazard_reaction.py). :func:`scenario_sha256` is a digest of what a scenario builds
-for a seed: finished runs record it, so an edited scenario's old runs are not read back.
+benchmarks/hazard_margin.py and benchmarks/hazard_reaction.py). :func:`scenario_sha256` is a
+digest of what a scenario builds for a seed: finished runs record it, so an edited scenario's
+old runs are not read back.
 """
 
 from __future__ import annotations
@@ -312,9 +313,9 @@ def truck(seed: int) -> Scenario:
     speed = float(rng.uniform(6.0, 7.0))
     y0 = -(hw + SIDEWALK + 2.0 + size[0] / 2)
     y1 = LANE + 2.0
-    # it stops across lanes 1 and 0 (waiting to turn, say) for 3 s, then drives on. Its oracle
-    # needs 200 points of it (an early detector; mural_pp_drive finds it at 300-1,600): with 5
-    # the scenario tested how early a detector sees a half-hidden truck, not its latency
+    # it stops across lanes 1 and 0 (waiting to turn, say) for 3 s, then drives on. Its gap was
+    # chosen with an oracle that needs 200 points of it (an early detector; mural_pp_drive
+    # finds it at 300-1,600)
     t_in = (EGO_Y - y0) / speed
     rng.uniform()  # the old trigger jitter's draw, kept so that a seed's layout stays as tuned
     m = Scripted((x_t, y0), math.pi / 2,
