@@ -1260,10 +1260,10 @@ def cut_in_speed_section(d: dict) -> list[str]:
     return [*lines, ""]
 
 
-def hazard_reaction_section(d: dict) -> list[str]:
+def hazard_reaction_section(d: dict, name: str = "hazard_reaction", title: str = "") -> list[str]:
     """Oracle collisions per hazard by latency and points needed: what each hazard tests."""
-    table = (RESULTS / "hazard_reaction.md").read_text().strip()
-    return ["## Hazard reaction time (`benchmarks/hazard_reaction.py`)", "",
+    table = (RESULTS / f"{name}.md").read_text().strip()
+    return [f"## Hazard reaction time{title} (`benchmarks/hazard_reaction.py`)", "",
             f"_Commit {d.get('commit')}; no model: true boxes after a fixed latency. A hazard "
             "tests latency where the 150 ms column (MURAL's budget at 8 m/s) has no collision "
             "and the 250 ms one (the finest fixed size on the emulated device) has some._", "",
@@ -1506,6 +1506,11 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      score_threshold_section),
     ("cut_in_speed", "benchmarks/cut_in_speed.py", cut_in_speed_section),
     ("hazard_reaction", "benchmarks/hazard_reaction.py", hazard_reaction_section),
+    ("hazard_reaction_truck_points", "benchmarks/hazard_reaction.py --scenarios truck "
+     "--latencies-ms 150 --min-points 200,300,600 --seeds 30 --out "
+     "benchmarks/results/hazard_reaction_truck_points",
+     partial(hazard_reaction_section, name="hazard_reaction_truck_points",
+             title=": the truck at 150 ms by the points a detector needs")),
     ("hazard_margin", "benchmarks/hazard_margin.py --lo -5.5 --hi 4.5 --steps 6",
      hazard_margin_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
