@@ -886,7 +886,7 @@ def test_completion_check_is_undecided_when_the_finest_baseline_stalls() -> None
     safe_but_stalled = {**dense(1, 70.0), "hazard": {"runs": 30, "collisions": 0,
                                                      "hazard_not_met": 0}}
     mural_stalled = target_checks({"mural": dense(1, 70.0), "fixed:0.25": dense(2, 64.0),
-                             "fixed:0.5": safe_but_stalled})
+                                   "fixed:0.5": safe_but_stalled})
     assert mural_stalled["mural_within_15pct_of_finest"] is False
     assert mural_stalled["fixed_good_at_both"] == []  # its median is a stall, not quick
 
@@ -899,7 +899,7 @@ def test_a_fixed_size_no_worse_than_mural_anywhere_is_named() -> None:
                 "hazard": {"runs": 30, "collisions": collisions, "hazard_not_met": 0}}
 
     checks = target_checks({"mural": row(13, 9, 33.9), "fixed:0.25": row(17, 10, 32.8),
-                      "fixed:0.32": row(13, 9, 33.0), "fixed:0.5": row(10, 6, 43.2)})
+                            "fixed:0.32": row(13, 9, 33.0), "fixed:0.5": row(10, 6, 43.2)})
     assert checks["no_fixed_good_at_both"] is True  # every one collides
     assert checks["fixed_at_least_as_good_as_mural"] == ["fixed:0.32"]
     beaten = target_checks({"mural": row(13, 10, 38.5), "fixed:0.32": row(12, 3, 70.0)})
@@ -1001,7 +1001,7 @@ def test_the_finest_and_coarsest_checks_follow_the_issues_spelled_out_target() -
 
     # the middle size is good at both: the strict check fails, the spelled-out form holds
     checks = target_checks({"mural": row(0, 10, 33.8), "fixed:0.25": row(17, 10, 31.6),
-                      "fixed:0.32": row(0, 10, 34.2), "fixed:0.5": row(1, 10, 43.6)})
+                            "fixed:0.32": row(0, 10, 34.2), "fixed:0.5": row(1, 10, 43.6)})
     assert checks["no_fixed_good_at_both"] is False and checks["fixed_good_at_both"] == ["fixed:0.32"]
     assert checks["finest_fixed_collides"] is True and checks["coarsest_fixed_stalls_or_slow"] is True
     quick = target_checks({"fixed:0.25": row(0, 10, 31.6), "fixed:0.5": row(0, 10, 36.0)})
