@@ -891,18 +891,20 @@ def test_completion_check_is_undecided_when_the_finest_baseline_stalls() -> None
     assert mural_stalled["fixed_good_at_both"] == []  # its median is a stall, not quick
 
 
+def _row(collisions: int, completed: int, median: float) -> dict:
+    """A method's summary row: 30 hazard runs, 10 dense-urban ones."""
+    return {"dense": {"runs": 10, "completed": completed, "median_time_s": median},
+            "hazard": {"runs": 30, "collisions": collisions, "hazard_not_met": 0}}
+
+
 def test_a_fixed_size_no_worse_than_mural_anywhere_is_named() -> None:
     from mural.closedloop.report import target_checks
 
-    def row(collisions: int, completed: int, median: float) -> dict:
-        return {"dense": {"runs": 10, "completed": completed, "median_time_s": median},
-                "hazard": {"runs": 30, "collisions": collisions, "hazard_not_met": 0}}
-
-    checks = target_checks({"mural": row(13, 9, 33.9), "fixed:0.25": row(17, 10, 32.8),
-                            "fixed:0.32": row(13, 9, 33.0), "fixed:0.5": row(10, 6, 43.2)})
+    checks = target_checks({"mural": _row(13, 9, 33.9), "fixed:0.25": _row(17, 10, 32.8),
+                            "fixed:0.32": _row(13, 9, 33.0), "fixed:0.5": _row(10, 6, 43.2)})
     assert checks["no_fixed_good_at_both"] is True  # every one collides
     assert checks["fixed_at_least_as_good_as_mural"] == ["fixed:0.32"]
-    beaten = target_checks({"mural": row(13, 10, 38.5), "fixed:0.32": row(12, 3, 70.0)})
+    beaten = target_checks({"mural": _row(13, 10, 38.5), "fixed:0.32": _row(12, 3, 70.0)})
     assert beaten["fixed_at_least_as_good_as_mural"] == []
 
 
@@ -995,17 +997,13 @@ def test_runs_on_the_training_drives_seeds_are_warned_of() -> None:
 def test_the_finest_and_coarsest_checks_follow_the_issues_spelled_out_target() -> None:
     from mural.closedloop.report import target_checks
 
-    def row(collisions: int, completed: int, median: float) -> dict:
-        return {"dense": {"runs": 10, "completed": completed, "median_time_s": median},
-                "hazard": {"runs": 30, "collisions": collisions, "hazard_not_met": 0}}
-
     # the middle size is good at both: the strict check fails, the spelled-out form holds
-    checks = target_checks({"mural": row(0, 10, 33.8), "fixed:0.25": row(17, 10, 31.6),
-                            "fixed:0.32": row(0, 10, 34.2), "fixed:0.5": row(1, 10, 43.6)})
+    checks = target_checks({"mural": _row(0, 10, 33.8), "fixed:0.25": _row(17, 10, 31.6),
+                            "fixed:0.32": _row(0, 10, 34.2), "fixed:0.5": _row(1, 10, 43.6)})
     assert checks["no_fixed_good_at_both"] is False and checks["fixed_good_at_both"] == ["fixed:0.32"]
     assert checks["finest_fixed_collides"] is True and checks["coarsest_fixed_stalls_or_slow"] is True
-    quick = target_checks({"fixed:0.25": row(0, 10, 31.6), "fixed:0.5": row(0, 10, 36.0)})
+    quick = target_checks({"fixed:0.25": _row(0, 10, 31.6), "fixed:0.5": _row(0, 10, 36.0)})
     assert quick["finest_fixed_collides"] is False and quick["coarsest_fixed_stalls_or_slow"] is False
-    stalled = target_checks({"fixed:0.25": row(3, 10, 31.6), "fixed:0.5": row(0, 4, 70.0)})
+    stalled = target_checks({"fixed:0.25": _row(3, 10, 31.6), "fixed:0.5": _row(0, 4, 70.0)})
     assert stalled["coarsest_fixed_stalls_or_slow"] is True
-    assert "finest_fixed_collides" not in target_checks({"fixed:0.25": row(3, 10, 31.6)})
+    assert "finest_fixed_collides" not in target_checks({"fixed:0.25": _row(3, 10, 31.6)})
