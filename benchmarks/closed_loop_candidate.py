@@ -119,8 +119,9 @@ def shipped_rule(results: Path = RESULTS) -> Rule:
                 f"the shipped setup's selection runs, benchmarks/results/{name}.json, were "
                 f"made on an older closed loop (record version {run.get('record_version', '5 or older')}, "
                 f"now {RECORD_VERSION}): run them again on this one (closed_loop.py with the "
-                f"shipped setup, --methods mural, seeds {FIRST_SELECTION_SEED}-"
-                f"{FIRST_SELECTION_SEED + 19}) before judging a candidate against them")
+                f"shipped setup, --methods mural --scenarios {','.join(run['scenarios'])} "
+                f"--first-seed {run['first_seed']} --seeds {run['seeds']}) before judging a "
+                "candidate against them")
     return Rule(DENSE_MARGIN * dense["methods"]["mural"]["dense"]["median_time_s"],
                 int(haz["methods"]["mural"]["hazard"]["collisions"]))
 

@@ -10,8 +10,8 @@ could work with, and the spread of the critical shifts across seeds is what it h
 
 Oracles only, no model; by default on seeds 2020-2039 (neither the evaluation's nor the
 training drives'), at the 8 m/s deadline (150 ms), fixed 0.32 m's emulated latency on the
-hazards (185 ms) and the finest fixed size's (250 ms). The points an oracle needs are the hazards' tuning's: 200 for the truck, 5
-for the others (docs/hazard_redesign.md says why).
+hazards (185 ms) and the finest fixed size's (250 ms). The points an oracle needs are the
+hazards' tuning's: 200 for the truck, 5 for the others (docs/hazard_redesign.md says why).
 
     .venv/bin/python benchmarks/hazard_margin.py   # benchmarks/results/hazard_margin.{json,md}
 """
@@ -42,7 +42,11 @@ from mural.closedloop.scenarios import (
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-MIN_POINTS = {"truck": 200, "merge": 5, "jaywalker": 5}
+MIN_POINTS = {"truck": 200}  # points of the newest sweep an oracle needs; 5 for the others
+
+
+def min_points(scenario: str) -> int:
+    return MIN_POINTS.get(scenario, 5)
 
 
 @dataclass(frozen=True)
@@ -73,7 +77,7 @@ TIME_LIMIT = 11.0
 
 def collides(scenario: str, seed: int, latency_ms: float, shift: float) -> bool:
     sc = replace(tuned_scenario(scenario, seed, shift), time_limit=TIME_LIMIT)
-    oracle = Oracle(latency_ms / 1e3, min_points=MIN_POINTS.get(scenario, 5))
+    oracle = Oracle(latency_ms / 1e3, min_points=min_points(scenario))
     return run_closed_loop(sc, oracle, DEFAULT_LOOP)[0].hazard_collision
 
 
@@ -153,7 +157,7 @@ def markdown(cells: list[Critical], summaries: list[Summary], search: Search,
              f"bisection in [{search.lo:g}, {search.hi:g}] m to {search.resolution:.2f} m): "
              "the oracle collides below it and stops above it.", ""]
     for s in dict.fromkeys(c.scenario for c in cells):
-        lines += [f"**{s}** (oracle needs {MIN_POINTS.get(s, 5)} points)", "",
+        lines += [f"**{s}** (oracle needs {min_points(s)} points)", "",
                   "| seed | " + " | ".join(f"{ms:g} ms" for ms in lat) + " |",
                   "|---:|" + "---:|" * len(lat)]
         for seed in seeds:
@@ -215,7 +219,7 @@ def main() -> None:
         cells = list(tqdm(pool.map(partial(critical, search=search), tasks), total=len(tasks),
                           desc="bisections", unit="cell"))
     write(out, {"commit": git_commit(), "search": asdict(search),
-                "min_points": {s: MIN_POINTS.get(s, 5) for s in scenarios},
+                "min_points": {s: min_points(s) for s in scenarios},
                 "scenario_sha256": {s: [scenario_sha256(s, i) for i in seeds] for s in scenarios}},
           cells, search, seeds, fast, slower)
 
