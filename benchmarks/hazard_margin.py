@@ -10,8 +10,8 @@ could work with, and the spread of the critical shifts across seeds is what it h
 
 Oracles only, no model; by default on seeds 2020-2039 (neither the evaluation's nor the
 training drives'), at the 8 m/s deadline (150 ms), fixed 0.32 m's emulated latency on the
-hazards (185 ms) and the finest fixed size's (250 ms). The points an oracle needs are the
-hazards' tuning's: 200 for the truck, 5 for the others (docs/hazard_redesign.md says why).
+hazards (185 ms) and the finest fixed size's (250 ms). The points an oracle needs: 5 for the
+merge and the jaywalker, ``--truck-points`` for the truck (docs/hazard_redesign.md says why).
 
     .venv/bin/python benchmarks/hazard_margin.py   # benchmarks/results/hazard_margin.{json,md}
 """
@@ -42,11 +42,11 @@ from mural.closedloop.scenarios import (
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-MIN_POINTS = {"truck": 200}  # points of the newest sweep an oracle needs; 5 for the others
+TRUCK_POINTS = 200  # points of the newest sweep an oracle needs of the truck; 5 of the others
 
 
-def min_points(scenario: str) -> int:
-    return MIN_POINTS.get(scenario, 5)
+def min_points(scenario: str, truck_points: int = TRUCK_POINTS) -> int:
+    return truck_points if scenario == "truck" else 5
 
 
 @dataclass(frozen=True)
@@ -75,9 +75,10 @@ class Search:
 TIME_LIMIT = 11.0
 
 
-def collides(scenario: str, seed: int, latency_ms: float, shift: float) -> bool:
+def collides(scenario: str, seed: int, latency_ms: float, shift: float,
+             truck_points: int = TRUCK_POINTS) -> bool:
     sc = replace(tuned_scenario(scenario, seed, shift), time_limit=TIME_LIMIT)
-    oracle = Oracle(latency_ms / 1e3, min_points=min_points(scenario))
+    oracle = Oracle(latency_ms / 1e3, min_points=min_points(scenario, truck_points))
     return run_closed_loop(sc, oracle, DEFAULT_LOOP)[0].hazard_collision
 
 
@@ -94,9 +95,11 @@ def bisect_shift(hit: object, search: Search) -> tuple[float | None, str]:
     return (lo + hi) / 2, ""
 
 
-def critical(task: tuple[str, int, float], search: Search) -> Critical:
+def critical(task: tuple[str, int, float], search: Search,
+             truck_points: int = TRUCK_POINTS) -> Critical:
     scenario, seed, latency_ms = task
-    shift, note = bisect_shift(partial(collides, scenario, seed, latency_ms), search)
+    hit = partial(collides, scenario, seed, latency_ms, truck_points=truck_points)
+    shift, note = bisect_shift(hit, search)
     gap = build_scenario(scenario, seed).scripted[0].trigger_gap
     return Critical(scenario, seed, latency_ms, shift, note, gap)
 
@@ -151,13 +154,13 @@ def _spread_and_best(pairs: list[tuple[float, float]]) -> tuple[float, int]:
 
 
 def markdown(cells: list[Critical], summaries: list[Summary], search: Search,
-             seeds: range) -> str:
+             seeds: range, points: dict[str, int]) -> str:
     lat = sorted({c.latency_ms for c in cells})
     lines = [f"Critical trigger shift (m) per seed, oracles (seeds {seeds.start}-{seeds.stop - 1}, "
              f"bisection in [{search.lo:g}, {search.hi:g}] m to {search.resolution:.2f} m): "
              "the oracle collides below it and stops above it.", ""]
     for s in dict.fromkeys(c.scenario for c in cells):
-        lines += [f"**{s}** (oracle needs {min_points(s)} points)", "",
+        lines += [f"**{s}** (oracle needs {points[s]} points)", "",
                   "| seed | " + " | ".join(f"{ms:g} ms" for ms in lat) + " |",
                   "|---:|" + "---:|" * len(lat)]
         for seed in seeds:
@@ -194,6 +197,9 @@ def main() -> None:
     ap.add_argument("--lo", type=float, default=Search.lo, help="least shift searched, m")
     ap.add_argument("--hi", type=float, default=Search.hi, help="largest shift searched, m")
     ap.add_argument("--steps", type=int, default=Search.steps, help="bisection steps")
+    ap.add_argument("--truck-points", type=int, default=TRUCK_POINTS,
+                    help=f"points of the truck an oracle needs (default {TRUCK_POINTS}; the "
+                    "shipped model first finds it at 300 or more)")
     ap.add_argument("--jobs", type=int, default=2, help="processes")
     ap.add_argument("--out", default=str(RESULTS / "hazard_margin"), help="writes OUT.json, OUT.md")
     ap.add_argument("--resummarize", action="store_true",
@@ -207,19 +213,20 @@ def main() -> None:
         fast, *slower = (float(v) for v in args.latencies_ms.split(","))
     except ValueError as err:  # ScenarioError, a number that does not parse
         ap.error(f"{err} (--latencies-ms takes numbers, e.g. 150,185,250)")
-    if not (args.lo < args.hi and args.steps >= 1 and slower and 0 < fast < min(slower)):
-        ap.error("need --lo < --hi, --steps >= 1 and at least two latencies, the first the "
-                 "smallest")
+    if not (args.lo < args.hi and args.steps >= 1 and slower and 0 < fast < min(slower)
+            and args.truck_points >= 1):
+        ap.error("need --lo < --hi, --steps >= 1, --truck-points >= 1 and at least two "
+                 "latencies, the first the smallest")
     out = Path(args.out)
     if args.resummarize:
         return resummarize(out, fast, slower)
     search, seeds = Search(args.lo, args.hi, args.steps), range(args.first_seed, args.first_seed + args.seeds)
     tasks = [(s, seed, ms) for s in scenarios for seed in seeds for ms in (fast, *slower)]
     with ProcessPoolExecutor(args.jobs) as pool:
-        cells = list(tqdm(pool.map(partial(critical, search=search), tasks), total=len(tasks),
-                          desc="bisections", unit="cell"))
+        cells = list(tqdm(pool.map(partial(critical, search=search, truck_points=args.truck_points),
+                                   tasks), total=len(tasks), desc="bisections", unit="cell"))
     write(out, {"commit": git_commit(), "search": asdict(search),
-                "min_points": {s: min_points(s) for s in scenarios},
+                "min_points": {s: min_points(s, args.truck_points) for s in scenarios},
                 "scenario_sha256": {s: [scenario_sha256(s, i) for i in seeds] for s in scenarios}},
           cells, search, seeds, fast, slower)
 
@@ -232,7 +239,7 @@ def write(out: Path, head: dict, cells: list[Critical], search: Search, seeds: r
     atomic_write_json(out_file(out, ".json"), {
         **head, "resolution_m": search.resolution,
         "cells": [asdict(c) for c in cells], "summaries": [asdict(m) for m in summaries]})
-    text = markdown(cells, summaries, search, seeds)
+    text = markdown(cells, summaries, search, seeds, head["min_points"])
     atomic_write_text(out_file(out, ".md"), text)
     print(text)
 

@@ -90,5 +90,6 @@ def test_resummarize_rewrites_the_summary_from_the_cells_alone(tmp_path) -> None
 def test_markdown_names_the_seeds_and_a_missing_crossing() -> None:
     cells = _cells([(-1.0, 0.5)]) + [Critical("merge", 1, 150.0, None, "stops even at -6 m"),
                                      Critical("merge", 1, 185.0, -0.25)]
-    text = hazard_margin.markdown(cells, [], Search(), range(0, 2))
+    text = hazard_margin.markdown(cells, [], Search(), range(0, 2), {"merge": 7})
     assert "| 0 | -1.00 | +0.50 |" in text and "| 1 | stops even at -6 m | -0.25 |" in text
+    assert "**merge** (oracle needs 7 points)" in text  # the run's own, not a default
