@@ -7,6 +7,8 @@ seed) has a latency A stop in every seed and a latency B collide in a seed exact
 shift lies at or above A's largest critical shift and below that seed's B critical shift. So
 the per-seed gap between the two latencies' critical shifts (the band) is the margin a redesign
 could work with, and the spread of the critical shifts across seeds is what it has to beat.
+The summary also gives the one trigger gap that keeps the fast oracle clear in every seed by
+``--margin`` metres, and how many seeds the slow oracle collides in there.
 
 Oracles only, no model; by default on seeds 2020-2039 (neither the evaluation's nor the
 training drives'), at the 8 m/s deadline (150 ms), fixed 0.32 m's emulated latency on the
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from functools import partial
@@ -42,6 +45,7 @@ from mural.closedloop.scenarios import (
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
+MARGIN_M = 0.4  # the ego's travel in one 50 ms sweep at 8 m/s (docs/hazard_redesign.md)
 TRUCK_POINTS = 200  # points of the newest sweep an oracle needs of the truck; 5 of the others
 
 
@@ -118,6 +122,10 @@ class Summary:
     gap_spread_m: float
     best_slow_collisions_one_gap: int
     censored: int = 0  # cells without a crossing in the search range, read as its bound
+    # one gap clear of the fast oracle's largest critical gap by a margin (None: a fast cell
+    # collided even at the search's largest shift, so no gap in range is known to be clear)
+    fair_gap_m: float | None = None
+    slow_collisions_fair_gap: int | None = None
 
 
 def bounded_shift(c: Critical, search: Search) -> float:
@@ -130,7 +138,7 @@ def bounded_shift(c: Critical, search: Search) -> float:
 
 
 def summarize(cells: list[Critical], scenario: str, fast: float, slow: float,
-              search: Search) -> Summary | None:
+              search: Search, margin: float = MARGIN_M) -> Summary | None:
     by = {(c.seed, c.latency_ms): c for c in cells if c.scenario == scenario}
     seeds = sorted({s for s, _ in by})
     if not seeds or any((s, ms) not in by for s in seeds for ms in (fast, slow)):
@@ -141,9 +149,20 @@ def summarize(cells: list[Critical], scenario: str, fast: float, slow: float,
     bands = [w - f for f, w in shifts]
     spread, best = _spread_and_best(shifts)
     censored = sum(c.shift_m is None for pair in pairs for c in pair)
+    fair = fair_gap([f for f, _ in pairs], search, margin)
     return Summary(scenario, fast, slow, len(seeds), spread, median(bands),
                    sum(b < search.resolution for b in bands), best, *_spread_and_best(gaps),
-                   censored)
+                   censored, fair, None if fair is None else sum(w > fair for _, w in gaps))
+
+
+def fair_gap(fast: list[Critical], search: Search, margin: float) -> float | None:
+    """The one trigger gap that keeps the fast oracle clear in every seed by ``margin``: its
+    largest critical gap, read at the top of its bisection interval, plus the margin, rounded
+    up to 1 cm."""
+    if any(c.note.startswith("collides") for c in fast):
+        return None
+    worst = max(c.gap_m + bounded_shift(c, search) for c in fast) + search.resolution / 2
+    return math.ceil(round((worst + margin) * 100, 6)) / 100
 
 
 def _spread_and_best(pairs: list[tuple[float, float]]) -> tuple[float, int]:
@@ -154,7 +173,7 @@ def _spread_and_best(pairs: list[tuple[float, float]]) -> tuple[float, int]:
 
 
 def markdown(cells: list[Critical], summaries: list[Summary], search: Search,
-             seeds: range, points: dict[str, int]) -> str:
+             seeds: range, points: dict[str, int], margin: float = MARGIN_M) -> str:
     lat = sorted({c.latency_ms for c in cells})
     lines = [f"Critical trigger shift (m) per seed, oracles (seeds {seeds.start}-{seeds.stop - 1}, "
              f"bisection in [{search.lo:g}, {search.hi:g}] m to {search.resolution:.2f} m): "
@@ -173,14 +192,19 @@ def markdown(cells: list[Critical], summaries: list[Summary], search: Search,
               "critical shift over the seeds, the median band (slow minus fast critical shift), "
               "the seeds without one, and how many seeds the slow oracle collides in at the "
               "least shift that keeps the fast one clear in all; then the same for one trigger "
-              "gap in every seed (the seeds' jitter of it removed). A cell without a crossing "
-              "(censored) reads as the search's bound it passed:", "",
+              "gap in every seed (the seeds' jitter of it removed), and the one gap that keeps "
+              "the fast oracle clear by the margin (its largest critical gap, at the top of its "
+              "bisection interval, plus the margin). A cell without a crossing (censored) reads "
+              "as the search's bound it passed:", "",
               "| hazard | seeds | spread (m) | median band (m) | no band | slow collisions | "
-              "spread, one gap (m) | slow collisions, one gap | censored cells |",
-              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "spread, one gap (m) | slow collisions, one gap | censored cells | "
+              f"gap with a {margin:g} m margin (m) | slow collisions there |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     lines += [f"| {m.scenario} ({m.fast_ms:g} vs {m.slow_ms:g} ms) | {m.seeds} | {m.spread_m:.2f} | "
               f"{m.median_band_m:.2f} | {m.no_band} | {m.best_slow_collisions}/{m.seeds} | "
-              f"{m.gap_spread_m:.2f} | {m.best_slow_collisions_one_gap}/{m.seeds} | {m.censored} |"
+              f"{m.gap_spread_m:.2f} | {m.best_slow_collisions_one_gap}/{m.seeds} | {m.censored} | "
+              + ("none in range | |" if m.fair_gap_m is None else
+                 f"{m.fair_gap_m:.2f} | {m.slow_collisions_fair_gap}/{m.seeds} |")
               for m in summaries]
     return "\n".join(lines) + "\n"
 
@@ -200,6 +224,8 @@ def main() -> None:
     ap.add_argument("--truck-points", type=int, default=TRUCK_POINTS,
                     help=f"points of the truck an oracle needs (default {TRUCK_POINTS}; the "
                     "shipped model first finds it at 300 or more)")
+    ap.add_argument("--margin", type=float, default=MARGIN_M,
+                    help=f"m the one fair gap keeps the fast oracle clear by (default {MARGIN_M})")
     ap.add_argument("--jobs", type=int, default=2, help="processes")
     ap.add_argument("--out", default=str(RESULTS / "hazard_margin"), help="writes OUT.json, OUT.md")
     ap.add_argument("--resummarize", action="store_true",
@@ -219,13 +245,13 @@ def main() -> None:
                  "latencies, the first the smallest")
     out = Path(args.out)
     if args.resummarize:
-        return resummarize(out, fast, slower)
+        return resummarize(out, fast, slower, args.margin)
     search, seeds = Search(args.lo, args.hi, args.steps), range(args.first_seed, args.first_seed + args.seeds)
     tasks = [(s, seed, ms) for s in scenarios for seed in seeds for ms in (fast, *slower)]
     with ProcessPoolExecutor(args.jobs) as pool:
         cells = list(tqdm(pool.map(partial(critical, search=search, truck_points=args.truck_points),
                                    tasks), total=len(tasks), desc="bisections", unit="cell"))
-    write(out, {"commit": git_commit(), "search": asdict(search),
+    write(out, {"commit": git_commit(), "search": asdict(search), "margin_m": args.margin,
                 "min_points": {s: min_points(s, args.truck_points) for s in scenarios},
                 "scenario_sha256": {s: [scenario_sha256(s, i) for i in seeds] for s in scenarios}},
           cells, search, seeds, fast, slower)
@@ -234,24 +260,25 @@ def main() -> None:
 def write(out: Path, head: dict, cells: list[Critical], search: Search, seeds: range,
           fast: float, slower: list[float]) -> None:
     scenarios = list(dict.fromkeys(c.scenario for c in cells))
+    margin = head.setdefault("margin_m", MARGIN_M)
     summaries = [m for s in scenarios for slow in slower
-                 if (m := summarize(cells, s, fast, slow, search))]
+                 if (m := summarize(cells, s, fast, slow, search, margin))]
     atomic_write_json(out_file(out, ".json"), {
         **head, "resolution_m": search.resolution,
         "cells": [asdict(c) for c in cells], "summaries": [asdict(m) for m in summaries]})
-    text = markdown(cells, summaries, search, seeds, head["min_points"])
+    text = markdown(cells, summaries, search, seeds, head["min_points"], margin)
     atomic_write_text(out_file(out, ".md"), text)
     print(text)
 
 
-def resummarize(out: Path, fast: float, slower: list[float]) -> None:
+def resummarize(out: Path, fast: float, slower: list[float], margin: float) -> None:
     """Summarize an earlier run's cells again (the bisections are the costly part; what
     they ran on, its commit and scenario digests, stays in the JSON)."""
     d = json.loads(out_file(out, ".json").read_text())
     cells = [Critical(**c) for c in d["cells"]]
     seeds = sorted({c.seed for c in cells})
     head = {k: d[k] for k in ("commit", "search", "min_points", "scenario_sha256")}
-    write(out, {**head, "summarized_at": git_commit()}, cells, Search(**d["search"]),
+    write(out, {**head, "margin_m": margin, "summarized_at": git_commit()}, cells, Search(**d["search"]),
           range(seeds[0], seeds[-1] + 1), fast, slower)
 
 

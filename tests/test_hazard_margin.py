@@ -54,6 +54,19 @@ def test_one_gap_for_every_seed_takes_the_trigger_jitter_away() -> None:
     assert m.gap_spread_m == pytest.approx(0.0) and m.best_slow_collisions_one_gap == 3
 
 
+def test_the_fair_gap_clears_the_fast_oracles_worst_seed_by_the_margin() -> None:
+    # critical gaps when fast: 10, 10.2, 9.5; the worst read at the top of its bisection
+    # interval (SEARCH's 9/128 m halved) plus 0.4 m, rounded up to 1 cm: 10.64
+    cells = _cells([(-1.0, -0.3), (0.2, 0.8), (-2.0, -1.2)], gaps=(11.0, 10.0, 11.5))
+    m = hazard_margin.summarize(cells, "merge", 150.0, 185.0, SEARCH, margin=0.4)
+    assert m.fair_gap_m == pytest.approx(10.64) and m.slow_collisions_fair_gap == 2
+    assert hazard_margin.summarize(cells, "merge", 150.0, 185.0, SEARCH, 0.0).fair_gap_m == 10.24
+    # a fast oracle that collides even at the largest shift leaves no gap known to be clear
+    cells[2] = replace(cells[2], shift_m=None, note="collides even at +3 m")
+    m = hazard_margin.summarize(cells, "merge", 150.0, 185.0, SEARCH)
+    assert m.fair_gap_m is None and m.slow_collisions_fair_gap is None
+
+
 def test_a_cell_without_a_crossing_reads_as_the_bound_it_passed() -> None:
     # seed 1's fast oracle stops even at the least shift searched: its critical shift is at
     # most -6, so the fast maximum stays seed 0's -1 and the slow oracle's -0.5 is counted
@@ -80,9 +93,10 @@ def test_resummarize_rewrites_the_summary_from_the_cells_alone(tmp_path) -> None
     d = json.loads((tmp_path / "m.1.json").read_text())  # a stem with a dot keeps it
     d["summaries"] = []
     (tmp_path / "m.1.json").write_text(json.dumps(d))
-    hazard_margin.resummarize(tmp_path / "m.1", 150.0, [185.0])
+    hazard_margin.resummarize(tmp_path / "m.1", 150.0, [185.0], 0.5)
     d = json.loads((tmp_path / "m.1.json").read_text())
     assert d["commit"] == "abc" and d["summarized_at"] and len(d["summaries"]) == 1
+    assert d["margin_m"] == 0.5
     assert d["summaries"][0]["best_slow_collisions"] == 1
     assert "| merge (150 vs 185 ms) | 2 |" in (tmp_path / "m.1.md").read_text()
 
