@@ -32,6 +32,11 @@ PREVIOUS_MODEL = "`reference/mural_pp_drive.safetensors@69a68e1`, shipped before
 # (RECORD_VERSION 6) and the hazard redesign (docs/hazard_redesign.md), both after 796c89f.
 OLD_LOOP = "closed_loop_796c89f"
 OLD_LOOP_TITLE = " before the loop fix and the hazard redesign (796c89f)"
+# The same three on the corrected loop with the first hazard redesign's gaps (landed at
+# 2505318), before the second redesign moved the truck's and the jaywalker's
+# (docs/hazard_redesign.md); their dense-urban and merge runs are the current tables' own.
+FIRST_REDESIGN = "closed_loop_2505318"
+FIRST_REDESIGN_TITLE = " with the first hazard redesign (2505318)"
 
 
 def _model_change() -> str:
@@ -49,9 +54,11 @@ def _model_change() -> str:
             f"(sha256 {sha(f'{PREVIOUS}/closed_loop')}...: `git show 69a68e1:reference/"
             "mural_pp_drive.safetensors`); each results JSON records its checkpoint's sha256. "
             "Those three sections were also run after the closed loop's delivery fix and the "
-            "hazard redesign (`docs/hazard_redesign.md`), later on 2026-12-25; the sections "
-            f"titled \"{OLD_LOOP_TITLE.strip()}\" hold the same three as they were before, and "
-            "every other closed-loop section ran on the loop before the fix.")
+            "second hazard redesign (`docs/hazard_redesign.md`); the sections titled "
+            f"\"{OLD_LOOP_TITLE.strip()}\" hold the same three as they were before the fix, "
+            f"those titled \"{FIRST_REDESIGN_TITLE.strip()}\" as they were on the corrected "
+            "loop before the second redesign, and every other closed-loop section ran on the "
+            "loop before the fix.")
 
 
 # The paper's "impact of pillar size mismatch" row (normalized mAP of the finest-trained model).
@@ -1284,19 +1291,41 @@ def hazard_margin_section(d: dict) -> list[str]:
                 for m in d["summaries"] if m["slow_ms"] == 185.0]
     return [*lines, "With one trigger gap for every seed, at the least gap that keeps the 150 ms "
             "oracle clear in every seed, the 185 ms oracle collides in: " + "; ".join(verdicts)
-            + ". The truck and the jaywalker now start at such a gap (`scenarios.TRUCK_GAP`, "
-            "`JAYWALKER_GAP`); the merge keeps its seed-drawn one. The chosen gaps run by "
+            + ". The truck and the jaywalker started at such a gap (`scenarios.TRUCK_GAP`, "
+            "`JAYWALKER_GAP`) until the second redesign (the next section); the merge keeps "
+            "its seed-drawn one. The chosen gaps run by "
             "`benchmarks/hazard_reaction.py --first-seed 2020 --seeds 20 --latencies-ms "
             "150,185,250` (the merge's row there is for one gap of 7.98 m for every seed, "
             "which was not kept: its 150 ms oracle collided):", "",
-            *_redesign_check(), ""]
+            *_check_tables("hazard_redesign_check", ("truck", "merge_one_gap_jaywalker"),
+                           heads=False), ""]
 
 
-def _redesign_check() -> list[str]:
+def hazard_margin2_section(d: dict) -> list[str]:
+    """The second redesign: the gap that keeps a deadline-meeting oracle clear by a margin,
+    and its check at that gap and at the gap less the margin (docs/hazard_redesign.md)."""
+    table = (RESULTS / "hazard_margin2.md").read_text().strip()
+    return ["## The second hazard redesign: a margin for a detector that meets the deadline "
+            "(`benchmarks/hazard_margin.py`)", "",
+            f"_Commit {_commit(d.get('commit'))}; no model. The rule, written before this ran: "
+            "`docs/hazard_redesign.md`, \"Second redesign\". Seeds 2060-2099 on the corrected "
+            "loop, the truck's oracle needing 300 points of it. The chosen gap is the table's "
+            f"last-but-one column ({d.get('margin_m', 0.4):g} m margin): now `scenarios.TRUCK_GAP` "
+            "and `JAYWALKER_GAP`._", "", table, "",
+            "The check (`benchmarks/hazard_reaction.py --first-seed 2060 --seeds 40`, at the "
+            "chosen gaps, and for 150 ms at the gaps less 0.4 m; the rule's bar: 150 ms collides "
+            "in none, 250 ms in at least half). Each row's head is the table it came from:", "",
+            *_check_tables("hazard_redesign2_check",
+                           ("truck", "truck_minus0.4", "jaywalker", "jaywalker_minus0.4")), ""]
+
+
+def _check_tables(folder: str, names: tuple[str, ...], heads: bool = True) -> list[str]:
+    """The tables of ``hazard_reaction.py`` runs, one after another, each under its own
+    first line (which says its seeds and trigger shift) where ``heads``."""
     out: list[str] = []
-    for name in ("truck", "merge_one_gap_jaywalker"):
-        text = (RESULTS / "hazard_redesign_check" / f"{name}.md").read_text()
-        out += [line for line in text.splitlines() if line.startswith("|")] + [""]
+    for name in names:
+        lines = (RESULTS / folder / f"{name}.md").read_text().splitlines()
+        out += ([lines[0], ""] if heads else []) + [ln for ln in lines if ln.startswith("|")] + [""]
     return out[:-1]
 
 
@@ -1441,6 +1470,13 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
              main_name=f"{OLD_LOOP}/closed_loop", title=OLD_LOOP_TITLE)),
     (f"{OLD_LOOP}/collision_anatomy/closed_loop", "(the anatomy before the loop fix)",
      partial(collision_anatomy_section, title=OLD_LOOP_TITLE)),
+    (f"{FIRST_REDESIGN}/closed_loop", "(the main table with the first redesign's gaps)",
+     partial(closed_loop_section, folder=FIRST_REDESIGN, title=FIRST_REDESIGN_TITLE)),
+    (f"{FIRST_REDESIGN}/seeds10_29/closed_loop", "(seeds 10-29 with the first redesign's gaps)",
+     partial(closed_loop_more_section, folder=f"{FIRST_REDESIGN}/seeds10_29",
+             main_name=f"{FIRST_REDESIGN}/closed_loop", title=FIRST_REDESIGN_TITLE)),
+    (f"{FIRST_REDESIGN}/collision_anatomy/closed_loop", "(the anatomy with the first redesign's gaps)",
+     partial(collision_anatomy_section, title=FIRST_REDESIGN_TITLE)),
     ("drive5hl_measured_sigma/eval_haz", "benchmarks/closed_loop.py (the main table's "
      "setup, --vel-sigma measured, --methods mural; dense urban with fixed:0.25 too)",
      own_vel_sigma_section),
@@ -1513,6 +1549,9 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
              title=": the truck at 150 ms by the points a detector needs")),
     ("hazard_margin", "benchmarks/hazard_margin.py --lo -5.5 --hi 4.5 --steps 6",
      hazard_margin_section),
+    ("hazard_margin2", "benchmarks/hazard_margin.py --scenarios truck,jaywalker --latencies-ms "
+     "150,185 --first-seed 2060 --seeds 40 --lo -4 --hi 4 --steps 6 --truck-points 300 --out "
+     "benchmarks/results/hazard_margin2", hazard_margin2_section),
     ("hazard_visibility", "benchmarks/hazard_visibility.py --checkpoint "
      "reference/mural_pp_synth.safetensors", hazard_visibility_section),
     ("hazard_visibility_drive", "benchmarks/hazard_visibility.py --checkpoint "

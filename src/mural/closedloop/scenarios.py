@@ -239,17 +239,16 @@ def dense_urban(seed: int) -> Scenario:
 # ---------------------------------------------------------------- hazards
 
 HAZARD_SPEED = 8.0  # m/s, the paper's "approximately 8 m/s"
-# How far the ego is from a hazard's trigger when the hazard starts, one gap for every seed
-# (docs/hazard_redesign.md, benchmarks/hazard_margin.py on seeds 2020-2039, oracles only): a
-# seed-drawn gap spread the oracles' critical gaps by more than the 150/185 ms band. Each lies
-# between the largest gap at which a 150 ms oracle (the deadline at 8 m/s) still collides and
-# the tenth largest at which a 185 ms one (fixed 0.32 m's latency) does, so that there a 150 ms
-# oracle collides in none of the 20 seeds and a 185 ms one in half (run there: truck 0 and 11
-# of 20, jaywalker 0 and 10; 250 ms: 20 and 20). The truck's oracle needs 200 points of it, the
+# How far the ego is from a hazard's trigger when the hazard starts, one gap for every seed (a
+# seed-drawn gap spread the oracles' critical gaps by more than the 150/185 ms band). Chosen by
+# docs/hazard_redesign.md's second rule, oracles only (benchmarks/hazard_margin.py, seeds
+# 2060-2099): the largest gap at which an oracle of 150 ms (the deadline at 8 m/s) collides,
+# plus 0.4 m (one 50 ms sweep of ego travel), so that a detector meeting the deadline has a
+# margin. The truck's oracle needs 300 points of it (what the shipped model needs), the
 # jaywalker's 5. The merge keeps its seed-drawn gap: no one gap kept a 150 ms oracle clear of
 # it (at 7.98, 8.10 and 8.20 m it collided in 1 of 20, while 185 ms did in 5 to 7).
-TRUCK_GAP = 22.75  # m: 150 ms collides below 22.66, 185 ms below 22.83 in 10 seeds
-JAYWALKER_GAP = 18.78  # m: below 18.70 and 18.86 (10 seeds)
+TRUCK_GAP = 25.28  # m: 150 ms collides below 24.88 (its worst seed); 185 ms in 14 of 40 here
+JAYWALKER_GAP = 19.81  # m: below 19.41; 185 ms in 10 of 40 here
 
 
 def _hazard_street(b: _Builder, length: float,
