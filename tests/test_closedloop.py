@@ -750,11 +750,11 @@ def test_truck_and_jaywalker_start_at_one_trigger_gap_while_the_layout_varies() 
 
 
 def test_truck_tests_latency_once_a_detector_sees_it() -> None:
-    # an oracle that needs 200 points of the truck (an early detector): MURAL's budget at
-    # 8 m/s stops, the finest fixed model's time does not (seed 2)
+    # an oracle that needs 300 points of the truck (what the shipped model needs): MURAL's
+    # budget at 8 m/s stops, the finest fixed model's time does not (seed 2)
     def run(ms: float) -> Any:
         sc = dataclasses.replace(build_scenario("truck", 2), time_limit=8.0)
-        return run_closed_loop(sc, Oracle(ms / 1e3, min_points=200))[0]
+        return run_closed_loop(sc, Oracle(ms / 1e3, min_points=300))[0]
 
     fast, slow = run(150.0), run(250.0)
     assert fast.hazard_triggered and not fast.collided
