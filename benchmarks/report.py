@@ -1311,10 +1311,13 @@ def hazard_margin2_section(d: dict) -> list[str]:
             "`docs/hazard_redesign.md`, \"Second redesign\". Seeds 2060-2099 on the corrected "
             "loop, the truck's oracle needing 300 points of it. The chosen gap is the table's "
             f"last-but-one column ({d.get('margin_m', 0.4):g} m margin): now `scenarios.TRUCK_GAP` "
-            "and `JAYWALKER_GAP`._", "", table, "",
+            "and `JAYWALKER_GAP`. The bisection's shifts are from the gaps it ran on, the first "
+            "redesign's (22.75 m and 18.78 m); the check below ran on the chosen gaps, so its "
+            "shift 0 is the chosen gap._", "", table, "",
             "The check (`benchmarks/hazard_reaction.py --first-seed 2060 --seeds 40`, at the "
             "chosen gaps, and for 150 ms at the gaps less 0.4 m; the rule's bar: 150 ms collides "
-            "in none, 250 ms in at least half). Each row's head is the table it came from:", "",
+            "in none, 250 ms in at least half), each table under the line naming its seeds and "
+            "shift:", "",
             *_check_tables("hazard_redesign2_check",
                            ("truck", "truck_minus0.4", "jaywalker", "jaywalker_minus0.4")), ""]
 
