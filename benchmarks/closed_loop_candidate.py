@@ -53,9 +53,10 @@ from shipped_setup import VEL_SIGMA  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 HAZARDS = "truck,merge,jaywalker"
-# The shipped setup's own selection runs: drive5hl's since it shipped (2026-12-25); every
-# candidate before it was judged against association_selection/base_*, the previous model's.
-SHIPPED_ON_SELECTION = ("drive5hl_eight_selection/haz", "drive5hl_eight_selection/dense")
+# The shipped setup's own selection runs, made again on the corrected loop (RECORD_VERSION 6)
+# and the second hazard redesign (docs/hazard_redesign.md). Before: drive5hl_eight_selection/
+# (drive5hl's judgement, on the old loop), and association_selection/base_* (the previous model).
+SHIPPED_ON_SELECTION = ("shipped_selection/haz", "shipped_selection/dense")
 DENSE_MARGIN = 1.10  # the selection's dense-urban bar over the shipped setup's median
 SHIP_RATIO = 1.15  # issue 7: MURAL's dense-urban median over the finest fixed size's
 

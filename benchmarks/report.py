@@ -1301,6 +1301,22 @@ def hazard_margin_section(d: dict) -> list[str]:
                            heads=False), ""]
 
 
+def shipped_selection_section(d: dict) -> list[str]:
+    """The shipped setup on the selection seeds: the bars `closed_loop_candidate.py` judges a
+    candidate by (fewer hazard collisions, dense urban within 10% of this median)."""
+    dense = _load("shipped_selection/dense") or {}
+    tables = [(RESULTS / "shipped_selection" / f"{k}.md").read_text().strip() for k in ("haz", "dense")]
+    body = [("###" + ln[2:]) if ln.startswith("## ") else ln for t in tables for ln in t.splitlines()]
+    return ["## The shipped setup on the selection seeds: a candidate's bars "
+            "(`benchmarks/closed_loop.py`)", "",
+            f"_Measured {d['created']} (hazards, seeds {d['first_seed']}-"
+            f"{d['first_seed'] + d['seeds'] - 1}) and {dense.get('created', '?')} (dense urban, "
+            f"seeds {dense.get('first_seed', '?')}-{dense.get('first_seed', 0) + dense.get('seeds', 1) - 1}), "
+            "the main table's setup, MURAL only, on the corrected loop and the second hazard "
+            "redesign. `benchmarks/closed_loop_candidate.py` reads its bars from these two._", "",
+            *body, ""]
+
+
 def hazard_margin2_section(d: dict) -> list[str]:
     """The second redesign: the gap that keeps a deadline-meeting oracle clear by a margin,
     and its check at that gap and at the gap less the margin (docs/hazard_redesign.md)."""
@@ -1466,6 +1482,10 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("collision_anatomy/closed_loop", "benchmarks/closed_loop.py --scenarios truck,merge,jaywalker "
      "--methods mural,fixed:0.25,fixed:0.32,fixed:0.5 --seeds 30 --work W --out "
      "benchmarks/results/collision_anatomy", collision_anatomy_section),
+    ("shipped_selection/haz", "benchmarks/closed_loop.py (the main table's setup) --methods mural "
+     "--scenarios truck,merge,jaywalker --first-seed 2010 --seeds 20, then --scenarios "
+     "dense_urban --first-seed 2000 --seeds 10; each closed_loop.json copied to "
+     "benchmarks/results/shipped_selection/{haz,dense}.json", shipped_selection_section),
     (f"{OLD_LOOP}/closed_loop", "(the main table before the loop fix)",
      partial(closed_loop_section, folder=OLD_LOOP, title=OLD_LOOP_TITLE)),
     (f"{OLD_LOOP}/seeds10_29/closed_loop", "(seeds 10-29 before the loop fix)",
@@ -1550,6 +1570,16 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "benchmarks/results/hazard_reaction_truck_points",
      partial(hazard_reaction_section, name="hazard_reaction_truck_points",
              title=": the truck at 150 ms by the points a detector needs")),
+    (f"{FIRST_REDESIGN}/hazard_reaction", "(benchmarks/hazard_reaction.py, the first redesign's gaps)",
+     partial(hazard_reaction_section, name=f"{FIRST_REDESIGN}/hazard_reaction",
+             title=FIRST_REDESIGN_TITLE)),
+    (f"{FIRST_REDESIGN}/hazard_reaction_truck_points", "(the same, the truck by points)",
+     partial(hazard_reaction_section, name=f"{FIRST_REDESIGN}/hazard_reaction_truck_points",
+             title=": the truck at 150 ms by the points a detector needs," + FIRST_REDESIGN_TITLE)),
+    ("hazard_reaction_eval150", "benchmarks/hazard_reaction.py --scenarios merge,jaywalker "
+     "--latencies-ms 150 --min-points 5 --seeds 30 --out benchmarks/results/hazard_reaction_eval150",
+     partial(hazard_reaction_section, name="hazard_reaction_eval150",
+             title=": a detector meeting the deadline on the evaluation's seeds 0-29")),
     ("hazard_margin", "benchmarks/hazard_margin.py --lo -5.5 --hi 4.5 --steps 6",
      hazard_margin_section),
     ("hazard_margin2", "benchmarks/hazard_margin.py --scenarios truck,jaywalker --latencies-ms "

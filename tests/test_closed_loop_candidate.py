@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from functools import partial
 from pathlib import Path
 
 import pytest
@@ -29,17 +30,23 @@ def test_seed_chunks_cover_the_stage_once() -> None:
     assert cand.Stage("x", "mural", "merge", 0, 1).chunks(4) == [(0, 1)]
 
 
-def test_the_bars_come_from_the_shipped_setups_runs_on_this_loop(tmp_path) -> None:
-    # drive5hl's committed selection runs were made before the loop's delivery fix
-    with pytest.raises(cand.StaleBarsError, match="older closed loop .* run them again"):
-        cand.shipped_rule()
+def _stale_bars(folder: Path) -> Path:
+    """Copies of the shipped setup's selection runs stamped with an older loop's version."""
     for name in cand.SHIPPED_ON_SELECTION:
         run = json.loads((cand.RESULTS / f"{name}.json").read_text())
-        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
-        (tmp_path / f"{name}.json").write_text(json.dumps(run | {"record_version": cand.RECORD_VERSION}))
-    rule = cand.shipped_rule(tmp_path)
-    assert rule.dense_median_s == pytest.approx(1.1 * 32.85, abs=1e-6)
-    assert rule.hazard_collisions == 4 and rule.ship_ratio == 1.15
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
+        (folder / f"{name}.json").write_text(json.dumps(run | {"record_version": 5}))
+    return folder
+
+
+def test_the_bars_come_from_the_shipped_setups_runs_on_this_loop(tmp_path) -> None:
+    haz, dense = (json.loads((cand.RESULTS / f"{name}.json").read_text())["methods"]["mural"]
+                  for name in cand.SHIPPED_ON_SELECTION)
+    rule = cand.shipped_rule()
+    assert rule.dense_median_s == pytest.approx(1.1 * dense["dense"]["median_time_s"])
+    assert rule.hazard_collisions == haz["hazard"]["collisions"] and rule.ship_ratio == 1.15
+    with pytest.raises(cand.StaleBarsError, match="older closed loop .* run them again"):
+        cand.shipped_rule(_stale_bars(tmp_path))  # runs of an older loop set no bar
 
 
 def test_selection_and_ship_rules() -> None:
@@ -104,6 +111,8 @@ def test_a_failed_stage_is_one_line_naming_its_log_and_no_verdict(tmp_path: Path
 def test_bars_from_an_older_loop_stop_the_judge_before_any_run(tmp_path: Path, monkeypatch,
                                                                capsys) -> None:
     monkeypatch.setattr(cand, "_call", lambda *a: pytest.fail("a stage ran"))
+    stale = _stale_bars(tmp_path / "results")
+    monkeypatch.setattr(cand, "shipped_rule", partial(cand.shipped_rule, stale))
     out = tmp_path / "cand"
     assert cand.main(["--checkpoint", "c", "--latency", "l", "--out", str(out)]) == 2
     assert "older closed loop" in capsys.readouterr().err
