@@ -1304,17 +1304,18 @@ def hazard_margin_section(d: dict) -> list[str]:
 def shipped_selection_section(d: dict) -> list[str]:
     """The shipped setup on the selection seeds: the bars `closed_loop_candidate.py` judges a
     candidate by (fewer hazard collisions, dense urban within 10% of this median)."""
-    dense = _load("shipped_selection/dense") or {}
-    tables = [(RESULTS / "shipped_selection" / f"{k}.md").read_text().strip() for k in ("haz", "dense")]
-    body = [("###" + ln[2:]) if ln.startswith("## ") else ln for t in tables for ln in t.splitlines()]
+    runs = {"hazards": d, "dense urban": _load("shipped_selection/dense")}
+    measured = "; ".join(f"{k} {r['created']}, seeds {r['first_seed']}-{r['first_seed'] + r['seeds'] - 1}"
+                         for k, r in runs.items() if r)
+    body = []
+    for name in ("haz", "dense"):
+        text = (RESULTS / "shipped_selection" / f"{name}.md").read_text().strip()
+        body += [("###" + ln[2:]) if ln.startswith("## ") else ln for ln in text.splitlines()]
     return ["## The shipped setup on the selection seeds: a candidate's bars "
             "(`benchmarks/closed_loop.py`)", "",
-            f"_Measured {d['created']} (hazards, seeds {d['first_seed']}-"
-            f"{d['first_seed'] + d['seeds'] - 1}) and {dense.get('created', '?')} (dense urban, "
-            f"seeds {dense.get('first_seed', '?')}-{dense.get('first_seed', 0) + dense.get('seeds', 1) - 1}), "
-            "the main table's setup, MURAL only, on the corrected loop and the second hazard "
-            "redesign. `benchmarks/closed_loop_candidate.py` reads its bars from these two._", "",
-            *body, ""]
+            f"_Measured {measured}: the main table's setup, MURAL only, on the corrected loop "
+            "and the second hazard redesign. `benchmarks/closed_loop_candidate.py` reads its "
+            "bars from these two._", "", *body, ""]
 
 
 def hazard_margin2_section(d: dict) -> list[str]:
