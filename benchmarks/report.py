@@ -1448,6 +1448,18 @@ def _side_by_side(script: str, section: Callable[..., list[str]], name: str, tit
     return name, command, partial(section, name=name, title=title)
 
 
+def _kept_tables(folder: str, title: str, what: str) -> list[tuple[str, str, Callable[[dict], list[str]]]]:
+    """The three main closed-loop sections (seeds 0-9, seeds 10-29, the anatomy) as kept in
+    ``folder`` from an earlier model, loop or scenario version."""
+    return [(f"{folder}/closed_loop", f"(the main table {what})",
+             partial(closed_loop_section, folder=folder, title=title)),
+            (f"{folder}/seeds10_29/closed_loop", f"(seeds 10-29 {what})",
+             partial(closed_loop_more_section, folder=f"{folder}/seeds10_29",
+                     main_name=f"{folder}/closed_loop", title=title)),
+            (f"{folder}/collision_anatomy/closed_loop", f"(the anatomy {what})",
+             partial(collision_anatomy_section, title=title))]
+
+
 SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
     ("baselines", "benchmarks/baselines.py", baselines_section),
     ("sim_speed", "benchmarks/sim_speed.py", sim_section),
@@ -1487,30 +1499,12 @@ SECTIONS: list[tuple[str, str, Callable[[dict], list[str]]]] = [
      "--scenarios truck,merge,jaywalker --first-seed 2010 --seeds 20, then --scenarios "
      "dense_urban --first-seed 2000 --seeds 10; each closed_loop.json copied to "
      "benchmarks/results/shipped_selection/{haz,dense}.json", shipped_selection_section),
-    (f"{OLD_LOOP}/closed_loop", "(the main table before the loop fix)",
-     partial(closed_loop_section, folder=OLD_LOOP, title=OLD_LOOP_TITLE)),
-    (f"{OLD_LOOP}/seeds10_29/closed_loop", "(seeds 10-29 before the loop fix)",
-     partial(closed_loop_more_section, folder=f"{OLD_LOOP}/seeds10_29",
-             main_name=f"{OLD_LOOP}/closed_loop", title=OLD_LOOP_TITLE)),
-    (f"{OLD_LOOP}/collision_anatomy/closed_loop", "(the anatomy before the loop fix)",
-     partial(collision_anatomy_section, title=OLD_LOOP_TITLE)),
-    (f"{FIRST_REDESIGN}/closed_loop", "(the main table with the first redesign's gaps)",
-     partial(closed_loop_section, folder=FIRST_REDESIGN, title=FIRST_REDESIGN_TITLE)),
-    (f"{FIRST_REDESIGN}/seeds10_29/closed_loop", "(seeds 10-29 with the first redesign's gaps)",
-     partial(closed_loop_more_section, folder=f"{FIRST_REDESIGN}/seeds10_29",
-             main_name=f"{FIRST_REDESIGN}/closed_loop", title=FIRST_REDESIGN_TITLE)),
-    (f"{FIRST_REDESIGN}/collision_anatomy/closed_loop", "(the anatomy with the first redesign's gaps)",
-     partial(collision_anatomy_section, title=FIRST_REDESIGN_TITLE)),
+    *_kept_tables(OLD_LOOP, OLD_LOOP_TITLE, "before the loop fix"),
+    *_kept_tables(FIRST_REDESIGN, FIRST_REDESIGN_TITLE, "with the first redesign's gaps"),
     ("drive5hl_measured_sigma/eval_haz", "benchmarks/closed_loop.py (the main table's "
      "setup, --vel-sigma measured, --methods mural; dense urban with fixed:0.25 too)",
      own_vel_sigma_section),
-    (f"{PREVIOUS}/closed_loop", f"(the same, with {PREVIOUS_MODEL})",
-     partial(closed_loop_section, folder=PREVIOUS, title=f" with {PREVIOUS_MODEL}")),
-    (f"{PREVIOUS}/seeds10_29/closed_loop", f"(the same, with {PREVIOUS_MODEL})",
-     partial(closed_loop_more_section, folder=f"{PREVIOUS}/seeds10_29",
-             main_name=f"{PREVIOUS}/closed_loop", title=f" with {PREVIOUS_MODEL}")),
-    (f"{PREVIOUS}/collision_anatomy/closed_loop", f"(the same, with {PREVIOUS_MODEL})",
-     partial(collision_anatomy_section, title=f" with {PREVIOUS_MODEL}")),
+    *_kept_tables(PREVIOUS, f" with {PREVIOUS_MODEL}", f"with {PREVIOUS_MODEL}"),
     ("hazard_evidence", "benchmarks/hazard_evidence.py --checkpoint "
      "reference/mural_pp_drive.safetensors --latency "
      "benchmarks/results/closed_loop_latency_profile.json --vel-sigma 2.567545307631307",
