@@ -247,8 +247,10 @@ HAZARD_SPEED = 8.0  # m/s, the paper's "approximately 8 m/s"
 # margin. The truck's oracle needs 300 points of it (what the shipped model needs), the
 # jaywalker's 5. The merge keeps its seed-drawn gap: no one gap kept a 150 ms oracle clear of
 # it (at 7.98, 8.10 and 8.20 m it collided in 1 of 20, while 185 ms did in 5 to 7).
-TRUCK_GAP = 25.28  # m: 150 ms collides below 24.88 (its worst seed); 185 ms in 14 of 40 here
-JAYWALKER_GAP = 19.81  # m: below 19.41; 185 ms in 10 of 40 here
+# Run there (benchmarks/results/hazard_redesign2_check/): 150 ms collides in 0 of the 40 seeds
+# (0 at 0.4 m less too), 185 ms in 12 and 9, 250 ms in 30 and 30.
+TRUCK_GAP = 25.28  # m: the 150 ms oracle's worst critical gap 24.88, plus 0.4
+JAYWALKER_GAP = 19.81  # m: 19.41, plus 0.4
 
 
 def _hazard_street(b: _Builder, length: float,
