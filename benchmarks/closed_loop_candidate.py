@@ -26,8 +26,9 @@ here are fixed, so a candidate cannot be judged by bars chosen after seeing it.
         --latency benchmarks/results/stage_mix_recal/profile_b_eight_slots.json --force-latency \\
         --vel-sigma 2.567545307631307 --out benchmarks/results/RUN_selection [-- --score-noise]
 
-About 25 minutes on the two cores here with ``--jobs 2`` (60 + 30 + 60 hazard runs of about
-10 s each, 30 dense-urban runs of about 20 s).
+About 40 minutes on the two cores here with ``--jobs 2`` (60 + 30 + 60 hazard runs of 10-25 s
+each, 30 dense-urban runs of about 40 s; the selection stage alone took 16 minutes on
+2026-12-25, on the second hazard redesign).
 """
 
 from __future__ import annotations
