@@ -27,7 +27,7 @@ here are fixed, so a candidate cannot be judged by bars chosen after seeing it.
         --vel-sigma 2.567545307631307 --out benchmarks/results/RUN_selection [-- --score-noise]
 
 About 40 minutes on the two cores here with ``--jobs 2`` (60 + 30 + 60 hazard runs of 10-25 s
-each, 30 dense-urban runs of about 40 s; the selection stage alone took 16 minutes on
+each, 30 dense-urban runs of about 40 s; the selection stage alone took 15 minutes on
 2026-12-25, on the second hazard redesign).
 """
 
