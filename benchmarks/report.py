@@ -480,13 +480,18 @@ def late_frames_table(late: dict) -> list[str]:
     return lines
 
 
+def _closed_loop_tables(path: Path) -> list[str]:
+    """A closed_loop.md's tables, their headings one level down to sit under a section's."""
+    lines = path.read_text().strip().splitlines()
+    return [("###" + ln[2:]) if ln.startswith("## ") else ln for ln in lines
+            if not ln.startswith("# ")]
+
+
 def closed_loop_section(d: dict, folder: str = "", title: str = "") -> list[str]:
     # The tables are rendered by the benchmark itself (mural.closedloop.report) from the same
     # records as closed_loop.json; repeated here so RESULTS.md is the one page to read.
-    tables = (RESULTS / folder / "closed_loop.md").read_text().strip().splitlines()
     setup = d.get("setup", {})
-    body = [line for line in tables if not line.startswith("# ")]
-    body = [("###" + line[2:]) if line.startswith("## ") else line for line in body]
+    body = _closed_loop_tables(RESULTS / folder / "closed_loop.md")
     return [f"## Closed-loop driving{title} (`benchmarks/closed_loop.py`)", "",
             f"_Measured {d['created']}; {d['seeds']} seed(s) per hazard scenario, "
             f"{d.get('dense_seeds', d['seeds'])} in dense urban, methods "
@@ -1307,10 +1312,8 @@ def shipped_selection_section(d: dict) -> list[str]:
     runs = {"hazards": d, "dense urban": _load("shipped_selection/dense")}
     measured = "; ".join(f"{k} {r['created']}, seeds {r['first_seed']}-{r['first_seed'] + r['seeds'] - 1}"
                          for k, r in runs.items() if r)
-    body = []
-    for name in ("haz", "dense"):
-        text = (RESULTS / "shipped_selection" / f"{name}.md").read_text().strip()
-        body += [("###" + ln[2:]) if ln.startswith("## ") else ln for ln in text.splitlines()]
+    body = [ln for name in ("haz", "dense")
+            for ln in _closed_loop_tables(RESULTS / "shipped_selection" / f"{name}.md")]
     return ["## The shipped setup on the selection seeds: a candidate's bars "
             "(`benchmarks/closed_loop.py`)", "",
             f"_Measured {measured}: the main table's setup, MURAL only, on the corrected loop "

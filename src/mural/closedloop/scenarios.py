@@ -314,9 +314,9 @@ def truck(seed: int) -> Scenario:
     speed = float(rng.uniform(6.0, 7.0))
     y0 = -(hw + SIDEWALK + 2.0 + size[0] / 2)
     y1 = LANE + 2.0
-    # it stops across lanes 1 and 0 (waiting to turn, say) for 3 s, then drives on. Its gap was
-    # chosen with an oracle that needs 200 points of it (an early detector; mural_pp_drive
-    # finds it at 300-1,600)
+    # it stops across lanes 1 and 0 (waiting to turn, say) for 3 s, then drives on. Its gap
+    # (TRUCK_GAP) was chosen with an oracle that needs 300 points of it (mural_pp_drive finds
+    # it at 300-1,600)
     t_in = (EGO_Y - y0) / speed
     rng.uniform()  # the old trigger jitter's draw, kept so that a seed's layout stays as tuned
     m = Scripted((x_t, y0), math.pi / 2,
